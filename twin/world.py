@@ -1,0 +1,280 @@
+"""The PyBullet world: the only module in the project (with :mod:`twin.render`) that imports
+pybullet.
+
+It loads the generated gripper and one object, couples the palm like the dual rack and pinion,
+emulates the XM430's position mode (profile velocity) and current mode, and exposes joint
+states, commands, the object pose and the contacts on the sensing strip in the strip frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+
+import urdf
+from twin.gripper import Finger, GripperState
+from urdf.spec import ALL_OBJECTS, DEFAULT_GRIPPER, GripperSpec, PrismSpec
+
+#: Most contact points PyBullet reports for one convex pair (its manifold holds four); we keep
+#: room for eight to be safe.
+MAX_CONTACTS = 8
+
+
+@dataclass(frozen=True)
+class PhysicsParams:
+    """Physics settings of one world. Defaults: ../shared/notes/pybullet.md (measured there to
+    roll a 30 mm cylinder without visible slip) and urdf.spec for the surfaces."""
+
+    physics_hz: float = 240.0  # PyBullet default step; notes: 1 kHz slips less, costs 4x
+    gravity_m_s2: float = 9.81  # along -z (fingers point up: the most stable orientation, notes)
+    # Measured here (benchmarks/solver_iterations.py): at PyBullet's default of 50 the pulling
+    # finger overran its 5.75 deg/s profile by up to 2.6x on the square (p99 9 deg/s) and the
+    # square slipped 3 mm; at 150 the profile holds to p99 < 7 deg/s and slip stays < 0.5 mm.
+    solver_iterations: int = 150
+    object_friction: float | None = None  # None: the object's PrismSpec.friction
+    strip_friction: float | None = None  # None: GripperSpec.strip_friction
+    rubber_friction: float | None = None  # None: GripperSpec.rubber_friction
+    spinning_friction: float | None = None  # None: GripperSpec.spinning_friction
+    object_mass_scale: float = 1.0  # multiplies the trimesh-computed mass (and inertia)
+    contact_gap_m: float = 0.0002  # initial clearance between object and each finger surface
+
+
+@dataclass
+class ContactSet:
+    """Contacts on one finger surface at one instant, in that surface's frame.
+
+    ``along_m``, ``across_m``, ``normal_n`` have one entry per contact point with positive
+    normal force; ``min_distance_m`` is the most negative signed distance (penetration)."""
+
+    along_m: np.ndarray
+    across_m: np.ndarray
+    normal_n: np.ndarray
+    min_distance_m: float = 0.0
+    world_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def total_n(self) -> float:
+        return float(self.normal_n.sum())
+
+
+def resolve_object(obj: PrismSpec | str) -> PrismSpec:
+    if isinstance(obj, PrismSpec):
+        return obj
+    try:
+        return ALL_OBJECTS[obj]
+    except KeyError:
+        raise ValueError(f"unknown object {obj!r}; choose from {', '.join(ALL_OBJECTS)}") from None
+
+
+class SimWorld:
+    """A simulated E-TRoll holding one object, implementing :class:`twin.gripper.Gripper`.
+
+    The object starts with its centre ``x0_m`` along the sensing strip from the array midpoint
+    (paper III-C: within +-10 mm), rotated by ``angle0_rad`` about its axis, both fingers
+    perpendicular and the palm just wide enough to hold it (``palm_width_m`` overrides).
+    """
+
+    def __init__(self, obj: PrismSpec | str = "cylinder", *, x0_m: float = 0.0,
+                 angle0_rad: float = 0.0, palm_width_m: float | None = None,
+                 gripper: GripperSpec = DEFAULT_GRIPPER,
+                 params: PhysicsParams | None = None) -> None:
+        self.obj = resolve_object(obj)
+        self.spec = gripper
+        self.params = params or PhysicsParams()
+        self.dt = 1.0 / self.params.physics_hz
+        self.steps = 0
+        self._cid = pb.connect(pb.DIRECT)
+        try:
+            self._build(x0_m, angle0_rad, palm_width_m)
+        except Exception:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ set-up
+    def _build(self, x0_m: float, angle0_rad: float, palm_width_m: float | None) -> None:
+        c, g, p = self._cid, self.spec, self.params
+        pb.resetSimulation(physicsClientId=c)
+        # setPhysicsEngineParameter survives resetSimulation: set every parameter each time.
+        pb.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=p.solver_iterations,
+                                     numSubSteps=0, deterministicOverlappingPairs=1,
+                                     physicsClientId=c)
+        pb.setGravity(0, 0, -p.gravity_m_s2, physicsClientId=c)
+        self.hand = pb.loadURDF(str(urdf.path("etroll.urdf")), useFixedBase=True,
+                                flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        names = {pb.getJointInfo(self.hand, j, physicsClientId=c)[1].decode(): j
+                 for j in range(pb.getNumJoints(self.hand, physicsClientId=c))}
+        self.j_palm = (names["palm_left"], names["palm_right"])
+        self.j_finger = (names["left_finger_joint"], names["right_finger_joint"])
+        self.l_strip = names["sensor_strip_joint"]
+        self.l_pad = names["rubber_pad_joint"]
+        self._joints = [self.j_palm[0], self.j_palm[1], self.j_finger[0], self.j_finger[1]]
+        for j in range(pb.getNumJoints(self.hand, physicsClientId=c)):
+            pb.changeDynamics(self.hand, j, linearDamping=0.0, angularDamping=0.0,
+                              jointDamping=0.0, physicsClientId=c)
+        pb.changeDynamics(self.hand, self.l_strip, restitution=0.0, rollingFriction=0.0,
+                          lateralFriction=_or(p.strip_friction, g.strip_friction),
+                          spinningFriction=_or(p.spinning_friction, g.spinning_friction),
+                          physicsClientId=c)
+        pb.changeDynamics(self.hand, self.l_pad, restitution=0.0, rollingFriction=0.0,
+                          lateralFriction=_or(p.rubber_friction, g.rubber_friction),
+                          spinningFriction=_or(p.spinning_friction, g.spinning_friction),
+                          physicsClientId=c)
+
+        # initial placement: both fingers perpendicular, object touching neither (small gap)
+        xs = self._object_x_extent(angle0_rad)
+        width = palm_width_m
+        if width is None:
+            width = 2 * g.surface_offset_m + (xs[1] - xs[0]) + 2 * p.contact_gap_m
+        if not g.palm_width_min_m <= width <= g.palm_width_max_m:
+            raise ValueError(f"palm width {width * 1e3:.1f} mm outside "
+                             f"{g.palm_width_min_m * 1e3:.0f}-{g.palm_width_max_m * 1e3:.0f} mm")
+        for j in self.j_palm:
+            pb.resetJointState(self.hand, j, width / 2, physicsClientId=c)
+        for j in self.j_finger:
+            pb.resetJointState(self.hand, j, 0.0, physicsClientId=c)
+        # centred between the two finger surfaces
+        cx = -(xs[0] + xs[1]) / 2
+        cz = g.palm_height_m + g.taxels.midpoint_along_finger_m + x0_m
+        self.body = pb.loadURDF(str(urdf.path(f"{self.obj.name}.urdf")), basePosition=(cx, 0, cz),
+                                baseOrientation=pb.getQuaternionFromEuler((0, angle0_rad, 0)),
+                                flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        mass = pb.getDynamicsInfo(self.body, -1, physicsClientId=c)[0] * p.object_mass_scale
+        inertia = np.asarray(pb.getDynamicsInfo(self.body, -1, physicsClientId=c)[2])
+        pb.changeDynamics(self.body, -1, mass=mass,
+                          localInertiaDiagonal=tuple(inertia * p.object_mass_scale),
+                          lateralFriction=_or(p.object_friction, self.obj.friction),
+                          spinningFriction=_or(p.spinning_friction, g.spinning_friction),
+                          rollingFriction=0.0, restitution=0.0, linearDamping=0.0,
+                          angularDamping=0.0, physicsClientId=c)
+        self.object_mass_kg = mass
+
+        # dual rack and pinion: one motor on the left rack, the right rack geared to it
+        # (URDF <mimic> is ignored by PyBullet; gearRatio -1 with the joints' opposite axes).
+        pb.setJointMotorControl2(self.hand, self.j_palm[1], pb.VELOCITY_CONTROL, force=0,
+                                 physicsClientId=c)
+        gear = pb.createConstraint(self.hand, self.j_palm[0], self.hand, self.j_palm[1],
+                                   pb.JOINT_GEAR, (1, 0, 0), (0, 0, 0), (0, 0, 0),
+                                   physicsClientId=c)
+        pb.changeConstraint(gear, gearRatio=-1, maxForce=g.palm_force_limit_n, erp=0.8,
+                            physicsClientId=c)
+        self.command_palm_width(width)
+        for f in Finger:
+            self.command_finger_position(f, math.pi / 2, g.servo.no_load_speed_rad_s)
+        self.steps = 0
+
+    def _object_x_extent(self, angle_rad: float) -> tuple[float, float]:
+        if self.obj.is_cylinder:
+            r = self.obj.inscribed_diameter_m / 2
+            return (-r, r)
+        v = self.obj.polygon_xz()
+        x = math.cos(angle_rad) * v[:, 0] + math.sin(angle_rad) * v[:, 1]
+        return (float(x.min()), float(x.max()))
+
+    # ------------------------------------------------------------------ Gripper interface
+    @property
+    def time_s(self) -> float:
+        return self.steps * self.dt
+
+    def state(self) -> GripperState:
+        js = pb.getJointStates(self.hand, self._joints, physicsClientId=self._cid)
+        q = np.array([js[2][0], js[3][0]])
+        qd = np.array([js[2][1], js[3][1]])
+        tau = np.array([js[2][3], js[3][3]])
+        return GripperState(time_s=self.time_s, theta_rad=math.pi / 2 - q, theta_dot_rad_s=-qd,
+                            torque_nm=-tau, palm_width_m=js[0][0] + js[1][0],
+                            palm_width_rate_m_s=js[0][1] + js[1][1])
+
+    def command_finger_position(self, finger: Finger, theta_rad: float,
+                                profile_velocity_rad_s: float) -> None:
+        # XM430 position mode with Profile Velocity: PyBullet's maxVelocity caps the motor speed
+        s = self.spec.servo
+        pb.setJointMotorControl2(self.hand, self.j_finger[finger], pb.POSITION_CONTROL,
+                                 targetPosition=math.pi / 2 - theta_rad,
+                                 maxVelocity=min(profile_velocity_rad_s, s.no_load_speed_rad_s),
+                                 force=s.stall_torque_nm, physicsClientId=self._cid)
+
+    def command_finger_torque(self, finger: Finger, torque_nm: float) -> None:
+        # XM430 current mode: a velocity motor that cannot exceed the commanded torque and
+        # spins up to the no-load speed when unopposed (persists across steps, unlike
+        # TORQUE_CONTROL, which PyBullet clears after every step).
+        s = self.spec.servo
+        tau = min(abs(torque_nm), s.stall_torque_nm)
+        direction = -math.copysign(1.0, torque_nm)  # q = pi/2 - theta
+        pb.setJointMotorControl2(self.hand, self.j_finger[finger], pb.VELOCITY_CONTROL,
+                                 targetVelocity=direction * s.no_load_speed_rad_s, force=tau,
+                                 physicsClientId=self._cid)
+
+    def command_palm_width(self, width_m: float) -> None:
+        g = self.spec
+        half = min(max(width_m, g.palm_width_min_m), g.palm_width_max_m) / 2
+        pb.setJointMotorControl2(self.hand, self.j_palm[0], pb.POSITION_CONTROL,
+                                 targetPosition=half, maxVelocity=g.palm_speed_limit_m_s,
+                                 force=g.palm_force_limit_n / 2, physicsClientId=self._cid)
+
+    def advance(self, until_s: float) -> None:
+        n = int(round(until_s * self.params.physics_hz)) - self.steps
+        for _ in range(n):
+            pb.stepSimulation(physicsClientId=self._cid)
+        self.steps += max(n, 0)
+
+    # ------------------------------------------------------------------ observations
+    def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Object position (m) and orientation quaternion (x, y, z, w) in the base frame."""
+        pos, orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
+        return np.asarray(pos), np.asarray(orn)
+
+    def object_velocity(self) -> tuple[np.ndarray, np.ndarray]:
+        lin, ang = pb.getBaseVelocity(self.body, physicsClientId=self._cid)
+        return np.asarray(lin), np.asarray(ang)
+
+    def surface_contacts(self, finger: Finger) -> ContactSet:
+        """Contacts between the object and a finger's surface (taxel strip or rubber pad), in
+        that surface's frame: along (base to tip, from the array midpoint), across (+y)."""
+        c = self._cid
+        link = self.l_strip if finger == Finger.SENSING else self.l_pad
+        pts = pb.getContactPoints(bodyA=self.hand, bodyB=self.body, linkIndexA=link,
+                                  physicsClientId=c)
+        if not pts:
+            return ContactSet(np.zeros(0), np.zeros(0), np.zeros(0))
+        ls = pb.getLinkState(self.hand, link, computeForwardKinematics=True, physicsClientId=c)
+        origin = np.asarray(ls[4])
+        rot = np.asarray(pb.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
+        arr = np.array([(*pt[5], pt[8], pt[9]) for pt in pts])
+        keep = arr[:, 4] > 0
+        local = (arr[keep, :3] - origin) @ rot  # world -> link frame
+        return ContactSet(along_m=local[:, 2], across_m=local[:, 1], normal_n=arr[keep, 4],
+                          min_distance_m=float(min(arr[:, 3].min(), 0.0)),
+                          world_m=arr[keep, :3])
+
+    def finger_surface_pose(self, finger: Finger) -> tuple[np.ndarray, np.ndarray]:
+        """World position and rotation matrix of a finger surface frame."""
+        link = self.l_strip if finger == Finger.SENSING else self.l_pad
+        ls = pb.getLinkState(self.hand, link, computeForwardKinematics=True,
+                             physicsClientId=self._cid)
+        return np.asarray(ls[4]), np.asarray(pb.getMatrixFromQuaternion(ls[5])).reshape(3, 3)
+
+    # ------------------------------------------------------------------ lifetime
+    @property
+    def client(self) -> int:
+        return self._cid
+
+    def close(self) -> None:
+        if self._cid is not None and self._cid >= 0:
+            try:
+                pb.disconnect(physicsClientId=self._cid)
+            except pb.error:
+                pass
+            self._cid = -1
+
+    def __enter__(self) -> SimWorld:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _or(x: float | None, default: float) -> float:
+    return default if x is None else x
