@@ -28,14 +28,33 @@ def push_torque(pushing: Finger, magnitude_nm: float) -> float:
     return -magnitude_nm if pushing == Finger.SENSING else magnitude_nm
 
 
-def mirrored_angles(state: GripperState, pulling: Finger) -> tuple[float, float]:
-    """(theta_pull, theta_push) in the frame of the paper's Fig. 7, where the pulling finger is
-    the right one. When the left (sensing) finger pulls, the picture is mirrored: pi - theta."""
+def paper_angles(state: GripperState, pulling: Finger) -> tuple[float, float]:
+    """(theta_pull, theta_push) in the convention of the paper's Figs. 7 and 8: each finger's
+    angle to the palm measured from the palm direction that points from the pulling finger's
+    base towards the pushing finger's. Perpendicular is pi/2 either way; a pulling finger that
+    has rotated away from the pushing finger has theta_pull > pi/2, and the pushing finger's
+    contact then lies beyond l_mid, at l = l_mid - (w/2) cos(theta_pull) (eq. 4; the simulation
+    confirms it to the millimetre, tests/test_controllers.py)."""
     th = state.theta_rad
-    pull, push = th[pulling], th[other(pulling)]
-    if pulling == Finger.SENSING:
+    pull, push = float(th[pulling]), float(th[other(pulling)])
+    if pulling == Finger.RUBBER:  # right finger pulls: measure from -x
         return math.pi - pull, math.pi - push
-    return float(pull), float(push)
+    return pull, push
+
+
+def angle_error(state: GripperState, pulling: Finger) -> float:
+    """d_theta of eq. (1): the target pushing finger is parallel to the pulling one
+    (theta_target = theta_pull) and the angle from the target to the pushing finger is
+    -d_theta, so d_theta = theta_push - theta_pull (paper angles)."""
+    th_pull, th_push = paper_angles(state, pulling)
+    return th_push - th_pull
+
+
+def object_position_estimate(state: GripperState, pulling: Finger, l_mid_m: float = 0.085) -> float:
+    """The Object Position Estimator, eq. (4): distance along the pushing finger from its base
+    to the contact, m."""
+    th_pull, _ = paper_angles(state, pulling)
+    return l_mid_m - 0.5 * state.palm_width_m * math.cos(th_pull)
 
 
 class PalmController(Protocol):
@@ -72,29 +91,34 @@ class ParallelPalmController:
     gain: float = 1.0  # the Error Converter already gives the full width error; assumption
 
     def width_error(self, state: GripperState, pulling: Finger) -> float:
-        th_pull, th_push = mirrored_angles(state, pulling)
+        th_pull, _ = paper_angles(state, pulling)
         w = state.palm_width_m
         dw_dtheta = 0.5 * w / math.tan(th_pull) - self.l_mid_m / math.sin(th_pull)  # eq. (5)
-        return dw_dtheta * (th_pull - th_push)
+        return dw_dtheta * angle_error(state, pulling)
 
     def __call__(self, state: GripperState, pulling: Finger) -> float:
         return state.palm_width_m + self.gain * self.width_error(state, pulling)
 
 
+#: |dw/dtheta| of eq. (5) where the palm study ends (theta_pull = 134 deg in the paper's
+#: convention, w = 97.9 mm measured in the simulation), m/rad.
+_END_OF_ROLL_GAIN = 0.0979 / 2 * math.cos(math.radians(46)) / math.sin(math.radians(46)) \
+    + L_MID_M / math.sin(math.radians(46))
+
+
 @dataclass(frozen=True)
 class ProportionalPalmController:
     """The plain controller the paper started from: a width correction proportional to the
-    angle error, dw = -k (theta_pull - theta_push), with one constant gain. Near perpendicular
-    the true ratio dw/dtheta differs from the gain's (eq. 2 with the object's position), which the
-    paper reports as oscillation. Default gain: l_mid / sin(46 deg) x 2, i.e. tuned to correct the
-    error quickly at the end of the first roll (assumption; the paper gives no value)."""
+    angle error, dw = -k d_theta, with one constant gain. Default gain: eq. (5)'s ratio where the
+    first roll ends (44 deg), so it is right there; near perpendicular the true ratio is l_mid,
+    about half of it, so the loop over-corrects by ~2x, the oscillation the paper reports
+    (assumption: the paper gives no value for its gain)."""
 
-    gain_m_per_rad: float = 2.0 * L_MID_M / math.sin(math.radians(46.0))
+    gain_m_per_rad: float = _END_OF_ROLL_GAIN
     keeps_parallel: ClassVar[bool] = True
 
     def __call__(self, state: GripperState, pulling: Finger) -> float:
-        th_pull, th_push = mirrored_angles(state, pulling)
-        return state.palm_width_m - self.gain_m_per_rad * (th_pull - th_push)
+        return state.palm_width_m - self.gain_m_per_rad * angle_error(state, pulling)
 
 
 PALM_CONTROLLERS = ("dynamic", "fixed", "proportional")

@@ -55,8 +55,8 @@ class Procedure:
 
 _DEG = math.pi / 180.0
 #: Pulling speed, rad/s. Assumption: the paper gives the duration (32.6-33.8 s, III-C), not the
-#: speed; 5.75 deg/s makes the 176 deg of Table I plus the dwell phases last about 33 s.
-ROLL_SPEED_RAD_S = 5.75 * _DEG
+#: speed; 5.65 deg/s makes the 176 deg of Table I plus the dwell phases last about 33.4 s.
+ROLL_SPEED_RAD_S = 5.65 * _DEG
 GRASP_S = 1.0  # step 1: the pushing finger closes and settles, assumption
 SWAP_HOLD_S = 0.5  # dwell at each role swap, assumption
 

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.integrate import cumulative_trapezoid
 
 from twin.controllers import FixedPalm, PalmController, make_palm_controller
+from twin.geometry import surface_frames
 from twin.gripper import Finger, GripperState
 from twin.procedure import TABLE_I, Procedure, run_procedure
 from twin.world import MAX_CONTACTS, PhysicsParams, SimWorld, resolve_object
@@ -121,14 +122,28 @@ class Roll:
                     out[idx, f] = cumulative_trapezoid(rate[idx], self.t_s[idx], initial=0.0)
         return out
 
+    def touched_arc_m(self, finger: Finger = Finger.SENSING) -> float:
+        """Length of the object's perimeter that touched a finger, m: the spread of the contact
+        point's angle in the object's own frame over the roll, times the object's radius
+        (exact for the cylinder; for a prism, the circumradius arc)."""
+        p = self.contact_centroid_world_m[:, finger]
+        ok = np.isfinite(p[:, 0])
+        if ok.sum() < 2:
+            return 0.0
+        rel = p[ok] - self.object_pos_m[ok]
+        world_angle = np.arctan2(rel[:, 0], rel[:, 2])  # angle about +y (z -> x)
+        material = np.unwrap(world_angle - self.object_angle_rad()[ok])
+        obj = resolve_object(self.config.object_name)
+        return float((material.max() - material.min()) * obj.circumradius_m)
+
     def summary(self) -> dict:
         """The figures `etroll roll --json` prints."""
         ang = self.object_angle_rad()
         s = self.strip_contacts
         force = s[..., 2].sum(axis=1)
         touching = force > 0
-        along = np.where(touching, (s[..., 0] * s[..., 2]).sum(axis=1) / np.where(touching, force, 1),
-                         np.nan)
+        moment = (s[..., 0] * s[..., 2]).sum(axis=1)
+        along = np.where(touching, moment / np.where(touching, force, 1), np.nan)
         span = float(np.nanmax(along) - np.nanmin(along)) if touching.any() else 0.0
         grip = np.minimum(s[..., 2].sum(axis=1), self.pad_contacts[..., 2].sum(axis=1))
         settled = self.t_s >= 0.5
@@ -143,6 +158,7 @@ class Roll:
             "rotation_deg": round(math.degrees(float(ang.max() - ang.min())), 2),
             "max_slip_mm": round(float(np.abs(self.slip_m()).max()) * 1e3, 3),
             "contact_span_mm": round(span * 1e3, 2),
+            "contact_arc_mm": round(self.touched_arc_m() * 1e3, 2),
             "max_penetration_mm": round(float(-self.min_distance_m.min()) * 1e3, 3),
             "min_grip_force_n": round(float(grip[settled].min()), 3) if settled.any() else 0.0,
             "palm_width_mm": [round(float(self.palm_width_m.min()) * 1e3, 2),
@@ -154,61 +170,78 @@ class Roll:
         return asdict(self.config)
 
 
-class _Recorder:
-    """Preallocated buffers filled at each tick from the world."""
+#: Paper III-C: objects placed "randomly within a range of 20 millimeters centered at the sensor
+#: array's midpoint, and at a random angle".
+INITIAL_RANGE_M = 0.020
 
-    def __init__(self, world: SimWorld, capacity: int) -> None:
+
+def initial_pose(object_name: str, seed: int,
+                 range_m: float = INITIAL_RANGE_M) -> tuple[float, float]:
+    """The paper's random initial pose from a seed: (x0_m, angle0_rad), x0 uniform in
+    +-range/2 about the array midpoint, the angle uniform over the prism's symmetry period."""
+    obj = resolve_object(object_name)
+    rng = np.random.default_rng([seed, 0])  # stream 0 of this seed: the initial pose
+    period = 2 * math.pi if obj.is_cylinder else 2 * math.pi / obj.sides
+    return float(rng.uniform(-range_m / 2, range_m / 2)), float(rng.uniform(0.0, period))
+
+
+class _Recorder:
+    """Collects raw tuples at each tick (a handful of PyBullet queries, no numpy); the arrays
+    and the strip-frame contacts are built once, vectorised, when the roll ends."""
+
+    def __init__(self, world: SimWorld) -> None:
         self.world = world
-        n = capacity
-        self.t = np.zeros(n)
-        self.phase = np.zeros(n, np.int8)
-        self.theta = np.zeros((n, 2))
-        self.theta_dot = np.zeros((n, 2))
-        self.torque = np.zeros((n, 2))
-        self.width = np.zeros(n)
-        self.width_rate = np.zeros(n)
-        self.pos = np.zeros((n, 3))
-        self.quat = np.zeros((n, 4))
-        self.lin = np.zeros((n, 3))
-        self.ang = np.zeros((n, 3))
-        self.contacts = np.zeros((2, n, MAX_CONTACTS, 3))
-        self.centroid = np.full((n, 2, 3), np.nan)
-        self.min_dist = np.zeros(n)
-        self.n = 0
+        self.rows: list[tuple] = []
+        self.contacts: list[list[tuple]] = []
 
     def __call__(self, k: int, state: GripperState, phase: int) -> None:
-        if k >= self.t.shape[0]:
-            self._grow()
         w = self.world
-        self.t[k] = state.time_s
-        self.phase[k] = phase
-        self.theta[k] = state.theta_rad
-        self.theta_dot[k] = state.theta_dot_rad_s
-        self.torque[k] = state.torque_nm
-        self.width[k] = state.palm_width_m
-        self.width_rate[k] = state.palm_width_rate_m_s
-        self.pos[k], self.quat[k] = w.object_pose()
-        self.lin[k], self.ang[k] = w.object_velocity()
-        dmin = 0.0
-        for f in Finger:
-            cs = w.surface_contacts(f)
-            m = min(cs.normal_n.size, MAX_CONTACTS)
-            if m:
-                self.contacts[f, k, :m, 0] = cs.along_m[:m]
-                self.contacts[f, k, :m, 1] = cs.across_m[:m]
-                self.contacts[f, k, :m, 2] = cs.normal_n[:m]
-                self.centroid[k, f] = cs.normal_n @ cs.world_m / cs.total_n
-            dmin = min(dmin, cs.min_distance_m)
-        self.min_dist[k] = dmin
-        self.n = k + 1
+        pos, quat = w.object_pose_raw()
+        lin, ang = w.object_velocity_raw()
+        self.rows.append((state.time_s, phase, *state.theta_rad.tolist(),
+                          *state.theta_dot_rad_s.tolist(), *state.torque_nm.tolist(),
+                          state.palm_width_m, state.palm_width_rate_m_s, *pos, *quat, *lin, *ang))
+        self.contacts.append(w.raw_contacts())
 
-    def _grow(self) -> None:
-        for name in ("t", "phase", "theta", "theta_dot", "torque", "width", "width_rate", "pos",
-                     "quat", "lin", "ang", "centroid", "min_dist"):
-            a = getattr(self, name)
-            setattr(self, name, np.concatenate([a, np.zeros_like(a)]))
-        self.contacts = np.concatenate([self.contacts, np.zeros_like(self.contacts)], axis=1)
-        self.centroid[self.n:] = np.nan
+    def arrays(self, spec: GripperSpec) -> dict[str, np.ndarray]:
+        a = np.asarray(self.rows, dtype=float).reshape(-1, 23)
+        n = a.shape[0]
+        out = {"t": a[:, 0], "phase": a[:, 1].astype(np.int8), "theta": a[:, 2:4],
+               "theta_dot": a[:, 4:6], "torque": a[:, 6:8], "width": a[:, 8],
+               "width_rate": a[:, 9], "pos": a[:, 10:13], "quat": a[:, 13:17],
+               "lin": a[:, 17:20], "ang": a[:, 20:23]}
+        contacts = np.zeros((2, n, MAX_CONTACTS, 3))
+        centroid = np.full((n, 2, 3), np.nan)
+        min_dist = np.zeros(n)
+        # flatten (tick, finger, x, y, z, distance, force) and transform per finger at once
+        flat = [(k, *c) for k, cs in enumerate(self.contacts) for c in cs]
+        if flat:
+            f = np.asarray(flat, dtype=float)
+            tick, fing, xyz, dist, force = f[:, 0].astype(int), f[:, 1], f[:, 2:5], f[:, 5], f[:, 6]
+            np.minimum.at(min_dist, tick, np.minimum(dist, 0.0))
+            for finger in Finger:
+                sel = (fing == finger) & (force > 0)
+                if not sel.any():
+                    continue
+                tk = tick[sel]
+                origin, rot = surface_frames(out["theta"][:, finger], out["width"], finger, spec)
+                local = np.einsum("ij,ijk->ik", xyz[sel] - origin[tk], rot[tk])
+                # slot of each point within its tick
+                slot = np.zeros(tk.size, dtype=int)
+                starts = np.r_[0, np.flatnonzero(np.diff(tk)) + 1]
+                slot = np.arange(tk.size) - np.repeat(starts, np.diff(np.r_[starts, tk.size]))
+                ok = slot < MAX_CONTACTS
+                contacts[finger, tk[ok], slot[ok], 0] = local[ok, 2]
+                contacts[finger, tk[ok], slot[ok], 1] = local[ok, 1]
+                contacts[finger, tk[ok], slot[ok], 2] = force[sel][ok]
+                total = np.bincount(tk, weights=force[sel], minlength=n)
+                has = total > 0
+                for axis in range(3):
+                    m = np.bincount(tk, weights=force[sel] * xyz[sel][:, axis], minlength=n)
+                    centroid[has, finger, axis] = m[has] / total[has]
+        out.update(strip=contacts[Finger.SENSING], pad=contacts[Finger.RUBBER],
+                   centroid=centroid, min_dist=min_dist)
+        return out
 
 
 def run_roll(config: RollConfig, procedure: Procedure = TABLE_I,
@@ -218,22 +251,19 @@ def run_roll(config: RollConfig, procedure: Procedure = TABLE_I,
     if palm is None:
         palm = make_palm_controller(config.palm, config.fixed_width_m)
     width = palm.width_m if isinstance(palm, FixedPalm) else None
-    capacity = int(procedure.nominal_duration_s() * procedure.rate_hz * 1.2) + 64
     with SimWorld(config.object_name, x0_m=config.x0_m, angle0_rad=config.angle0_rad,
                   palm_width_m=width, params=config.physics) as world:
-        rec = _Recorder(world, capacity)
-        n = run_procedure(world, procedure, palm, on_sample=rec)
+        rec = _Recorder(world)
+        run_procedure(world, procedure, palm, on_sample=rec)
         mass = world.object_mass_kg
-    sl = slice(0, n)
+        spec = world.spec
+    a = rec.arrays(spec)
     return Roll(
-        config=config, rate_hz=procedure.rate_hz, t_s=rec.t[sl].copy(), phase=rec.phase[sl].copy(),
-        theta_rad=rec.theta[sl].copy(), theta_dot_rad_s=rec.theta_dot[sl].copy(),
-        torque_nm=rec.torque[sl].copy(), palm_width_m=rec.width[sl].copy(),
-        palm_width_rate_m_s=rec.width_rate[sl].copy(), object_pos_m=rec.pos[sl].copy(),
-        object_quat_xyzw=rec.quat[sl].copy(), object_linvel_m_s=rec.lin[sl].copy(),
-        object_angvel_rad_s=rec.ang[sl].copy(),
-        strip_contacts=rec.contacts[Finger.SENSING, sl].copy(),
-        pad_contacts=rec.contacts[Finger.RUBBER, sl].copy(),
-        contact_centroid_world_m=rec.centroid[sl].copy(), min_distance_m=rec.min_dist[sl].copy(),
-        object_mass_kg=mass, phase_names=tuple(p.name for p in procedure.phases),
+        config=config, rate_hz=procedure.rate_hz, t_s=a["t"], phase=a["phase"],
+        theta_rad=a["theta"], theta_dot_rad_s=a["theta_dot"], torque_nm=a["torque"],
+        palm_width_m=a["width"], palm_width_rate_m_s=a["width_rate"], object_pos_m=a["pos"],
+        object_quat_xyzw=a["quat"], object_linvel_m_s=a["lin"], object_angvel_rad_s=a["ang"],
+        strip_contacts=a["strip"], pad_contacts=a["pad"], contact_centroid_world_m=a["centroid"],
+        min_distance_m=a["min_dist"], object_mass_kg=mass,
+        phase_names=tuple(p.name for p in procedure.phases),
     )

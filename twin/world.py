@@ -12,7 +12,11 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet as pb
+
+from twin._quiet import quiet_fds
+
+with quiet_fds():  # pybullet prints its build time when imported
+    import pybullet as pb
 
 import urdf
 from twin.gripper import Finger, GripperState
@@ -30,9 +34,10 @@ class PhysicsParams:
 
     physics_hz: float = 240.0  # PyBullet default step; notes: 1 kHz slips less, costs 4x
     gravity_m_s2: float = 9.81  # along -z (fingers point up: the most stable orientation, notes)
-    # Measured here (benchmarks/solver_iterations.py): at PyBullet's default of 50 the pulling
-    # finger overran its 5.75 deg/s profile by up to 2.6x on the square (p99 9 deg/s) and the
-    # square slipped 3 mm; at 150 the profile holds to p99 < 7 deg/s and slip stays < 0.5 mm.
+    # Measured here (benchmarks/solver_iterations.py, README): at PyBullet's default of 50 the
+    # pulling finger overran its 5.65 deg/s profile on the square (p99 8.9, max 16 deg/s) and
+    # the square slipped 4 mm; at 150 the profile holds (p99 5.7 deg/s cylinder and hexagon,
+    # 6.7 square) and slip stays <= 0.5 mm, for about the same cost per roll.
     solver_iterations: int = 150
     object_friction: float | None = None  # None: the object's PrismSpec.friction
     strip_friction: float | None = None  # None: GripperSpec.strip_friction
@@ -140,7 +145,9 @@ class SimWorld:
         cz = g.palm_height_m + g.taxels.midpoint_along_finger_m + x0_m
         self.body = pb.loadURDF(str(urdf.path(f"{self.obj.name}.urdf")), basePosition=(cx, 0, cz),
                                 baseOrientation=pb.getQuaternionFromEuler((0, angle0_rad, 0)),
-                                flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+                                # the primitive cylinder, not PyBullet's default hull of it
+                                flags=pb.URDF_USE_INERTIA_FROM_FILE | pb.URDF_USE_IMPLICIT_CYLINDER,
+                                physicsClientId=c)
         mass = pb.getDynamicsInfo(self.body, -1, physicsClientId=c)[0] * p.object_mass_scale
         inertia = np.asarray(pb.getDynamicsInfo(self.body, -1, physicsClientId=c)[2])
         pb.changeDynamics(self.body, -1, mass=mass,
@@ -179,13 +186,13 @@ class SimWorld:
         return self.steps * self.dt
 
     def state(self) -> GripperState:
-        js = pb.getJointStates(self.hand, self._joints, physicsClientId=self._cid)
-        q = np.array([js[2][0], js[3][0]])
-        qd = np.array([js[2][1], js[3][1]])
-        tau = np.array([js[2][3], js[3][3]])
-        return GripperState(time_s=self.time_s, theta_rad=math.pi / 2 - q, theta_dot_rad_s=-qd,
-                            torque_nm=-tau, palm_width_m=js[0][0] + js[1][0],
-                            palm_width_rate_m_s=js[0][1] + js[1][1])
+        (p0, v0, _, _), (p1, v1, _, _), (q0, qd0, _, t0), (q1, qd1, _, t1) = pb.getJointStates(
+            self.hand, self._joints, physicsClientId=self._cid)
+        half_pi = math.pi / 2
+        return GripperState(time_s=self.steps * self.dt,
+                            theta_rad=np.array((half_pi - q0, half_pi - q1)),
+                            theta_dot_rad_s=np.array((-qd0, -qd1)), torque_nm=np.array((-t0, -t1)),
+                            palm_width_m=p0 + p1, palm_width_rate_m_s=v0 + v1)
 
     def command_finger_position(self, finger: Finger, theta_rad: float,
                                 profile_velocity_rad_s: float) -> None:
@@ -226,6 +233,12 @@ class SimWorld:
         pos, orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
         return np.asarray(pos), np.asarray(orn)
 
+    def object_pose_raw(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return pb.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
+
+    def object_velocity_raw(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return pb.getBaseVelocity(self.body, physicsClientId=self._cid)
+
     def object_velocity(self) -> tuple[np.ndarray, np.ndarray]:
         lin, ang = pb.getBaseVelocity(self.body, physicsClientId=self._cid)
         return np.asarray(lin), np.asarray(ang)
@@ -248,6 +261,15 @@ class SimWorld:
         return ContactSet(along_m=local[:, 2], across_m=local[:, 1], normal_n=arr[keep, 4],
                           min_distance_m=float(min(arr[:, 3].min(), 0.0)),
                           world_m=arr[keep, :3])
+
+    def raw_contacts(self) -> list[tuple[int, float, float, float, float, float]]:
+        """All hand-object contacts in one query, cheap enough for every tick:
+        ``(finger, x, y, z, signed_distance, normal_force)`` in the base frame, where finger is
+        0 for the taxel strip, 1 for the rubber pad, -1 for any other part of the hand."""
+        pts = pb.getContactPoints(bodyA=self.hand, bodyB=self.body, physicsClientId=self._cid)
+        strip, pad = self.l_strip, self.l_pad
+        return [(0 if p[3] == strip else 1 if p[3] == pad else -1, *p[5], p[8], p[9])
+                for p in pts]
 
     def finger_surface_pose(self, finger: Finger) -> tuple[np.ndarray, np.ndarray]:
         """World position and rotation matrix of a finger surface frame."""

@@ -1,0 +1,159 @@
+"""The ``etroll`` command. It parses, validates and wires the parts; the work is elsewhere.
+
+Every bad input ends in one line on stderr (``etroll: error: ...``) and exit status 2, and no
+output file is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, not usage + line
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return v
+
+
+# ---------------------------------------------------------------------------- roll
+def _add_roll(sub: argparse._SubParsersAction) -> None:
+    from twin.controllers import PALM_CONTROLLERS
+    from urdf.spec import ALL_OBJECTS
+
+    p = sub.add_parser("roll", help="simulate one Table I roll",
+                       description="Simulate one roll of the paper's Table I procedure. Unset "
+                       "--x-mm/--angle-deg are drawn from --seed as in the paper (within 10 mm "
+                       "of the array midpoint, any angle).")
+    p.add_argument("--object", default="cylinder", choices=list(ALL_OBJECTS))
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (>= 0)")
+    p.add_argument("--x-mm", type=_finite_float, default=None,
+                   help="initial object centre along the strip from the array midpoint, mm")
+    p.add_argument("--angle-deg", type=_finite_float, default=None,
+                   help="initial rotation about the prism axis, deg")
+    p.add_argument("--palm", default="dynamic", choices=list(PALM_CONTROLLERS))
+    p.add_argument("--out", default=None, help="write the roll to this HDF5 file")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_roll)
+
+
+def cmd_roll(args: argparse.Namespace) -> int:
+    from twin.io import check_writable
+    from twin.roll import RollConfig, initial_pose, run_roll
+
+    x0, a0 = initial_pose(args.object, args.seed)
+    config = RollConfig(object_name=args.object, seed=args.seed, palm=args.palm,
+                        x0_m=x0 if args.x_mm is None else args.x_mm * 1e-3,
+                        angle0_rad=a0 if args.angle_deg is None else math.radians(args.angle_deg))
+    try:
+        config.validate()
+        if args.out:
+            check_writable(args.out)
+    except (ValueError, OSError) as e:
+        raise CliError(str(e)) from None
+    roll = run_roll(config)
+    summary = roll.summary()
+    if args.out:
+        from twin.io import save_roll
+
+        save_roll(roll, args.out)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        for k, v in summary.items():
+            print(f"{k:>20}: {v}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- palm study
+def _add_palm_study(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("palm-study", help="reproduce the fixed vs dynamic palm study (Fig. 2)",
+                       description="Roll the 30 mm cylinder with the right finger from "
+                       "perpendicular to 44 deg, with a fixed 68.5 mm palm and with the eq. (5) "
+                       "palm controller, and compare object rotation and contact arc with the "
+                       "paper's.")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_palm_study)
+
+
+def cmd_palm_study(args: argparse.Namespace) -> int:
+    from twin.studies import palm_study
+
+    result = palm_study()
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    paper = result["paper"]
+    print(f"{'':10} {'rotation (deg)':>22} {'contact arc (mm)':>22}")
+    print(f"{'':10} {'ours':>10} {'paper':>11} {'ours':>10} {'paper':>11}")
+    for mode in ("fixed", "dynamic"):
+        r, q = result[mode], paper[mode]
+        print(f"{mode:10} {r['rotation_deg']:>10.1f} {q['rotation_deg']:>11.1f} "
+              f"{r['contact_arc_mm']:>10.1f} {q['contact_arc_mm']:>11.1f}")
+    print(f"arc increase: {result['arc_increase_pct']:+.1f} % (paper "
+          f"{paper['arc_increase_pct']:+.1f} %)")
+    print(result["explanation"])
+    return 0
+
+
+# ---------------------------------------------------------------------------- main
+_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_roll, _add_palm_study]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from twin import __version__
+
+    parser = _Parser(prog="etroll", description="E-TRoll Twin: the digital twin of the E-TRoll "
+                     "tactile rolling gripper.")
+    parser.add_argument("--version", action="version", version=f"etroll {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for add in _COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as e:
+        sys.stderr.write(f"etroll {args.command}: error: {e}\n")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        sys.stderr.write("etroll: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,117 @@
+"""Writing and reading single rolls as HDF5 (h5py), atomically.
+
+Layout of a roll file (all SI, units in each dataset's ``unit`` attribute)::
+
+    /                 attrs: format="etroll-roll", version, config (JSON), summary (JSON)
+    /t                (T,)      s
+    /phase            (T,)      index into attrs["phase_names"]
+    /theta            (T, 2)    rad    finger angles to the palm [sensing, rubber]
+    /theta_dot        (T, 2)    rad/s
+    /torque           (T, 2)    N m
+    /palm_width       (T,)      m
+    /object_pos       (T, 3)    m
+    /object_quat      (T, 4)    quaternion x, y, z, w
+    /strip_contacts   (T, 8, 3) along m, across m, normal force N (zero-force padding)
+    /pad_contacts     (T, 8, 3)
+    /taxels/...       raw and calibrated readings when a sensor model was applied
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import h5py
+
+ROLL_FORMAT = "etroll-roll"
+ROLL_FORMAT_VERSION = 1
+
+
+def check_writable(path: str | os.PathLike[str]) -> Path:
+    """Raise ``OSError`` with a clear message unless ``path`` can be created or replaced."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if p.is_dir():
+        raise OSError(f"{p} is a directory")
+    if not parent.is_dir():
+        raise OSError(f"directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise OSError(f"directory {parent} is not writable")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise OSError(f"{p} is not writable")
+    return p
+
+
+def write_atomically(path: str | os.PathLike[str], fill: Callable[[h5py.File], None]) -> Path:
+    """Create an HDF5 file at ``path`` through ``fill(file)``: written to a temporary file in
+    the same directory and renamed into place, so a crash never leaves a half-written file."""
+    p = check_writable(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            fill(f)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
+
+
+def _ds(f: h5py.Group, name: str, data, unit: str, doc: str = "") -> None:
+    d = f.create_dataset(name, data=data, compression="gzip", compression_opts=4, shuffle=True)
+    d.attrs["unit"] = unit
+    if doc:
+        d.attrs["doc"] = doc
+
+
+def save_roll(roll, path: str | os.PathLike[str], taxels: dict | None = None) -> Path:
+    """Write a :class:`twin.roll.Roll` (and optional sensor traces) to ``path``."""
+    from twin import __version__
+
+    def fill(f: h5py.File) -> None:
+        f.attrs["format"] = ROLL_FORMAT
+        f.attrs["version"] = ROLL_FORMAT_VERSION
+        f.attrs["package_version"] = __version__
+        f.attrs["config"] = json.dumps(roll.config_dict())
+        f.attrs["summary"] = json.dumps(roll.summary())
+        f.attrs["rate_hz"] = roll.rate_hz
+        f.attrs["phase_names"] = json.dumps(list(roll.phase_names))
+        _ds(f, "t", roll.t_s, "s")
+        _ds(f, "phase", roll.phase, "1", "index into attrs['phase_names']")
+        _ds(f, "theta", roll.theta_rad, "rad", "finger angle to the palm [sensing, rubber]")
+        _ds(f, "theta_dot", roll.theta_dot_rad_s, "rad/s")
+        _ds(f, "torque", roll.torque_nm, "N m", "joint torque, theta sense")
+        _ds(f, "palm_width", roll.palm_width_m, "m")
+        _ds(f, "object_pos", roll.object_pos_m, "m")
+        _ds(f, "object_quat", roll.object_quat_xyzw, "1", "quaternion x, y, z, w")
+        _ds(f, "strip_contacts", roll.strip_contacts, "m, m, N",
+            "along, across (strip frame), normal force; zero-force rows are padding")
+        _ds(f, "pad_contacts", roll.pad_contacts, "m, m, N")
+        if taxels:
+            g = f.create_group("taxels")
+            for name, (data, unit, doc) in taxels.items():
+                _ds(g, name, data, unit, doc)
+
+    return write_atomically(path, fill)
+
+
+def read_roll_file(path: str | os.PathLike[str]) -> dict:
+    """Read a roll file into a dict of arrays plus ``config``/``summary``; raises ``ValueError``
+    for a file that is not an E-TRoll roll."""
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path}: not an HDF5 file ({e})") from None
+    with f:
+        if f.attrs.get("format") != ROLL_FORMAT:
+            raise ValueError(f"{path}: not an E-TRoll roll file")
+        out: dict = {k: f[k][()] for k in f if isinstance(f[k], h5py.Dataset)}
+        if "taxels" in f:
+            out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
+        out["config"] = json.loads(f.attrs["config"])
+        out["summary"] = json.loads(f.attrs["summary"])
+    return out
