@@ -16,8 +16,8 @@ from twin.controllers import FixedPalm, PalmController, make_palm_controller
 from twin.geometry import surface_frames
 from twin.gripper import Finger, GripperState
 from twin.procedure import TABLE_I, Procedure, run_procedure
-from twin.world import MAX_CONTACTS, PhysicsParams, SimWorld, resolve_object
-from urdf.spec import DEFAULT_GRIPPER, GripperSpec
+from twin.world import MAX_CONTACTS, PhysicsParams, SimWorld
+from urdf.spec import DEFAULT_GRIPPER, GripperSpec, resolve_object
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ with quiet_fds():  # pybullet prints its build time when imported
 
 import urdf
 from twin.gripper import Finger, GripperState
-from urdf.spec import ALL_OBJECTS, DEFAULT_GRIPPER, GripperSpec, PrismSpec
+from urdf.spec import DEFAULT_GRIPPER, GripperSpec, PrismSpec, resolve_object
 
 #: Most contact points PyBullet reports for one convex pair (its manifold holds four); we keep
 #: room for eight to be safe.
@@ -63,15 +63,6 @@ class ContactSet:
     @property
     def total_n(self) -> float:
         return float(self.normal_n.sum())
-
-
-def resolve_object(obj: PrismSpec | str) -> PrismSpec:
-    if isinstance(obj, PrismSpec):
-        return obj
-    try:
-        return ALL_OBJECTS[obj]
-    except KeyError:
-        raise ValueError(f"unknown object {obj!r}; choose from {', '.join(ALL_OBJECTS)}") from None
 
 
 class SimWorld:

@@ -210,3 +210,13 @@ EXTRA_OBJECTS: dict[str, PrismSpec] = {
 ALL_OBJECTS: dict[str, PrismSpec] = {**OBJECTS, **EXTRA_OBJECTS}
 
 DEFAULT_GRIPPER = GripperSpec()
+
+
+def resolve_object(obj: PrismSpec | str) -> PrismSpec:
+    """A :class:`PrismSpec` by name (or itself); ``ValueError`` names the choices."""
+    if isinstance(obj, PrismSpec):
+        return obj
+    try:
+        return ALL_OBJECTS[obj]
+    except KeyError:
+        raise ValueError(f"unknown object {obj!r}; choose from {', '.join(ALL_OBJECTS)}") from None
