@@ -62,6 +62,7 @@ def _add_roll(sub: argparse._SubParsersAction) -> None:
                    help="initial rotation about the prism axis, deg")
     p.add_argument("--palm", default="dynamic", choices=list(PALM_CONTROLLERS))
     p.add_argument("--out", default=None, help="write the roll to this HDF5 file")
+    p.add_argument("--plot", default=None, help="draw the paper's Fig. 10 for this roll (PNG)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_roll)
 
@@ -76,16 +77,24 @@ def cmd_roll(args: argparse.Namespace) -> int:
                         angle0_rad=a0 if args.angle_deg is None else math.radians(args.angle_deg))
     try:
         config.validate()
-        if args.out:
-            check_writable(args.out)
+        for path in (args.out, args.plot):
+            if path:
+                check_writable(path)
     except (ValueError, OSError) as e:
         raise CliError(str(e)) from None
+    from twin.taxels import sense_roll
+
     roll = run_roll(config)
-    summary = roll.summary()
+    traces = sense_roll(roll)
+    summary = {**roll.summary(), **traces.summary()}
     if args.out:
         from twin.io import save_roll
 
-        save_roll(roll, args.out)
+        save_roll(roll, args.out, taxels=traces.as_file_dict())
+    if args.plot:
+        from twin.plots import fig10
+
+        summary["plot_channels"] = [c + 1 for c in fig10(roll, traces, args.plot)]
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

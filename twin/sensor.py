@@ -2,6 +2,9 @@
 
 Stages, each usable and tested alone (paper II-A, III-B; ../shared/notes/barometer-data.md):
 
+0. contact to surface pressure: the rubber as an elastic (Winkler) foundation turns the normal
+   force and the object's boundary near the strip into a pressure profile along the strip
+   (:func:`surface_pressure`): an edge concentrates its force, a face landing flat spreads it;
 1. spatial response through the rubber: a separable kernel centred on each taxel's *hole*, which
    sits off the package centre, so the response is asymmetric about the package
    (:meth:`BarometerArray.pressure_points`, :meth:`BarometerArray.pressure_patches`);
@@ -74,6 +77,12 @@ class BarometerParams:
     relaxation_fraction: float = 0.03
     relaxation_tau_s: float = 2.5
     drift_sd_pa_per_s: float = 50.0 / 60.0  # notes: usually < 100 Pa/min
+    # The rubber as an elastic (Winkler) foundation: surface pressure = k * local indentation.
+    # k = E / h with E = 1.0 MPa (cast urethane/silicone of Shore ~30A, TakkTile-class rubber)
+    # over h = 3 mm (assumption), N/m^3. It decides how an edge's force concentrates and how a
+    # landing face spreads its force.
+    foundation_modulus_n_m3: float = 1.0e6 / 3.0e-3
+    profile_step_m: float = 0.25e-3  # grid on which surface pressure is resolved
     sample_rate_hz: float = 45.0  # paper III-C
     filter_window: int = 20  # paper III-C, Fig. 10: moving average of 20 samples
     faulty_channels: tuple[int, ...] = (0,)  # paper III-C: a faulty sensor at the base
@@ -178,6 +187,24 @@ class BarometerArray:
             - dip * _lin_gauss(a, b, alpha, beta, h, s1 * r) * _box_gauss(clo, chi, t1 * r)
         return self._gain_pa * f * k
 
+    def pressure_profile(self, grid_m: np.ndarray, line_load_n_m: np.ndarray,
+                         across_lo_m, across_hi_m) -> np.ndarray:
+        """Pressure above baseline (T, n) Pa for line loads ``line_load_n_m`` (T, J) N/m along
+        the strip at ``grid_m`` (J,), each spread uniformly across [across_lo, across_hi]
+        (shape (T,) or scalars). One matrix product per kernel component."""
+        grid = np.asarray(grid_m, dtype=float)
+        q = np.atleast_2d(np.asarray(line_load_n_m, dtype=float))
+        step = float(grid[1] - grid[0]) if grid.size > 1 else 1.0
+        dx = grid[:, None] - self.holes_m  # (J, n)
+        g1 = np.exp(-dx * dx * self._inv2s2)
+        g2 = g1 ** (1.0 / self._r**2)
+        clo = np.asarray(across_lo_m, dtype=float).reshape(-1, 1)
+        chi = np.asarray(across_hi_m, dtype=float).reshape(-1, 1)
+        a1 = _box_gauss(clo, chi, self._t1)
+        a2 = _box_gauss(clo, chi, self._t1 * self._r)
+        k = (1 + self._a) * (q @ g1) * a1 - self._a * (q @ g2) * a2
+        return self._gain_pa * step * k
+
     # ----------------------------------------------------------------- stage 2: the chip
     def digitize(self, pressure_pa: np.ndarray, rng: np.random.Generator | None = None,
                  add_baseline: bool = True) -> np.ndarray:
@@ -199,6 +226,69 @@ class BarometerArray:
              rng: np.random.Generator | None = None) -> np.ndarray:
         """Raw readings (n,) Pa for point loads: stages 1 and 2 (noise only with ``rng``)."""
         return self.digitize(self.pressure_points(positions_m, forces_n), rng)
+
+
+# --------------------------------------------------------------------- stage 0: contact
+def profile_grid(params: BarometerParams, strip_lo_m: float, strip_hi_m: float) -> np.ndarray:
+    """Along-strip grid (J,) on which surface pressure is resolved, covering the strip."""
+    n = int(round((strip_hi_m - strip_lo_m) / params.profile_step_m)) + 1
+    return np.linspace(strip_lo_m, strip_hi_m, n)
+
+
+def gap_profile(boundary_along_m: np.ndarray, boundary_normal_m: np.ndarray,
+                grid_m: np.ndarray) -> np.ndarray:
+    """Gap (T, J) between a convex polygon and the strip surface at each grid point, relative
+    to the closest point (so the profile touches at 0), inf where the object does not reach.
+
+    ``boundary_*`` (T, V): the polygon's vertices in order, in the strip frame (along, distance
+    from the surface along its normal). The side facing the strip is a convex function of
+    along: the maximum of the lines through its edges, which vectorises over samples."""
+    a = np.asarray(boundary_along_m, dtype=float)
+    n = np.asarray(boundary_normal_m, dtype=float)
+    a1, n1 = np.roll(a, -1, axis=1), np.roll(n, -1, axis=1)
+    da, dn = a1 - a, n1 - n
+    orientation = np.sign((a * n1 - a1 * n).sum(axis=1, keepdims=True))  # shoelace
+    facing = orientation * da > 1e-12  # edges on the strip side run towards +along if CCW
+    slope = dn / np.where(facing, da, 1.0)
+    lines = n[:, :, None] + slope[:, :, None] * (grid_m - a[:, :, None])
+    g = np.where(facing[:, :, None], lines, -np.inf).max(axis=1)
+    inside = (grid_m >= a.min(axis=1, keepdims=True)) & (grid_m <= a.max(axis=1, keepdims=True))
+    g = np.where(inside, g, np.inf)
+    return g - g.min(axis=1, keepdims=True)
+
+
+def circle_gap_profile(center_along_m: np.ndarray, radius_m: float,
+                       grid_m: np.ndarray) -> np.ndarray:
+    """:func:`gap_profile` for a circle of ``radius_m`` centred at ``center_along_m`` (T,)."""
+    u = grid_m - np.asarray(center_along_m, dtype=float).reshape(-1, 1)
+    inside = np.abs(u) < radius_m
+    return np.where(inside, radius_m - np.sqrt(np.maximum(radius_m**2 - u * u, 0.0)), np.inf)
+
+
+def surface_pressure(gap_m: np.ndarray, force_n: np.ndarray, width_m, step_m: float,
+                     modulus_n_m3: float) -> np.ndarray:
+    """Line load (T, J) N/m on an elastic foundation: q = k w (d - gap)+, with the approach d
+    solved per sample so that sum(q) step = force (exact, by sorting the gaps)."""
+    gap = np.asarray(gap_m, dtype=float)
+    f = np.asarray(force_n, dtype=float).reshape(-1)
+    w = np.broadcast_to(np.asarray(width_m, dtype=float), f.shape)
+    # area of indentation needed: sum (d - gap_i)+ = F / (k w step) =: target
+    target = f / np.maximum(modulus_n_m3 * w * step_m, 1e-300)
+    g = np.sort(gap, axis=1)
+    finite = np.isfinite(g)
+    g_f = np.where(finite, g, 0.0)
+    m = np.arange(1, g.shape[1] + 1)
+    csum = np.cumsum(g_f, axis=1)
+    # with the m smallest gaps under load, d = (target + S_m) / m; valid while d <= g_(m+1)
+    d = (target[:, None] + csum) / m
+    nxt = np.concatenate([g[:, 1:], np.full((g.shape[0], 1), np.inf)], axis=1)
+    ok = (d <= nxt) & finite
+    first = np.where(ok.any(axis=1), ok.argmax(axis=1), g.shape[1] - 1)
+    depth = d[np.arange(g.shape[0]), first]
+    q = modulus_n_m3 * w[:, None] * np.clip(depth[:, None] - gap, 0.0, None)
+    q[~np.isfinite(q)] = 0.0
+    q[f <= 0] = 0.0
+    return q
 
 
 def _linear_density(lo, hi, cop):

@@ -1,8 +1,14 @@
-"""From recorded strip contacts to the twelve taxel traces of a roll (engine-free).
+"""From a recorded roll to the twelve taxel traces (engine-free).
 
-contacts (T, K, 3) -> one contact patch per sample (a convex object touches the flat strip in one
-patch) -> spatial response (Pa) -> relaxation -> drift -> chip (baseline, noise, ceiling,
-quantum) -> raw (T, 12) Pa -> calibration -> calibrated (T, 12) N -> moving average.
+strip normal force (physics) + object boundary near the strip (recorded pose) -> surface line
+load along the strip (elastic-foundation rubber) -> spatial response through the rubber (Pa) ->
+relaxation -> drift -> chip (baseline, noise, ceiling, quantum) -> raw (T, 12) Pa ->
+calibration -> calibrated (T, 12) N -> moving average of 20 samples.
+
+Why not PyBullet's contact points directly: its rigid manifold jumps from one edge of a prism to
+the next in a single step, so a face never lies on the strip at 45 Hz, and it places its points
+anywhere along a line contact. The rubber's compliance is what makes a landing face share its
+load (paper Fig. 11), so the load is distributed from the geometry, with the physics' force.
 """
 
 from __future__ import annotations
@@ -11,17 +17,24 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from twin.geometry import surface_frames
+from twin.gripper import Finger
 from twin.sensor import (
     BarometerArray,
     BarometerParams,
     Calibration,
     calibrate,
+    circle_gap_profile,
     drift,
+    gap_profile,
     moving_average,
+    profile_grid,
     relax,
+    surface_pressure,
 )
-from urdf.spec import resolve_object
+from urdf.spec import DEFAULT_GRIPPER, resolve_object
 
 #: Seed of "our" virtual TakkStrip pair: the one physical unit every roll is sensed with, as in
 #: the paper's one gripper (its taxel-to-taxel gain and baseline spread are drawn from it).
@@ -35,41 +48,6 @@ def unit(params: BarometerParams | None = None, seed: int = UNIT_SEED
     array = BarometerArray.manufactured(params or BarometerParams(),
                                         np.random.default_rng([seed, 0]))
     return array, calibrate(array, np.random.default_rng([seed, 1]))
-
-
-@dataclass(frozen=True)
-class Patches:
-    """One contact patch per sample, in the strip frame (arrays of shape (T,))."""
-
-    along_lo_m: np.ndarray
-    along_hi_m: np.ndarray
-    cop_m: np.ndarray
-    across_lo_m: np.ndarray
-    across_hi_m: np.ndarray
-    force_n: np.ndarray
-
-
-def contact_patches(strip_contacts: np.ndarray, across_extent_m: tuple[float, float] | np.ndarray
-                    ) -> Patches:
-    """Patches from padded contact points (T, K, 3) = (along, across, force).
-
-    Along, the patch spans the contact points (a line contact's points coincide; a face's lie at
-    its edges) with its centre of pressure at their force-weighted mean. Across, the load covers
-    ``across_extent_m`` (the object's length over the strip's width): PyBullet's manifold puts
-    its points anywhere along the line of contact, not at its ends."""
-    c = np.asarray(strip_contacts, dtype=float)
-    f = c[..., 2]
-    touching = f > 0
-    total = f.sum(axis=-1)
-    safe = np.where(total > 0, total, 1.0)
-    cop = (c[..., 0] * f).sum(axis=-1) / safe
-    big = np.finfo(float).max
-    lo = np.where(touching, c[..., 0], big).min(axis=-1)
-    hi = np.where(touching, c[..., 0], -big).max(axis=-1)
-    none = total <= 0
-    lo, hi, cop = (np.where(none, 0.0, x) for x in (lo, hi, cop))
-    ext = np.broadcast_to(np.asarray(across_extent_m, dtype=float), (c.shape[0], 2))
-    return Patches(lo, hi, cop, ext[:, 0].copy(), ext[:, 1].copy(), np.where(none, 0.0, total))
 
 
 @dataclass
@@ -106,14 +84,14 @@ class TaxelTraces:
         }
 
 
-def sense(strip_contacts: np.ndarray, across_extent_m, array: BarometerArray,
-          calibration: Calibration, rng: np.random.Generator | None, rate_hz: float = 45.0,
-          relaxation: bool = True, with_drift: bool = True) -> TaxelTraces:
-    """Run every stage on a recorded contact trace."""
+def sense(line_load_n_m: np.ndarray, grid_m: np.ndarray, across_extent_m,
+          array: BarometerArray, calibration: Calibration, rng: np.random.Generator | None,
+          rate_hz: float = 45.0, relaxation: bool = True, with_drift: bool = True
+          ) -> TaxelTraces:
+    """Stages 1-7 on a trace of surface line loads (T, J) N/m along ``grid_m``."""
     p = array.params
-    patches = contact_patches(strip_contacts, across_extent_m)
-    pressure = array.pressure_patches(patches.along_lo_m, patches.along_hi_m, patches.cop_m,
-                                      patches.across_lo_m, patches.across_hi_m, patches.force_n)
+    ext = np.broadcast_to(np.asarray(across_extent_m, dtype=float), (line_load_n_m.shape[0], 2))
+    pressure = array.pressure_profile(grid_m, line_load_n_m, ext[:, 0], ext[:, 1])
     if relaxation:
         pressure = relax(pressure, p, rate_hz)
     if with_drift and rng is not None:
@@ -124,6 +102,28 @@ def sense(strip_contacts: np.ndarray, across_extent_m, array: BarometerArray,
                        filtered_n=moving_average(cal, p.filter_window),
                        used_channels=p.used_channels, calibration=calibration, params=p,
                        gains=array.gains.copy(), rate_hz=rate_hz)
+
+
+def roll_line_loads(roll, params: BarometerParams) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 0 for a roll: the strip's total normal force from the physics, distributed along
+    the strip by the rubber's elastic foundation under the object's recorded boundary.
+    Returns (grid (J,), line load (T, J) N/m)."""
+    g = DEFAULT_GRIPPER
+    mid = g.taxels.midpoint_along_finger_m
+    grid = profile_grid(params, g.strip_start_m - mid, g.strip_end_m - mid)
+    obj = resolve_object(roll.config.object_name)
+    along, normal = boundary_in_strip_frame(roll)
+    if obj.is_cylinder:
+        gap = circle_gap_profile(along[:, 0], obj.inscribed_diameter_m / 2, grid)
+    else:
+        gap = gap_profile(along, normal, grid)
+    force = roll.strip_contacts[..., 2].sum(axis=1)
+    width = np.array([np.subtract(*across_extent(float(y), obj.height_m,
+                                                 params.strip_width_m)[::-1])
+                      for y in roll.object_pos_m[:, 1]])
+    q = surface_pressure(gap, force, width, float(grid[1] - grid[0]),
+                         params.foundation_modulus_n_m3)
+    return grid, q
 
 
 def across_extent(object_y_m: float, object_length_m: float, strip_width_m: float
@@ -140,9 +140,23 @@ def sense_roll(roll, array: BarometerArray | None = None, calibration: Calibrati
     if array is None or calibration is None:
         array, calibration = unit()
     obj = resolve_object(roll.config.object_name)
-    ys = roll.object_pos_m[:, 1]
     ext = np.array([across_extent(float(y), obj.height_m, array.params.strip_width_m)
-                    for y in ys])
+                    for y in roll.object_pos_m[:, 1]])
+    grid, q = roll_line_loads(roll, array.params)
     rng = np.random.default_rng([roll.config.seed, 1]) if noise else None
-    return sense(roll.strip_contacts, ext, array, calibration, rng, roll.rate_hz,
-                 relaxation=relaxation, with_drift=noise)
+    return sense(q, grid, ext, array, calibration, rng, roll.rate_hz, relaxation=relaxation,
+                 with_drift=noise)
+
+
+def boundary_in_strip_frame(roll) -> tuple[np.ndarray, np.ndarray]:
+    """The object's mid-plane cross-section in the strip frame, (along, normal distance from the
+    rubber surface): (T, V) polygon vertices, or (T, 1) the centre for a cylinder."""
+    obj = resolve_object(roll.config.object_name)
+    xz = np.zeros((1, 2)) if obj.is_cylinder else obj.polygon_xz()
+    local = np.stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]], axis=1)  # (V, 3) object frame
+    rot = Rotation.from_quat(roll.object_quat_xyzw).as_matrix()  # (T, 3, 3), scalar-last
+    world = np.einsum("tij,vj->tvi", rot, local) + roll.object_pos_m[:, None, :]
+    origin, frame = surface_frames(roll.theta_rad[:, Finger.SENSING], roll.palm_width_m,
+                                   Finger.SENSING)
+    strip = np.einsum("tvi,tij->tvj", world - origin[:, None, :], frame)
+    return strip[..., 2], strip[..., 0]
