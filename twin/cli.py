@@ -134,8 +134,46 @@ def cmd_palm_study(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- snapshot
+def _add_snapshot(sub: argparse._SubParsersAction) -> None:
+    from urdf.spec import ALL_OBJECTS
+
+    p = sub.add_parser("snapshot", help="render frames of a roll (headless TinyRenderer)",
+                       description="Run a Table I roll in DIRECT mode and render the hand at "
+                       "the given times into one PNG.")
+    p.add_argument("--object", default="hexagon", choices=list(ALL_OBJECTS))
+    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--times", type=_finite_float, nargs="+", default=[0.5, 9.0, 17.0, 25.0, 33.0],
+                   help="seconds from the start of the procedure")
+    p.add_argument("--out", required=True, help="PNG to write")
+    p.set_defaults(func=cmd_snapshot)
+
+
+def cmd_snapshot(args: argparse.Namespace) -> int:
+    from twin.io import check_writable
+    from twin.roll import RollConfig, initial_pose
+
+    if any(t < 0 for t in args.times):
+        raise CliError("--times must be >= 0")
+    try:
+        check_writable(args.out)
+    except OSError as e:
+        raise CliError(str(e)) from None
+    from twin.plots import frames_figure
+    from twin.render import roll_frames
+
+    x0, a0 = initial_pose(args.object, args.seed)
+    cfg = RollConfig(args.object, x0_m=x0, angle0_rad=a0, seed=args.seed)
+    frames = roll_frames(cfg, args.times)
+    frames_figure([(f"{args.object} t = {t:.1f} s", img) for t, img in frames], args.out,
+                  columns=min(5, len(frames)))
+    print(args.out)
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
-_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_roll, _add_palm_study]
+_COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_roll, _add_palm_study, _add_snapshot]
 
 
 def build_parser() -> argparse.ArgumentParser:
