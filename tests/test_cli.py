@@ -81,3 +81,23 @@ def test_help_for_every_subcommand():
     for sub in ("roll", "palm-study"):
         res = run_cli(sub, "--help")
         assert res.returncode == 0 and "usage" in res.stdout
+
+
+def test_snapshot_writes_png(tmp_path):
+    out = tmp_path / "f.png"
+    assert main(["snapshot", "--object", "cylinder", "--times", "0", "0.2", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_snapshot_bad_times(tmp_path):
+    res = run_cli("snapshot", "--times", "-1", "--out", str(tmp_path / "f.png"))
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "f.png").exists()
+
+
+def test_roll_plot_writes_fig10(tmp_path, capsys):
+    out = tmp_path / "fig10.png"
+    assert main(["roll", "--object", "hexagon", "--plot", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert len(summary["plot_channels"]) == 2 and len(summary["taxel_peak_n"]) == 10
+    assert out.read_bytes()[:4] == b"\x89PNG"
