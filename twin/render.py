@@ -33,7 +33,7 @@ def roll_frames(config, times_s: list[float], width: int = 320, height: int = 24
     config.validate()
     wanted = sorted(times_s)
     frames: list[tuple[float, np.ndarray]] = []
-    with SimWorld(config.object_name, x0_m=config.x0_m, angle0_rad=config.angle0_rad,
+    with SimWorld(config.prism, x0_m=config.x0_m, angle0_rad=config.angle0_rad,
                   params=config.physics) as world:
         def hook(k: int, state, phase: int) -> None:
             while len(frames) < len(wanted) and state.time_s >= wanted[len(frames)] - 1e-9:

@@ -7,7 +7,7 @@ steps in between run bare), so a 33 s roll costs little more than its stepping.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.integrate import cumulative_trapezoid
@@ -17,7 +17,7 @@ from twin.geometry import surface_frames
 from twin.gripper import Finger, GripperState
 from twin.procedure import TABLE_I, Procedure, run_procedure
 from twin.world import MAX_CONTACTS, PhysicsParams, SimWorld
-from urdf.spec import DEFAULT_GRIPPER, GripperSpec, resolve_object
+from urdf.spec import DEFAULT_GRIPPER, GripperSpec, PrismSpec, resolve_object
 
 
 @dataclass(frozen=True)
@@ -31,9 +31,15 @@ class RollConfig:
     fixed_width_m: float = 0.0685  # for palm="fixed" (paper Fig. 2)
     seed: int = 0
     physics: PhysicsParams = field(default_factory=PhysicsParams)
+    push_torque_nm: float | None = None  # None: the procedure's (Table I default)
+    custom_object: PrismSpec | None = None  # a user-supplied prism instead of object_name
+
+    @property
+    def prism(self) -> PrismSpec:
+        return self.custom_object or resolve_object(self.object_name)
 
     def validate(self, gripper: GripperSpec = DEFAULT_GRIPPER) -> None:
-        obj = resolve_object(self.object_name)
+        obj = self.prism
         make_palm_controller(self.palm)
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
@@ -133,7 +139,7 @@ class Roll:
         rel = p[ok] - self.object_pos_m[ok]
         world_angle = np.arctan2(rel[:, 0], rel[:, 2])  # angle about +y (z -> x)
         material = np.unwrap(world_angle - self.object_angle_rad()[ok])
-        obj = resolve_object(self.config.object_name)
+        obj = self.config.prism
         return float((material.max() - material.min()) * obj.circumradius_m)
 
     def summary(self) -> dict:
@@ -175,7 +181,7 @@ class Roll:
 INITIAL_RANGE_M = 0.020
 
 
-def initial_pose(object_name: str, seed: int,
+def initial_pose(object_name: str | PrismSpec, seed: int,
                  range_m: float = INITIAL_RANGE_M) -> tuple[float, float]:
     """The paper's random initial pose from a seed: (x0_m, angle0_rad), x0 uniform in
     +-range/2 about the array midpoint, the angle uniform over the prism's symmetry period."""
@@ -251,7 +257,9 @@ def run_roll(config: RollConfig, procedure: Procedure = TABLE_I,
     if palm is None:
         palm = make_palm_controller(config.palm, config.fixed_width_m)
     width = palm.width_m if isinstance(palm, FixedPalm) else None
-    with SimWorld(config.object_name, x0_m=config.x0_m, angle0_rad=config.angle0_rad,
+    if config.push_torque_nm is not None:
+        procedure = replace(procedure, push_torque_nm=config.push_torque_nm)
+    with SimWorld(config.prism, x0_m=config.x0_m, angle0_rad=config.angle0_rad,
                   palm_width_m=width, params=config.physics) as world:
         rec = _Recorder(world)
         run_procedure(world, procedure, palm, on_sample=rec)

@@ -122,16 +122,19 @@ class BarometerArray:
     in the strip frame (origin at the array midpoint, along from finger base to tip)."""
 
     def __init__(self, params: BarometerParams | None = None, gains: np.ndarray | None = None,
-                 baselines_pa: np.ndarray | None = None) -> None:
+                 baselines_pa: np.ndarray | None = None, holes_m: np.ndarray | None = None
+                 ) -> None:
         self.params = p = params or BarometerParams()
         n = p.n_taxels
         self.centers_m = p.layout.centers_along_strip()
-        self.holes_m = p.layout.holes_along_strip()
+        self.holes_m = p.layout.holes_along_strip() if holes_m is None else \
+            np.asarray(holes_m, dtype=float)
         self.gains = np.ones(n) if gains is None else np.asarray(gains, dtype=float)
         base = np.full(n, p.baseline_pa) if baselines_pa is None else np.asarray(baselines_pa)
         self.baselines_pa = np.round(base / p.quantum_pa) * p.quantum_pa
-        if self.gains.shape != (n,) or self.baselines_pa.shape != (n,):
-            raise ValueError(f"gains and baselines need shape ({n},)")
+        if self.gains.shape != (n,) or self.baselines_pa.shape != (n,) or \
+                self.holes_m.shape != (n,):
+            raise ValueError(f"gains, baselines and holes need shape ({n},)")
         self._s1 = p.fwhm_along_m * _FWHM_TO_SIGMA
         self._t1 = p.fwhm_across_m * _FWHM_TO_SIGMA
         self._r = p.dip_width_ratio
@@ -155,6 +158,18 @@ class BarometerArray:
         gains = np.clip(1.0 + p.gain_spread * rng.standard_normal(p.n_taxels), 0.3, 3.0)
         base = p.baseline_pa + p.baseline_spread_pa * rng.standard_normal(p.n_taxels)
         return cls(p, gains, base)
+
+    def varied(self, rng: np.random.Generator, gain_spread: float = 0.0,
+               offset_sd_pa: float = 0.0, hole_tolerance_m: float = 0.0,
+               noise_pa: float | None = None) -> BarometerArray:
+        """This unit perturbed (augmentation): relative gain spread, baseline offsets, hole
+        position tolerance, another noise level. Draws in a fixed order from ``rng``."""
+        n = self.holes_m.size
+        g = self.gains * np.clip(1.0 + gain_spread * rng.standard_normal(n), 0.3, 3.0)
+        b = self.baselines_pa + offset_sd_pa * rng.standard_normal(n)
+        h = self.holes_m + hole_tolerance_m * rng.standard_normal(n)
+        p = self.params if noise_pa is None else replace(self.params, noise_pa=noise_pa)
+        return BarometerArray(p, g, b, h)
 
     # ----------------------------------------------------------------- stage 1: spatial
     def pressure_points(self, positions_m: np.ndarray, forces_n: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ from twin.sensor import (
     relax,
     surface_pressure,
 )
-from urdf.spec import DEFAULT_GRIPPER, resolve_object
+from urdf.spec import DEFAULT_GRIPPER
 
 #: Seed of "our" virtual TakkStrip pair: the one physical unit every roll is sensed with, as in
 #: the paper's one gripper (its taxel-to-taxel gain and baseline spread are drawn from it).
@@ -111,7 +111,7 @@ def roll_line_loads(roll, params: BarometerParams) -> tuple[np.ndarray, np.ndarr
     g = DEFAULT_GRIPPER
     mid = g.taxels.midpoint_along_finger_m
     grid = profile_grid(params, g.strip_start_m - mid, g.strip_end_m - mid)
-    obj = resolve_object(roll.config.object_name)
+    obj = roll.config.prism
     along, normal = boundary_in_strip_frame(roll)
     if obj.is_cylinder:
         gap = circle_gap_profile(along[:, 0], obj.inscribed_diameter_m / 2, grid)
@@ -139,7 +139,7 @@ def sense_roll(roll, array: BarometerArray | None = None, calibration: Calibrati
     """Taxel traces for a :class:`twin.roll.Roll`, noise seeded by the roll's seed."""
     if array is None or calibration is None:
         array, calibration = unit()
-    obj = resolve_object(roll.config.object_name)
+    obj = roll.config.prism
     ext = np.array([across_extent(float(y), obj.height_m, array.params.strip_width_m)
                     for y in roll.object_pos_m[:, 1]])
     grid, q = roll_line_loads(roll, array.params)
@@ -151,7 +151,7 @@ def sense_roll(roll, array: BarometerArray | None = None, calibration: Calibrati
 def boundary_in_strip_frame(roll) -> tuple[np.ndarray, np.ndarray]:
     """The object's mid-plane cross-section in the strip frame, (along, normal distance from the
     rubber surface): (T, V) polygon vertices, or (T, 1) the centre for a cylinder."""
-    obj = resolve_object(roll.config.object_name)
+    obj = roll.config.prism
     xz = np.zeros((1, 2)) if obj.is_cylinder else obj.polygon_xz()
     local = np.stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]], axis=1)  # (V, 3) object frame
     rot = Rotation.from_quat(roll.object_quat_xyzw).as_matrix()  # (T, 3, 3), scalar-last

@@ -20,6 +20,7 @@ with quiet_fds():  # pybullet prints its build time when imported
 
 import urdf
 from twin.gripper import Finger, GripperState
+from urdf.build import object_urdf_path
 from urdf.spec import DEFAULT_GRIPPER, GripperSpec, PrismSpec, resolve_object
 
 #: Most contact points PyBullet reports for one convex pair (its manifold holds four); we keep
@@ -134,7 +135,7 @@ class SimWorld:
         # centred between the two finger surfaces
         cx = -(xs[0] + xs[1]) / 2
         cz = g.palm_height_m + g.taxels.midpoint_along_finger_m + x0_m
-        self.body = pb.loadURDF(str(urdf.path(f"{self.obj.name}.urdf")), basePosition=(cx, 0, cz),
+        self.body = pb.loadURDF(str(object_urdf_path(self.obj)), basePosition=(cx, 0, cz),
                                 baseOrientation=pb.getQuaternionFromEuler((0, angle0_rad, 0)),
                                 # the primitive cylinder, not PyBullet's default hull of it
                                 flags=pb.URDF_USE_INERTIA_FROM_FILE | pb.URDF_USE_IMPLICIT_CYLINDER,

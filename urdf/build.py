@@ -226,6 +226,30 @@ def mesh_obj_text(obj: PrismSpec) -> str:
                                            header=None)
 
 
+def object_urdf_path(obj: PrismSpec) -> Path:
+    """The URDF of ``obj``: the committed file for a registered object, else one generated on
+    demand into a per-spec cache directory (user-supplied prisms)."""
+    from urdf.spec import ALL_OBJECTS
+
+    if ALL_OBJECTS.get(obj.name) == obj:
+        return URDF_DIR / f"{obj.name}.urdf"
+    import hashlib
+    import os
+    import tempfile
+
+    key = hashlib.sha256(repr(obj).encode()).hexdigest()[:16]
+    root = Path(tempfile.gettempdir()) / f"etroll-urdf-{key}"
+    path = root / f"{obj.name}.urdf"
+    if not path.exists():
+        (root / "meshes").mkdir(parents=True, exist_ok=True)
+        if not obj.is_cylinder:
+            (root / "meshes" / f"{obj.name}.obj").write_text(mesh_obj_text(obj))
+        tmp = root / f".{obj.name}.{os.getpid()}.tmp"
+        tmp.write_text(object_urdf(obj))
+        os.replace(tmp, path)
+    return path
+
+
 def generated_files(g: GripperSpec = DEFAULT_GRIPPER) -> dict[Path, str]:
     """Every generated file, path -> text."""
     files: dict[Path, str] = {URDF_DIR / "etroll.urdf": gripper_urdf(g)}

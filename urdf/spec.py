@@ -157,10 +157,31 @@ class PrismSpec:
     friction: float = 1.0  # PLA surface; notes/pybullet.md
     rgba: tuple[float, float, float, float] = (0.85, 0.55, 0.15, 1.0)
     vertex_angle_offset_rad: float = 0.0  # rotates the polygon about y in its own frame
+    # A user-supplied convex cross-section instead of a regular polygon: (x, z) vertices in m,
+    # counter-clockwise about the origin (its centroid is moved to the origin).
+    vertices_m: tuple[tuple[float, float], ...] | None = None
 
     def __post_init__(self) -> None:
+        if not self.name.isidentifier():
+            raise ValueError(f"object name {self.name!r} must be a plain identifier")
+        if self.vertices_m is not None:
+            v = np.asarray(self.vertices_m, dtype=float)
+            if v.ndim != 2 or v.shape[1] != 2 or len(v) < 3:
+                raise ValueError(f"{self.name}: vertices must be three or more (x, z) pairs")
+            if not _is_convex_ccw(v):
+                raise ValueError(f"{self.name}: vertices must form a convex polygon, "
+                                 "counter-clockwise")
+            object.__setattr__(self, "sides", len(v))
+            apothem = _min_apothem(v - v.mean(axis=0))
+            object.__setattr__(self, "inscribed_diameter_m", 2 * apothem)
         if self.sides not in (0,) and self.sides < 3:
             raise ValueError(f"{self.name}: a prism needs 0 (cylinder) or >= 3 sides")
+        if not 0.005 <= self.inscribed_diameter_m <= 0.08:
+            raise ValueError(f"{self.name}: inscribed diameter must be 5-80 mm")
+        if not 0.01 <= self.height_m <= 0.2:
+            raise ValueError(f"{self.name}: height must be 10-200 mm")
+        if not 0.0 < self.infill <= 1.0:
+            raise ValueError(f"{self.name}: infill must be in (0, 1]")
         if self.inscribed_diameter_m <= 2 * self.shell_thickness_m:
             raise ValueError(f"{self.name}: diameter must exceed twice the shell thickness")
 
@@ -171,7 +192,11 @@ class PrismSpec:
     @property
     def circumradius_m(self) -> float:
         r = self.inscribed_diameter_m / 2.0
-        return r if self.is_cylinder else r / math.cos(math.pi / self.sides)
+        if self.is_cylinder:
+            return r
+        if self.vertices_m is not None:
+            return float(np.linalg.norm(self.polygon_xz(), axis=1).max())
+        return r / math.cos(math.pi / self.sides)
 
     def polygon_xz(self, inset_m: float = 0.0) -> np.ndarray:
         """Vertices (N, 2) of the cross-section in the object's x-z plane, counter-clockwise.
@@ -179,6 +204,13 @@ class PrismSpec:
         The default orientation has a flat face towards -x (the sensing finger)."""
         if self.is_cylinder:
             raise ValueError("a cylinder has no polygon")
+        if self.vertices_m is not None:
+            v = np.asarray(self.vertices_m, dtype=float)
+            v = v - v.mean(axis=0)
+            if inset_m:
+                v = _inset(v, inset_m)
+            c, s = math.cos(self.vertex_angle_offset_rad), math.sin(self.vertex_angle_offset_rad)
+            return v @ np.array([[c, s], [-s, c]])
         apothem = self.inscribed_diameter_m / 2.0 - inset_m
         r = apothem / math.cos(math.pi / self.sides)
         k = np.arange(self.sides)
@@ -195,6 +227,37 @@ class PrismSpec:
         # rotation about +y maps (x, z) -> (c x + s z, -s x + c z)
         x = c * v[:, 0] + s * v[:, 1]
         return float(x.max() - x.min())
+
+
+def _is_convex_ccw(v: np.ndarray) -> bool:
+    d1 = np.roll(v, -1, axis=0) - v
+    d2 = np.roll(d1, -1, axis=0)
+    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    return bool(np.all(cross > 0))
+
+
+def _edge_lines(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Outward unit normals and offsets of a CCW polygon's edges (n . p <= d inside)."""
+    d = np.roll(v, -1, axis=0) - v
+    n = np.stack([d[:, 1], -d[:, 0]], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return n, (n * v).sum(axis=1)
+
+
+def _min_apothem(v: np.ndarray) -> float:
+    n, d = _edge_lines(v)
+    return float(d.min())
+
+
+def _inset(v: np.ndarray, t: float) -> np.ndarray:
+    """The polygon shrunk by t on every edge (vertices as intersections of offset edges)."""
+    n, d = _edge_lines(v)
+    d = d - t
+    out = []
+    for i in range(len(v)):
+        a = np.stack([n[i - 1], n[i]])
+        out.append(np.linalg.solve(a, np.array([d[i - 1], d[i]])))
+    return np.asarray(out)
 
 
 #: The paper's three objects (III-A), and further prisms for the open question of more classes.

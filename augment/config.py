@@ -1,0 +1,286 @@
+"""What an augmented dataset varies, and how each roll's parameters follow from (seed, index).
+
+A config comes from defaults (the paper's 90 rolls), a TOML file and CLI flags, in that order.
+TOML keys (all optional)::
+
+    seed = 0
+    per_class = 30
+    objects = ["cylinder", "hexagon", "square"]   # any of urdf.spec.ALL_OBJECTS
+    palm = "dynamic"
+    x_range_mm = 20.0          # initial position, uniform, centred on the array midpoint
+    random_angle = true        # initial angle uniform over the prism's symmetry period
+    object_friction = [1.0, 1.0]   # [low, high], uniform; equal ends = fixed
+    strip_friction = [1.2, 1.2]
+    rubber_friction = [1.5, 1.5]
+    mass_scale = [1.0, 1.0]
+    push_torque_nm = [0.10, 0.10]
+    noise_pa = [5.0, 5.0]
+    taxel_gain_spread = 0.0        # extra relative sd of each taxel's gain, per roll
+    taxel_offset_sd_pa = 0.0       # extra baseline offset sd, per roll
+    hole_offset_tolerance_mm = 0.0 # sd of each hole's position, per roll
+
+    [[custom_objects]]             # user-supplied convex prisms, added as classes
+    name = "heptagon"
+    sides = 7                      # a regular polygon ...
+    inscribed_diameter_mm = 30.0
+    height_mm = 50.0
+    # vertices_mm = [[-15, -10], [15, -10], [0, 20]]   # ... or any convex CCW polygon
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from urdf.spec import ALL_OBJECTS, PrismSpec
+
+
+class ConfigError(ValueError):
+    """A bad configuration value, said in one line."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """A uniform range [lo, hi]; lo == hi is a constant."""
+
+    lo: float
+    hi: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lo) and math.isfinite(self.hi)) or self.hi < self.lo:
+            raise ConfigError(f"range [{self.lo}, {self.hi}] must be finite with low <= high")
+
+    def draw(self, rng: np.random.Generator) -> float:
+        u = rng.random()  # always one draw, so toggling a range never shifts the others
+        return self.lo + (self.hi - self.lo) * u
+
+    @classmethod
+    def of(cls, value: Any, name: str) -> Range:
+        if isinstance(value, Range):
+            return value
+        if isinstance(value, int | float):
+            return cls(float(value), float(value))
+        if isinstance(value, list | tuple) and len(value) == 2 and \
+                all(isinstance(v, int | float) for v in value):
+            return cls(float(value[0]), float(value[1]))
+        raise ConfigError(f"{name} must be a number or [low, high], got {value!r}")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """One dataset's generator settings; with (seed, index) it fixes every roll."""
+
+    seed: int = 0
+    per_class: int = 30  # paper III-C: 30 rolls per object
+    objects: tuple[str, ...] = ("cylinder", "hexagon", "square")
+    custom_objects: tuple[PrismSpec, ...] = ()
+    palm: str = "dynamic"
+    x_range_m: float = 0.020  # paper III-C: within 20 mm centred on the array midpoint
+    random_angle: bool = True  # paper III-C: "at a random angle"
+    object_friction: Range = field(default_factory=lambda: Range(1.0, 1.0))
+    strip_friction: Range = field(default_factory=lambda: Range(1.2, 1.2))
+    rubber_friction: Range = field(default_factory=lambda: Range(1.5, 1.5))
+    mass_scale: Range = field(default_factory=lambda: Range(1.0, 1.0))
+    push_torque_nm: Range = field(default_factory=lambda: Range(0.10, 0.10))
+    noise_pa: Range = field(default_factory=lambda: Range(5.0, 5.0))
+    taxel_gain_spread: float = 0.0
+    taxel_offset_sd_pa: float = 0.0
+    hole_offset_tolerance_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        from twin.controllers import PALM_CONTROLLERS
+
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"seed must be a whole number >= 0, got {self.seed!r}")
+        if not isinstance(self.per_class, int) or self.per_class < 1:
+            raise ConfigError(f"per_class must be a whole number >= 1, got {self.per_class!r}")
+        for name in self.objects:
+            if name not in ALL_OBJECTS:
+                raise ConfigError(f"unknown object {name!r}; choose from {', '.join(ALL_OBJECTS)}"
+                                  " or add it under [[custom_objects]]")
+        names = [c.name for c in self.classes]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"object names must be unique, got {names}")
+        if not self.classes:
+            raise ConfigError("no objects to roll")
+        if self.palm not in PALM_CONTROLLERS:
+            raise ConfigError(f"palm must be one of {', '.join(PALM_CONTROLLERS)}")
+        if not 0 <= self.x_range_m <= 0.04:
+            raise ConfigError("x_range_mm must be within 0-40 mm")
+        for f in ("object_friction", "strip_friction", "rubber_friction", "mass_scale",
+                  "push_torque_nm"):
+            r = getattr(self, f)
+            if r.lo <= 0:
+                raise ConfigError(f"{f} must be > 0")
+        if self.push_torque_nm.hi > 4.1:
+            raise ConfigError("push_torque_nm above the XM430's 4.1 N m stall torque")
+        if self.noise_pa.lo < 0 or min(self.taxel_gain_spread, self.taxel_offset_sd_pa,
+                                       self.hole_offset_tolerance_m) < 0:
+            raise ConfigError("noise and spreads must be >= 0")
+
+    @property
+    def classes(self) -> tuple[PrismSpec, ...]:
+        return tuple(ALL_OBJECTS[n] for n in self.objects) + tuple(self.custom_objects)
+
+    @property
+    def n_rolls(self) -> int:
+        return self.per_class * len(self.classes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def digest(self) -> str:
+        """Identity of the dataset's content: every roll follows from it."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AugmentConfig:
+        """From the dict :meth:`to_dict` wrote (stored in every dataset)."""
+        d = dict(d)
+        for f in ("object_friction", "strip_friction", "rubber_friction", "mass_scale",
+                  "push_torque_nm", "noise_pa"):
+            if f in d:
+                v = d[f]
+                d[f] = Range(v["lo"], v["hi"]) if isinstance(v, dict) else Range.of(v, f)
+        d["objects"] = tuple(d.get("objects", ()))
+        d["custom_objects"] = tuple(_prism_from_stored(c) for c in d.get("custom_objects", ()))
+        return cls(**d)
+
+
+def _prism_from_stored(c: dict[str, Any]) -> PrismSpec:
+    c = dict(c)
+    if c.get("vertices_m") is not None:
+        c["vertices_m"] = tuple(tuple(v) for v in c["vertices_m"])
+    c["rgba"] = tuple(c.get("rgba", (0.85, 0.55, 0.15, 1.0)))
+    return PrismSpec(**c)
+
+
+_TOML_KEYS = {"seed", "per_class", "objects", "palm", "x_range_mm", "random_angle",
+              "object_friction", "strip_friction", "rubber_friction", "mass_scale",
+              "push_torque_nm", "noise_pa", "taxel_gain_spread", "taxel_offset_sd_pa",
+              "hole_offset_tolerance_mm", "custom_objects"}
+
+
+def _custom_object(d: dict[str, Any]) -> PrismSpec:
+    allowed = {"name", "sides", "inscribed_diameter_mm", "height_mm", "vertices_mm", "infill",
+               "friction"}
+    extra = set(d) - allowed
+    if extra:
+        raise ConfigError(f"custom object: unknown keys {sorted(extra)}")
+    if "name" not in d:
+        raise ConfigError("custom object needs a name")
+    kw: dict[str, Any] = {"name": str(d["name"])}
+    if "vertices_mm" in d:
+        try:
+            kw["vertices_m"] = tuple((float(x) * 1e-3, float(z) * 1e-3)
+                                     for x, z in d["vertices_mm"])
+        except (TypeError, ValueError):
+            raise ConfigError(f"custom object {d['name']!r}: vertices_mm must be [[x, z], ...]"
+                              ) from None
+        kw["sides"] = len(kw["vertices_m"])
+    else:
+        kw["sides"] = int(d.get("sides", 0))
+        kw["inscribed_diameter_m"] = float(d.get("inscribed_diameter_mm", 30.0)) * 1e-3
+    kw["height_m"] = float(d.get("height_mm", 50.0)) * 1e-3
+    for k in ("infill", "friction"):
+        if k in d:
+            kw[k] = float(d[k])
+    if kw["name"] in ALL_OBJECTS:
+        raise ConfigError(f"custom object name {kw['name']!r} is taken by a built-in object")
+    try:
+        return PrismSpec(**kw)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def config_from_toml(path: str | Path) -> dict[str, Any]:
+    """Keyword arguments for :class:`AugmentConfig` from a TOML file (mm converted to m)."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} not found") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"config file {path}: {e}") from None
+    extra = set(data) - _TOML_KEYS
+    if extra:
+        raise ConfigError(f"config file {path}: unknown keys {sorted(extra)}")
+    kw: dict[str, Any] = {}
+    for k, v in data.items():
+        if k == "x_range_mm":
+            kw["x_range_m"] = float(v) * 1e-3
+        elif k == "hole_offset_tolerance_mm":
+            kw["hole_offset_tolerance_m"] = float(v) * 1e-3
+        elif k == "custom_objects":
+            if not isinstance(v, list):
+                raise ConfigError("custom_objects must be an array of tables")
+            kw["custom_objects"] = tuple(_custom_object(c) for c in v)
+        elif k == "objects":
+            kw["objects"] = tuple(str(x) for x in v)
+        elif k in ("object_friction", "strip_friction", "rubber_friction", "mass_scale",
+                   "push_torque_nm", "noise_pa"):
+            kw[k] = Range.of(v, k)
+        else:
+            kw[k] = v
+    return kw
+
+
+def build_config(toml_path: str | None = None, **overrides: Any) -> AugmentConfig:
+    """Defaults, then the TOML file, then the non-None overrides (CLI flags)."""
+    kw = config_from_toml(toml_path) if toml_path else {}
+    kw.update({k: v for k, v in overrides.items() if v is not None})
+    known = {f.name for f in fields(AugmentConfig)}
+    unknown = set(kw) - known
+    if unknown:
+        raise ConfigError(f"unknown settings {sorted(unknown)}")
+    try:
+        return AugmentConfig(**kw)
+    except TypeError as e:
+        raise ConfigError(str(e)) from None
+
+
+# ------------------------------------------------------------------ per-roll parameters
+#: Names and units of the scalar parameters sampled for every roll, in draw order.
+SAMPLED = (("x0_m", "m"), ("angle0_rad", "rad"), ("object_friction", "1"),
+           ("strip_friction", "1"), ("rubber_friction", "1"), ("mass_scale", "1"),
+           ("push_torque_nm", "N m"), ("noise_pa", "Pa"))
+
+
+@dataclass(frozen=True)
+class RollSample:
+    index: int
+    label: int
+    prism: PrismSpec
+    values: dict[str, float]
+    sensor_seed: np.random.SeedSequence
+
+
+def sample_roll(cfg: AugmentConfig, index: int) -> RollSample:
+    """Everything random about roll ``index``, from (cfg.seed, index) alone: independent of
+    worker count, order and backend. Classes are interleaved, so any prefix is balanced."""
+    if not 0 <= index < cfg.n_rolls:
+        raise IndexError(f"roll index {index} outside 0..{cfg.n_rolls - 1}")
+    classes = cfg.classes
+    label = index % len(classes)
+    prism = classes[label]
+    ss = np.random.SeedSequence([cfg.seed, index])
+    physics_ss, sensor_ss = ss.spawn(2)
+    rng = np.random.default_rng(physics_ss)
+    period = 2 * math.pi if prism.is_cylinder else 2 * math.pi / prism.sides
+    v = {
+        "x0_m": (rng.random() - 0.5) * cfg.x_range_m,
+        "angle0_rad": rng.random() * period if cfg.random_angle else (rng.random() * 0.0),
+        "object_friction": cfg.object_friction.draw(rng),
+        "strip_friction": cfg.strip_friction.draw(rng),
+        "rubber_friction": cfg.rubber_friction.draw(rng),
+        "mass_scale": cfg.mass_scale.draw(rng),
+        "push_torque_nm": cfg.push_torque_nm.draw(rng),
+        "noise_pa": cfg.noise_pa.draw(rng),
+    }
+    return RollSample(index=index, label=label, prism=prism, values=v, sensor_seed=sensor_ss)

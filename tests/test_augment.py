@@ -1,0 +1,206 @@
+"""The augmentation generator: determinism, resume after SIGKILL, locking, checking, Ray."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from augment.config import ConfigError, Range, build_config, sample_roll
+from augment.dataset import check, info, load, shard_dir
+from augment.generate import GeneratorError, exclusive, generate, simulate_roll
+
+FIELDS = ("raw", "calibrated", "length", "label", "status", "theta", "palm_width",
+          "object_pos", "params/x0_m", "params/angle0_rad", "params/taxel_gain")
+SMALL = {"per_class": 2, "seed": 11}
+
+
+def arrays(path: Path) -> dict[str, np.ndarray]:
+    with h5py.File(path, "r") as f:
+        return {k: f[k][:] for k in FIELDS}
+
+
+def assert_same(a: dict, b: dict) -> None:
+    for k in FIELDS:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def one_worker(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("w1") / "d.h5"
+    generate(build_config(**SMALL), out, workers=1, progress=False, shard_size=2)
+    return out
+
+
+def test_default_config_is_the_papers_90_rolls():
+    cfg = build_config()
+    assert cfg.n_rolls == 90 and cfg.per_class == 30
+    assert [c.name for c in cfg.classes] == ["cylinder", "hexagon", "square"]
+    xs = np.array([sample_roll(cfg, i).values["x0_m"] for i in range(90)])
+    assert np.abs(xs).max() <= 0.010  # paper: within a 20 mm range centred on the midpoint
+    labels = [sample_roll(cfg, i).label for i in range(90)]
+    assert np.bincount(labels).tolist() == [30, 30, 30]
+
+
+def test_dataset_is_self_describing_and_plain_h5py_readable(one_worker):
+    with h5py.File(one_worker, "r") as f:
+        raw = f["raw"][:]
+        length, label = f["length"][:], f["label"][:]
+        names = [n.decode() for n in f["label_names"][:]]
+        assert raw.shape[0] == 6 and raw.shape[2] == 12 and raw.dtype == np.float32
+        assert f["raw"].attrs["unit"] == "Pa" and f["params/x0_m"].attrs["unit"] == "m"
+        assert f["calibration/slope"].shape == (12,)
+        assert f.attrs["complete"] and "seed" in f.attrs["config"]
+    assert names == ["cylinder", "hexagon", "square"]
+    assert sorted(label.tolist()) == [0, 0, 1, 1, 2, 2]
+    assert np.all((1450 <= length) & (length <= 1550))
+    for i, n in enumerate(length):
+        assert not np.isnan(raw[i, :n]).any() and np.isnan(raw[i, n:]).all()
+    assert check(one_worker) == []
+    assert info(one_worker)["classes"] == {"cylinder": 2, "hexagon": 2, "square": 2}
+
+
+def test_same_arrays_whatever_the_worker_count(one_worker, tmp_path):
+    out = tmp_path / "d.h5"
+    generate(build_config(**SMALL), out, workers=2, progress=False, shard_size=3)
+    assert_same(arrays(one_worker), arrays(out))
+
+
+def test_one_index_alone_reproduces_its_row(one_worker):
+    cfg = build_config(**SMALL)
+    row = simulate_roll(cfg, 4, samples=h5py.File(one_worker, "r").attrs["samples"])
+    with h5py.File(one_worker, "r") as f:
+        np.testing.assert_array_equal(row["raw"], f["raw"][4])
+        assert row["label"] == f["label"][4]
+
+
+def test_resume_after_sigkill_equals_uninterrupted(one_worker, tmp_path):
+    out = tmp_path / "d.h5"
+    cmd = [sys.executable, "-m", "twin.cli", "augment", "--per-class", "2", "--seed", "11",
+           "--workers", "1", "--shard-size", "2", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sdir = shard_dir(out)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(sdir.glob("shard-*.h5")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = list(sdir.glob("shard-*.h5"))
+    assert 1 <= len(finished) < 3, "kill should land mid-run"
+    assert check(out) != []  # the interrupted dataset says it is incomplete
+    res = subprocess.run(cmd + ["--json"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert '"resumed": 2' in res.stdout or '"resumed": 4' in res.stdout
+    assert check(out) == []
+    assert_same(arrays(one_worker), arrays(out))
+
+
+def test_second_generator_is_refused(tmp_path):
+    out = tmp_path / "d.h5"
+    with exclusive(out):
+        res = subprocess.run([sys.executable, "-m", "twin.cli", "augment", "--per-class", "1",
+                              "--out", str(out), "--no-progress"], capture_output=True,
+                             text=True, timeout=120)
+    assert res.returncode == 2
+    assert "another generator" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_other_dataset_at_same_path_is_refused(one_worker, tmp_path):
+    out = tmp_path / "d.h5"
+    shutil.copy(one_worker, out)
+    with pytest.raises(GeneratorError, match="another dataset"):
+        generate(build_config(per_class=2, seed=12), out, workers=1, progress=False)
+
+
+def test_corrupted_and_foreign_files_are_reported(one_worker, tmp_path):
+    d = tmp_path / "copy"
+    d.mkdir()
+    out = d / one_worker.name
+    shutil.copy(one_worker, out)
+    shutil.copytree(shard_dir(one_worker), shard_dir(out))
+    shard = sorted(shard_dir(out).glob("shard-*.h5"))[1]
+    data = shard.read_bytes()
+    shard.write_bytes(data[: len(data) // 2])  # truncated shard
+    problems = check(out)
+    assert any(shard.name in p and "unreadable" in p for p in problems)
+    (sorted(shard_dir(out).glob("shard-*.h5"))[0]).unlink()
+    assert any("missing" in p for p in check(out))
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = 1
+    assert "not an E-TRoll dataset" in check(foreign)[0]
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"not hdf5 at all")
+    assert "not an HDF5 file" in check(junk)[0]
+    res = subprocess.run([sys.executable, "-m", "twin.cli", "dataset", "check", str(junk)],
+                         capture_output=True, text=True)
+    assert res.returncode == 1 and "not an HDF5 file" in res.stderr
+
+
+def test_varied_parameters_are_recorded_within_their_ranges(tmp_path):
+    cfg = build_config(per_class=1, object_friction=Range(0.8, 1.2), noise_pa=Range(2, 9),
+                       taxel_gain_spread=0.1, hole_offset_tolerance_m=1e-4)
+    out = tmp_path / "v.h5"
+    generate(cfg, out, workers=1, progress=False)
+    with h5py.File(out, "r") as f:
+        fr = f["params/object_friction"][:]
+        noise = f["params/noise_pa"][:]
+        gains = f["params/taxel_gain"][:]
+        holes = f["params/taxel_hole_m"][:]
+    assert np.all((0.8 <= fr) & (fr <= 1.2)) and fr.std() > 0
+    assert np.all((2 <= noise) & (noise <= 9))
+    assert not np.allclose(gains[0], gains[1]) and not np.allclose(holes[0], holes[1])
+
+
+def test_toml_config_with_custom_prism(tmp_path):
+    cfg = build_config(str(Path(__file__).parent.parent / "examples" / "augment_config.toml"))
+    assert [c.name for c in cfg.classes][-1] == "heptagon" and cfg.n_rolls == 400
+    assert cfg.object_friction == Range(0.9, 1.1)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("per_class = 3\nwobble = 1\n")
+    with pytest.raises(ConfigError, match="unknown keys"):
+        build_config(str(bad))
+    bad.write_text("per_class = [\n")
+    with pytest.raises(ConfigError):
+        build_config(str(bad))
+    bad.write_text('[[custom_objects]]\nname = "dent"\nvertices_mm = [[0, 0], [10, 10], [20, 0],'
+                   ' [10, 5]]\n')
+    with pytest.raises(ConfigError, match="convex"):
+        build_config(str(bad))
+
+
+def test_custom_prism_rolls_into_the_dataset(tmp_path):
+    cfgfile = tmp_path / "c.toml"
+    cfgfile.write_text('objects = ["cylinder"]\nper_class = 1\n[[custom_objects]]\n'
+                       'name = "wedge"\nvertices_mm = [[-15, -10], [15, -10], [0, 20]]\n')
+    out = tmp_path / "c.h5"
+    generate(build_config(str(cfgfile)), out, workers=1, progress=False)
+    d = load(out)
+    assert d["label_names"] == ["cylinder", "wedge"] and np.all(d["status"] == 0)
+
+
+def test_ray_backend_matches_local(tmp_path, one_worker):
+    pytest.importorskip("ray")
+    out = tmp_path / "r.h5"
+    generate(build_config(**SMALL), out, workers=2, backend="ray", progress=False, shard_size=3)
+    assert_same(arrays(one_worker), arrays(out))
+
+
+def test_cli_rejects_bad_augment_input(tmp_path):
+    for args in (["--per-class", "0"], ["--objects", "sphere"], ["--workers", "-2"],
+                 ["--config", str(tmp_path / "none.toml")], ["--out", str(tmp_path)]):
+        res = subprocess.run([sys.executable, "-m", "twin.cli", "augment", *args,
+                              "--no-progress"], capture_output=True, text=True, timeout=120,
+                             cwd=tmp_path)
+        assert res.returncode == 2, args
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert os.listdir(tmp_path) == []
