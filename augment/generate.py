@@ -200,7 +200,13 @@ def _run_local(plan: Plan, workers: int, on_done: Callable[[int, dict], None]) -
         return
     import multiprocessing as mp
 
-    ctx = mp.get_context("spawn")  # fresh interpreters: no inherited PyBullet or h5py state
+    # forkserver: workers fork from a clean server that has imported the simulation once, so
+    # they start fast and inherit no PyBullet client, open HDF5 file or thread of the driver
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["augment.generate", "twin.roll", "twin.taxels"])
+    else:
+        ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         futures = {pool.submit(compute_shard, cfg_dict, *plan.bounds[k], plan.samples): k
                    for k in plan.todo}
@@ -297,8 +303,9 @@ def generate(cfg: AugmentConfig, out: str | Path, workers: int | None = None,
 
 def _auto_shard(n_rolls: int) -> int:
     """Shard size from the roll count alone (never from the worker count, so a resumed run with
-    other workers finds the same shards): about 16 shards, 4-256 rolls each."""
-    return int(min(256, max(4, math.ceil(n_rolls / 16))))
+    other workers finds the same shards): about 64 shards, 2-256 rolls each, so that the last
+    task leaves few workers idle."""
+    return int(min(256, max(2, math.ceil(n_rolls / 64))))
 
 
 def _existing_digest(out: Path) -> tuple[str, int] | None:

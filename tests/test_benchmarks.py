@@ -15,6 +15,8 @@ SMOKE = {
     "roll_overhead.py": ["--repeat", "1"],
     "sensor_read.py": ["--repeat", "200"],
     "solver_iterations.py": ["--iterations", "150", "--objects", "cylinder"],
+    "augment_throughput.py": ["--per-class", "1", "--workers", "1", "--shard-size", "3"],
+    "augment_memory.py": ["--small", "3", "--large", "6", "--workers", "1"],
 }
 
 

@@ -1,0 +1,53 @@
+"""Augmentation throughput on this machine: the cost of one roll (in-process), rolls per hour
+with 1 and 2 local workers, and the scaling efficiency between them, in one run.
+
+    python benchmarks/augment_throughput.py [--per-class 24] [--workers 1 2]
+
+Targets (issue 4): >= 5,000 Table I rolls per hour on 2 cores; scaling 1 -> 2 workers >= 90 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from augment.config import build_config
+from augment.dataset import max_samples
+from augment.generate import generate, simulate_roll
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--per-class", type=int, default=24)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--shard-size", type=int, default=2)
+    args = ap.parse_args()
+    cfg = build_config(per_class=args.per_class, seed=123)
+    samples = max_samples()
+    simulate_roll(cfg, 0, samples)  # warm-up (imports, calibration cache)
+    t0 = time.perf_counter()
+    k = min(6, cfg.n_rolls)
+    for i in range(k):
+        simulate_roll(cfg, i, samples)
+    one = (time.perf_counter() - t0) / k
+    result = {"rolls": cfg.n_rolls, "one_roll_s": round(one, 3),
+              "one_core_ideal_rolls_per_hour": round(3600 / one)}
+    rates = {}
+    with tempfile.TemporaryDirectory() as d:
+        for w in args.workers:
+            out = Path(d) / f"w{w}.h5"
+            s = generate(cfg, out, workers=w, progress=False, shard_size=args.shard_size)
+            rates[w] = s["rolls_per_hour"]
+            result[f"rolls_per_hour_{w}_workers"] = s["rolls_per_hour"]
+            result[f"seconds_{w}_workers"] = s["seconds"]
+    if 1 in rates and 2 in rates:
+        result["scaling_efficiency_1_to_2"] = round(rates[2] / (2 * rates[1]), 3)
+    result["target_rolls_per_hour"] = 5000
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
