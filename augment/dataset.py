@@ -8,6 +8,7 @@
     /length         (N,)      int32         samples in each roll
     /label          (N,)      int16         index into /label_names
     /status         (N,)      int8          0 ok, 1 failed (object lost), 2 truncated, -1 missing
+    /phase          (N, S)    int8          Table I step of each sample (attrs phase_names)
     /theta          (N, S, 2) float32  rad  finger angles [sensing, rubber]
     /palm_width     (N, S)    float32  m
     /object_pos     (N, S, 3) float32  m
@@ -62,6 +63,7 @@ ROLL_FIELDS: tuple[Field, ...] = (
     Field("length", (), np.int32, 0, "samples"),
     Field("label", (), np.int16, -1, "1"),
     Field("status", (), np.int8, -1, "1"),
+    Field("phase", ("S",), np.int8, -1, "1"),
     Field("theta", ("S", 2), np.float32, _F32NAN, "rad"),
     Field("palm_width", ("S",), np.float32, _F32NAN, "m"),
     Field("object_pos", ("S", 3), np.float32, _F32NAN, "m"),
@@ -140,6 +142,9 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool) 
             f.attrs["n_shards"] = len(bounds)
             f.attrs["complete"] = complete
             f.attrs["used_channels"] = np.arange(1, 11)
+            from twin.procedure import TABLE_I
+
+            f.attrs["phase_names"] = json.dumps([p.name for p in TABLE_I.phases])
             f.attrs["doc"] = __doc__
             for fld in ROLL_FIELDS:
                 shape = _full_shape(fld, n, samples)

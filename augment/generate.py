@@ -82,6 +82,7 @@ def simulate_roll(cfg: AugmentConfig, index: int, samples: int) -> dict[str, np.
     out["length"] = np.int32(n)
     out["raw"][:n] = tr.raw_pa[:n]
     out["calibrated"][:n] = tr.calibrated_n[:n]
+    out["phase"][:n] = roll.phase[:n]
     out["theta"][:n] = roll.theta_rad[:n]
     out["palm_width"][:n] = roll.palm_width_m[:n]
     out["object_pos"][:n] = roll.object_pos_m[:n]

@@ -1,0 +1,1 @@
+"""Features (paper Table II) and classifiers (Table III), scikit-learn style."""
