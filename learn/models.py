@@ -48,11 +48,11 @@ PAPER_TABLE_III = {
 PAPER_PCA_COMPONENTS = 22  # paper III-E: "22 components with a 95% variance"
 
 
-def _models(seed: int) -> dict[str, object]:
+def _models(seed: int, knn_k: int = 10) -> dict[str, object]:
     return {
         "Linear Discriminant": LinearDiscriminantAnalysis(),
         "Gaussian SVM": SVC(kernel="rbf", gamma="scale", random_state=seed),
-        "KNN": KNeighborsClassifier(n_neighbors=10),
+        "KNN": KNeighborsClassifier(n_neighbors=knn_k),
         "Bagged Trees": BaggingClassifier(DecisionTreeClassifier(random_state=seed),
                                           n_estimators=30, random_state=seed),
         "Random Subspace KNN": BaggingClassifier(KNeighborsClassifier(n_neighbors=1),
@@ -65,15 +65,17 @@ def _models(seed: int) -> dict[str, object]:
 
 
 def make_pipelines(seed: int = 0, features: PeakFeatures | None = None,
-                   variance: float = 0.95) -> dict[str, Pipeline]:
-    """The Table III models, each features -> scaler -> PCA(95 %) -> model."""
+                   variance: float = 0.95, n_train: int | None = None) -> dict[str, Pipeline]:
+    """The Table III models, each features -> scaler -> PCA(95 %) -> model. ``n_train``: the
+    smallest training set they will see (KNN's 10 neighbours are capped to it)."""
+    knn_k = 10 if n_train is None else max(1, min(10, n_train))
     from sklearn.decomposition import PCA
 
     feats = features or PeakFeatures()
     return {name: Pipeline([("features", clone(feats)), ("scale", StandardScaler()),
                             ("pca", PCA(n_components=variance, svd_solver="full")),
                             ("model", model)])
-            for name, model in _models(seed).items()}
+            for name, model in _models(seed, knn_k).items()}
 
 
 def evaluate(X: np.ndarray, y: np.ndarray, cv: int = 3, seed: int = 0,
@@ -84,7 +86,8 @@ def evaluate(X: np.ndarray, y: np.ndarray, cv: int = 3, seed: int = 0,
     F = feats.transform(X)
     folds = StratifiedKFold(n_splits=cv, shuffle=True, random_state=seed)
     results: dict = {"models": {}, "confusion": {}, "predictions": {}}
-    for name, pipe in make_pipelines(seed, feats).items():
+    n_train = min(len(tr) for tr, _ in folds.split(F, y))
+    for name, pipe in make_pipelines(seed, feats, n_train=n_train).items():
         head = Pipeline(pipe.steps[1:])  # scaler, PCA, model on the shared features
         pred = cross_val_predict(head, F, y, cv=folds)
         results["models"][name] = float(accuracy_score(y, pred))

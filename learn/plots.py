@@ -26,16 +26,17 @@ def confusion_figure(cm: np.ndarray, names: list[str], title: str,
 
 
 def peaks_figure(traces: list[np.ndarray], titles: list[str], path: str | os.PathLike[str],
-                 fs: float = 45.0, channels: tuple[int, ...] = (2, 3, 4),
+                 fs: float = 45.0, rows: int = 3, used: tuple[int, ...] = tuple(range(1, 11)),
                  method: str = "paper") -> None:
-    """One column per sample, one row per channel: the trace with the Table II markers,
-    start (green right triangle), end (red left triangle), peak (purple down triangle),
-    temporal mid-point (black diamond), as the paper's Fig. 12."""
-    fig, axes = plt.subplots(len(channels), len(traces), figsize=(4.2 * len(traces),
-                                                                  1.8 * len(channels)),
+    """One column per sample, one row per channel (the sample's ``rows`` strongest used
+    channels): the trace with the Table II markers, start (green right triangle), end (red left
+    triangle), peak (purple down triangle), temporal mid-point (black diamond), as Fig. 12."""
+    fig, axes = plt.subplots(rows, len(traces), figsize=(4.2 * len(traces), 1.8 * rows),
                              sharex=True, squeeze=False)
     for j, (x, title) in enumerate(zip(traces, titles, strict=True)):
         t = np.arange(x.shape[0]) / fs
+        strength = np.nanmax(x[:, list(used)], axis=0)
+        channels = sorted(np.asarray(used)[np.argsort(strength)[::-1][:rows]].tolist())
         for i, c in enumerate(channels):
             ax = axes[i, j]
             y = x[:, c]

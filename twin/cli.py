@@ -337,7 +337,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
     if args.save_model:
         from learn.models import make_pipelines, save_model
 
-        model = make_pipelines(args.seed, feats)[best].fit(X, y)
+        model = make_pipelines(args.seed, feats, n_train=len(y))[best].fit(X, y)
         save_model(model, args.save_model, names)
         summary["model_file"] = args.save_model
     if args.json:
