@@ -121,51 +121,48 @@ def _path(f: Field) -> str:
 def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool) -> None:
     """(Re)write the master file of virtual datasets over every shard, atomically."""
     from twin import __version__
+    from twin.io import write_atomically
+    from twin.procedure import TABLE_I
     from twin.taxels import unit
 
     n = cfg.n_rolls
     bounds = shard_bounds(n, shard_size)
     rel = shard_dir(out).name
     _, cal = unit()
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = DATASET_FORMAT
-            f.attrs["version"] = DATASET_VERSION
-            f.attrs["package_version"] = __version__
-            f.attrs["digest"] = cfg.digest()
-            f.attrs["config"] = json.dumps(cfg.to_dict(), sort_keys=True)
-            f.attrs["n_rolls"] = n
-            f.attrs["samples"] = samples
-            f.attrs["rate_hz"] = RATE_HZ
-            f.attrs["shard_size"] = shard_size
-            f.attrs["n_shards"] = len(bounds)
-            f.attrs["complete"] = complete
-            f.attrs["used_channels"] = np.arange(1, 11)
-            from twin.procedure import TABLE_I
 
-            f.attrs["phase_names"] = json.dumps([p.name for p in TABLE_I.phases])
-            f.attrs["doc"] = __doc__
-            for fld in ROLL_FIELDS:
-                shape = _full_shape(fld, n, samples)
-                layout = h5py.VirtualLayout(shape=shape, dtype=fld.dtype)
-                for k, (s, e) in enumerate(bounds):
-                    layout[s:e] = h5py.VirtualSource(f"{rel}/{shard_name(k)}", fld.name,
-                                                     shape=(e - s, *shape[1:]))
-                ds = f.create_virtual_dataset(_path(fld), layout, fillvalue=fld.fill)
-                ds.attrs["unit"] = fld.unit
-            names = [c.name for c in cfg.classes]
-            f.create_dataset("label_names", data=np.array(names, dtype=h5py.string_dtype()))
-            g = f.create_group("calibration")
-            g["slope"], g["intercept"], g["r_squared"] = (cal.slope_pa_per_n, cal.intercept_pa,
-                                                          cal.r_squared)
-            g["slope"].attrs["unit"] = "Pa/N"
-            g["intercept"].attrs["unit"] = "Pa"
-            g.attrs["masses_kg"] = np.asarray(cal.masses_kg)
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    def fill(f: h5py.File) -> None:
+        f.attrs["format"] = DATASET_FORMAT
+        f.attrs["version"] = DATASET_VERSION
+        f.attrs["package_version"] = __version__
+        f.attrs["digest"] = cfg.digest()
+        f.attrs["config"] = json.dumps(cfg.to_dict(), sort_keys=True)
+        f.attrs["n_rolls"] = n
+        f.attrs["samples"] = samples
+        f.attrs["rate_hz"] = RATE_HZ
+        f.attrs["shard_size"] = shard_size
+        f.attrs["n_shards"] = len(bounds)
+        f.attrs["complete"] = complete
+        f.attrs["used_channels"] = np.arange(1, 11)
+        f.attrs["phase_names"] = json.dumps([p.name for p in TABLE_I.phases])
+        f.attrs["doc"] = __doc__
+        for fld in ROLL_FIELDS:
+            shape = _full_shape(fld, n, samples)
+            layout = h5py.VirtualLayout(shape=shape, dtype=fld.dtype)
+            for k, (s, e) in enumerate(bounds):
+                layout[s:e] = h5py.VirtualSource(f"{rel}/{shard_name(k)}", fld.name,
+                                                 shape=(e - s, *shape[1:]))
+            ds = f.create_virtual_dataset(_path(fld), layout, fillvalue=fld.fill)
+            ds.attrs["unit"] = fld.unit
+        names = [c.name for c in cfg.classes]
+        f.create_dataset("label_names", data=np.array(names, dtype=h5py.string_dtype()))
+        g = f.create_group("calibration")
+        g["slope"], g["intercept"], g["r_squared"] = (cal.slope_pa_per_n, cal.intercept_pa,
+                                                      cal.r_squared)
+        g["slope"].attrs["unit"] = "Pa/N"
+        g["intercept"].attrs["unit"] = "Pa"
+        g.attrs["masses_kg"] = np.asarray(cal.masses_kg)
+
+    write_atomically(out, fill)
 
 
 # ------------------------------------------------------------------ reading

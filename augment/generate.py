@@ -120,32 +120,23 @@ def compute_shard(cfg_dict: dict, start: int, stop: int, samples: int) -> dict[s
 def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: int,
                 stop: int) -> None:
     """Write a shard under a temporary name, fsync, rename into place."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = SHARD_FORMAT
-            f.attrs["digest"] = digest
-            f.attrs["start"] = start
-            f.attrs["stop"] = stop
-            for fld in ROLL_FIELDS:
-                data = arrays[fld.name].astype(fld.dtype, copy=False)
-                kw: dict = {}
-                if data.ndim >= 2:
-                    kw = dict(chunks=(1, *data.shape[1:]), compression="gzip",
-                              compression_opts=4, shuffle=True)
-                ds = f.create_dataset(fld.name, data=data, **kw)
-                ds.attrs["unit"] = fld.unit
-            f.attrs["complete"] = True
-            f.flush()
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    from twin.io import write_atomically
+
+    def fill(f: h5py.File) -> None:
+        f.attrs["format"] = SHARD_FORMAT
+        f.attrs["digest"] = digest
+        f.attrs["start"] = start
+        f.attrs["stop"] = stop
+        for fld in ROLL_FIELDS:
+            data = arrays[fld.name].astype(fld.dtype, copy=False)
+            kw: dict = {}
+            if data.ndim >= 2:
+                kw = dict(chunks=(1, *data.shape[1:]), compression="gzip", compression_opts=4,
+                          shuffle=True)
+            f.create_dataset(fld.name, data=data, **kw).attrs["unit"] = fld.unit
+        f.attrs["complete"] = True
+
+    write_atomically(path, fill)
 
 
 def shard_is_complete(path: Path, digest: str, start: int, stop: int) -> bool:

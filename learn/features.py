@@ -116,6 +116,16 @@ def peak_features(trace: np.ndarray, fs: float = 45.0, n_peaks: int = 2, method:
     return out
 
 
+def detector_stats(X: np.ndarray, fs: float = 45.0, method: str = "paper",
+                   channels: tuple[int, ...] = tuple(range(1, 11))) -> dict[str, float]:
+    """How a detector sees a set of traces (n, T, C): mean peaks per channel, the fraction of
+    channels with more than two peaks (which the 2-peak vector must drop) and with none."""
+    counts = np.array([[len(detect_peaks(x[:, c], fs, method)) for c in channels] for x in X])
+    return {"peaks_per_channel": round(float(counts.mean()), 3),
+            "channels_over_2_peaks": round(float((counts > 2).mean()), 4),
+            "channels_without_peak": round(float((counts == 0).mean()), 4)}
+
+
 def feature_names(channels: tuple[int, ...] = tuple(range(1, 11)), n_peaks: int = 2
                   ) -> list[str]:
     """Names of the flattened vector, e.g. ``taxel3_peak1_amplitude`` (taxels 1-based)."""

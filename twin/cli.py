@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -25,6 +26,15 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, not usage + line
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(EXIT_USAGE)
+
+
+def _print(summary: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return
+    width = max(map(len, summary), default=0)
+    for k, v in summary.items():
+        print(f"{k:>{width}}: {v}")
 
 
 def _nonneg_int(text: str) -> int:
@@ -97,11 +107,7 @@ def cmd_roll(args: argparse.Namespace) -> int:
         from twin.plots import fig10
 
         summary["plot_channels"] = [c + 1 for c in fig10(roll, traces, args.plot)]
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        for k, v in summary.items():
-            print(f"{k:>20}: {v}")
+    _print(summary, args.json)
     return 0
 
 
@@ -249,11 +255,7 @@ def cmd_dataset_info(args: argparse.Namespace) -> int:
         summary = info(args.file)
     except DatasetError as e:
         raise CliError(str(e)) from None
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        for k, v in summary.items():
-            print(f"{k:>16}: {v}")
+    _print(summary, args.json)
     return 0
 
 
@@ -294,7 +296,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
 
     from augment.dataset import DatasetError
     from learn.data import load_traces
-    from learn.features import PeakFeatures
+    from learn.features import PeakFeatures, detector_stats
     from learn.models import PAPER_PCA_COMPONENTS, PAPER_TABLE_III, evaluate
 
     out_dir = Path(args.out) if args.out else None
@@ -322,6 +324,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
                "n_features": res["n_features"], "best": best, "rolls": int(len(y)),
                "classes": names, "method": args.method,
                "window": "single" if args.single_roll else "full",
+               "detector": detector_stats(X, method=args.method),
                "paper": {"models": PAPER_TABLE_III, "pca_components": PAPER_PCA_COMPONENTS}}
     if out_dir is not None:
         from learn.plots import confusion_figure, peaks_figure
@@ -427,6 +430,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("etroll: interrupted\n")
         return 130
+    except BrokenPipeError:  # e.g. `etroll dataset info F | head`: stop quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -54,6 +54,11 @@ def write_atomically(path: str | os.PathLike[str], fill: Callable[[h5py.File], N
     try:
         with h5py.File(tmp, "w") as f:
             fill(f)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)  # the data are on disk before the name points at them
+        finally:
+            os.close(fd)
         os.replace(tmp, p)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
