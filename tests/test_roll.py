@@ -22,6 +22,10 @@ def test_table_i_duration_and_samples_match_paper(roll_of, name):
     assert 32.6 <= r.duration_s <= 33.8
     assert 1450 <= r.samples <= 1550
     assert np.allclose(np.diff(r.t_s), 1 / 45, atol=1 / 240)
+    # each sample is the physics step nearest to k / 45 s (sensor stage 4)
+    from twin.sensor import sample_steps
+
+    np.testing.assert_allclose(r.t_s, sample_steps(r.samples, 45.0, 240.0) / 240.0, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", OBJECTS)
