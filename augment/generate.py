@@ -14,7 +14,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -200,15 +200,26 @@ def _run_local(plan: Plan, workers: int, on_done: Callable[[int, dict], None]) -
     else:
         ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(compute_shard, cfg_dict, *plan.bounds[k], plan.samples): k
-                   for k in plan.todo}
-        try:
-            for fut in as_completed(futures):
-                on_done(futures[fut], fut.result())
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+        def submit(k: int):
+            return pool.submit(compute_shard, cfg_dict, *plan.bounds[k], plan.samples)
+
+        _bounded(plan.todo, 2 * workers, submit, lambda fut: fut.result(),
+                 lambda pending: wait(pending, return_when=FIRST_COMPLETED)[0], on_done)
+
+
+def _bounded(todo: list[int], in_flight: int, submit, result, wait_some,
+             on_done: Callable[[int, dict], None]) -> None:
+    """Keep at most ``in_flight`` shards submitted; hand each finished one to ``on_done`` and
+    drop every reference to it, so the driver's memory does not grow with the dataset."""
+    queue = list(reversed(todo))
+    pending: dict = {}
+    while queue or pending:
+        while queue and len(pending) < in_flight:
+            k = queue.pop()
+            pending[submit(k)] = k
+        for handle in wait_some(list(pending)):
+            k = pending.pop(handle)
+            on_done(k, result(handle))
 
 
 def _run_ray(plan: Plan, address: str | None, workers: int | None,
@@ -225,12 +236,11 @@ def _run_ray(plan: Plan, address: str | None, workers: int | None,
         started = True
     try:
         task = ray.remote(num_cpus=1)(compute_shard)
-        cfg_dict = plan.cfg.to_dict()
-        pending = {task.remote(cfg_dict, *plan.bounds[k], plan.samples): k for k in plan.todo}
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                on_done(pending.pop(ref), ray.get(ref))
+        cfg_dict = ray.put(plan.cfg.to_dict())
+        in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", workers or 1)))
+        _bounded(plan.todo, in_flight,
+                 lambda k: task.remote(cfg_dict, *plan.bounds[k], plan.samples), ray.get,
+                 lambda pending: ray.wait(pending, num_returns=1)[0], on_done)
     finally:
         if started:
             ray.shutdown()
