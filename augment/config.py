@@ -273,9 +273,10 @@ def sample_roll(cfg: AugmentConfig, index: int) -> RollSample:
     physics_ss, sensor_ss = ss.spawn(2)
     rng = np.random.default_rng(physics_ss)
     period = 2 * math.pi if prism.is_cylinder else 2 * math.pi / prism.sides
+    x_u, angle_u = rng.random(), rng.random()  # always drawn: toggling one shifts nothing
     v = {
-        "x0_m": (rng.random() - 0.5) * cfg.x_range_m,
-        "angle0_rad": rng.random() * period if cfg.random_angle else (rng.random() * 0.0),
+        "x0_m": (x_u - 0.5) * cfg.x_range_m,
+        "angle0_rad": angle_u * period if cfg.random_angle else 0.0,
         "object_friction": cfg.object_friction.draw(rng),
         "strip_friction": cfg.strip_friction.draw(rng),
         "rubber_friction": cfg.rubber_friction.draw(rng),
