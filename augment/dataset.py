@@ -110,8 +110,9 @@ def shard_bounds(n: int, size: int) -> list[tuple[int, int]]:
     return [(s, min(s + size, n)) for s in range(0, n, size)]
 
 
-def _full_shape(f: Field, n: int, samples: int) -> tuple[int, ...]:
-    return (n, *(samples if d == "S" else N_TAXELS if d == "C" else d for d in f.shape))
+def field_shape(f: Field, n: int, samples: int, n_taxels: int = N_TAXELS) -> tuple[int, ...]:
+    """Shape of field ``f`` for ``n`` rolls padded to ``samples``."""
+    return (n, *(samples if d == "S" else n_taxels if d == "C" else d for d in f.shape))
 
 
 def _path(f: Field) -> str:
@@ -146,7 +147,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool) 
         f.attrs["phase_names"] = json.dumps([p.name for p in TABLE_I.phases])
         f.attrs["doc"] = __doc__
         for fld in ROLL_FIELDS:
-            shape = _full_shape(fld, n, samples)
+            shape = field_shape(fld, n, samples)
             layout = h5py.VirtualLayout(shape=shape, dtype=fld.dtype)
             for k, (s, e) in enumerate(bounds):
                 layout[s:e] = h5py.VirtualSource(f"{rel}/{shard_name(k)}", fld.name,

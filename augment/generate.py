@@ -28,6 +28,7 @@ from augment.dataset import (
     DATASET_VERSION,
     ROLL_FIELDS,
     SHARD_FORMAT,
+    field_shape,
     max_samples,
     shard_bounds,
     shard_dir,
@@ -103,23 +104,22 @@ def _builtin() -> set[str]:
 
 def empty_roll(samples: int, n_taxels: int) -> dict[str, np.ndarray]:
     """One roll's arrays filled with their fill values (see augment.dataset.ROLL_FIELDS)."""
-    out: dict[str, np.ndarray] = {}
-    for f in ROLL_FIELDS:
-        shape = tuple(samples if d == "S" else n_taxels if d == "C" else d for d in f.shape)
-        out[f.name] = np.full(shape, f.fill, dtype=f.dtype)
-    return out
+    return {f.name: np.full(field_shape(f, 1, samples, n_taxels)[1:], f.fill, dtype=f.dtype)
+            for f in ROLL_FIELDS}
 
 
 def compute_shard(cfg_dict: dict, start: int, stop: int, samples: int) -> dict[str, np.ndarray]:
-    """Rolls ``start``..``stop``-1 stacked (runs in a worker: arguments are plain data)."""
+    """Rolls ``start``..``stop``-1 stacked, returned to the driver (the Ray backend, whose
+    workers may not share the driver's disk). Arguments are plain data."""
     cfg = AugmentConfig.from_dict(cfg_dict)
     rolls = [simulate_roll(cfg, i, samples) for i in range(start, stop)]
     return {k: np.stack([r[k] for r in rolls]) for k in rolls[0]}
 
 
-def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: int,
-                stop: int) -> None:
-    """Write a shard under a temporary name, fsync, rename into place."""
+def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
+                  rows: Callable[[], Iterator[dict[str, np.ndarray]]]) -> None:
+    """Write a shard roll by roll (memory: one roll, whatever the shard size) under a
+    temporary name, fsync, rename into place."""
     from twin.io import write_atomically
 
     def fill(f: h5py.File) -> None:
@@ -127,16 +127,41 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: i
         f.attrs["digest"] = digest
         f.attrs["start"] = start
         f.attrs["stop"] = stop
+        n = stop - start
+        dsets = {}
         for fld in ROLL_FIELDS:
-            data = arrays[fld.name].astype(fld.dtype, copy=False)
+            shape = field_shape(fld, n, samples)
             kw: dict = {}
-            if data.ndim >= 2:
-                kw = dict(chunks=(1, *data.shape[1:]), compression="gzip", compression_opts=4,
+            if len(shape) >= 2:
+                kw = dict(chunks=(1, *shape[1:]), compression="gzip", compression_opts=4,
                           shuffle=True)
-            f.create_dataset(fld.name, data=data, **kw).attrs["unit"] = fld.unit
+            dsets[fld.name] = f.create_dataset(fld.name, shape=shape, dtype=fld.dtype,
+                                               fillvalue=fld.fill, **kw)
+            dsets[fld.name].attrs["unit"] = fld.unit
+        for j, row in enumerate(rows()):
+            for name, ds in dsets.items():
+                ds[j] = row[name]
         f.attrs["complete"] = True
 
     write_atomically(path, fill)
+
+
+def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: int,
+                stop: int) -> None:
+    """Write a shard computed elsewhere (stacked arrays)."""
+    samples = arrays["raw"].shape[1]
+    _shard_writer(path, digest, start, stop, samples,
+                  lambda: ({k: v[j] for k, v in arrays.items()} for j in range(stop - start)))
+
+
+def simulate_shard_to_file(cfg_dict: dict, path: str, digest: str, start: int, stop: int,
+                           samples: int) -> int:
+    """Simulate rolls ``start``..``stop``-1 and write their shard directly (local workers:
+    nothing but the shard index travels back to the driver). Returns the roll count."""
+    cfg = AugmentConfig.from_dict(cfg_dict)
+    _shard_writer(Path(path), digest, start, stop, samples,
+                  lambda: (simulate_roll(cfg, i, samples) for i in range(start, stop)))
+    return stop - start
 
 
 def shard_is_complete(path: Path, digest: str, start: int, stop: int) -> bool:
@@ -183,12 +208,17 @@ class Plan:
     todo: list[int]
 
 
-def _run_local(plan: Plan, workers: int, on_done: Callable[[int, dict], None]) -> None:
+def _run_local(plan: Plan, workers: int, on_done: Callable[[int], None]) -> None:
     cfg_dict = plan.cfg.to_dict()
+    sdir, digest = shard_dir(plan.out), plan.cfg.digest()
+
+    def args(k: int) -> tuple:
+        return (cfg_dict, str(sdir / shard_name(k)), digest, *plan.bounds[k], plan.samples)
+
     if workers == 1:
         for k in plan.todo:
-            s, e = plan.bounds[k]
-            on_done(k, compute_shard(cfg_dict, s, e, plan.samples))
+            simulate_shard_to_file(*args(k))
+            on_done(k)
         return
     import multiprocessing as mp
 
@@ -200,15 +230,14 @@ def _run_local(plan: Plan, workers: int, on_done: Callable[[int, dict], None]) -
     else:
         ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        def submit(k: int):
-            return pool.submit(compute_shard, cfg_dict, *plan.bounds[k], plan.samples)
-
-        _bounded(plan.todo, 2 * workers, submit, lambda fut: fut.result(),
-                 lambda pending: wait(pending, return_when=FIRST_COMPLETED)[0], on_done)
+        _bounded(plan.todo, 2 * workers, lambda k: pool.submit(simulate_shard_to_file, *args(k)),
+                 lambda fut: fut.result(),
+                 lambda pending: wait(pending, return_when=FIRST_COMPLETED)[0],
+                 lambda k, _count: on_done(k))
 
 
 def _bounded(todo: list[int], in_flight: int, submit, result, wait_some,
-             on_done: Callable[[int, dict], None]) -> None:
+             on_done: Callable[[int, object], None]) -> None:
     """Keep at most ``in_flight`` shards submitted; hand each finished one to ``on_done`` and
     drop every reference to it, so the driver's memory does not grow with the dataset."""
     queue = list(reversed(todo))
@@ -223,7 +252,7 @@ def _bounded(todo: list[int], in_flight: int, submit, result, wait_some,
 
 
 def _run_ray(plan: Plan, address: str | None, workers: int | None,
-             on_done: Callable[[int, dict], None]) -> None:
+             on_done: Callable[[int], None]) -> None:
     try:
         import ray
     except ImportError:
@@ -238,9 +267,15 @@ def _run_ray(plan: Plan, address: str | None, workers: int | None,
         task = ray.remote(num_cpus=1)(compute_shard)
         cfg_dict = ray.put(plan.cfg.to_dict())
         in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", workers or 1)))
+        sdir, digest = shard_dir(plan.out), plan.cfg.digest()
+
+        def write(k: int, arrays: dict) -> None:
+            write_shard(sdir / shard_name(k), arrays, digest, *plan.bounds[k])
+            on_done(k)
+
         _bounded(plan.todo, in_flight,
                  lambda k: task.remote(cfg_dict, *plan.bounds[k], plan.samples), ray.get,
-                 lambda pending: ray.wait(pending, num_returns=1)[0], on_done)
+                 lambda pending: ray.wait(pending, num_returns=1)[0], write)
     finally:
         if started:
             ray.shutdown()
@@ -282,9 +317,8 @@ def generate(cfg: AugmentConfig, out: str | Path, workers: int | None = None,
         bar = _progress(cfg.n_rolls, done_before, progress)
         t0 = time.perf_counter()
 
-        def on_done(k: int, arrays: dict) -> None:
+        def on_done(k: int) -> None:
             s, e = bounds[k]
-            write_shard(sdir / shard_name(k), arrays, digest, s, e)
             bar.update(e - s)
 
         try:
