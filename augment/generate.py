@@ -1,10 +1,13 @@
 """The augmentation generator: rolls from (seed, index), written as shards, joined as one file.
 
-Workers (a local process pool, or Ray tasks) compute shards of consecutive roll indices and
-return their arrays; the driver writes each shard to ``<out>.shards/`` under a temporary name
-and renames it into place, so a crash (SIGKILL included) never leaves a half-written shard.
-``<out>`` itself is a small HDF5 file of virtual datasets over all shards, written before the
-first shard and again at the end; rerunning the same command skips the finished shards.
+Local workers (a process pool) simulate a shard of consecutive roll indices and write it roll by
+roll; Ray tasks return their shard's arrays and the driver writes them (a cluster's workers need
+not share the driver's disk). Either way a shard is written under a temporary name in
+``<out>.shards/``, fsynced and renamed into place, so a crash (SIGKILL included) never leaves a
+half-written shard. ``<out>`` itself is a small HDF5 file of virtual datasets over all shards,
+written before the first shard and again at the end; rerunning the same command skips the
+finished shards. At most two shards per worker are in flight, so memory stays flat in the
+number of rolls.
 """
 
 from __future__ import annotations
