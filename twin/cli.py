@@ -230,7 +230,8 @@ def cmd_augment(args: argparse.Namespace) -> int:
     else:
         print(f"{summary['out']}: {summary['rolls']} rolls ({summary['generated']} generated, "
               f"{summary['resumed']} already there) in {summary['seconds']} s "
-              f"with {summary['workers']} {summary['backend']} workers")
+              f"with {summary['workers']} {summary['backend']} "
+              f"worker{'s' if summary['workers'] != 1 else ''}")
     return 0
 
 
