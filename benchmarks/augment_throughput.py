@@ -4,12 +4,16 @@ with 1 and 2 local workers, and the scaling efficiency between them, in one run.
     python benchmarks/augment_throughput.py [--per-class 24] [--workers 1 2]
 
 Targets (issue 4): >= 5,000 Table I rolls per hour on 2 cores; scaling 1 -> 2 workers >= 90 %.
+The machine's own ceiling is measured too: the same rolls in two independent plain processes at
+once against one alone (no pool, no files), so the generator's scaling can be read against it.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -17,6 +21,28 @@ from pathlib import Path
 from augment.config import build_config
 from augment.dataset import max_samples
 from augment.generate import generate, simulate_roll
+
+_PLAIN = """
+import sys, time
+from augment.config import build_config
+from augment.dataset import max_samples
+from augment.generate import simulate_roll
+cfg = build_config(per_class=int(sys.argv[1]), seed=123)
+s = max_samples()
+simulate_roll(cfg, 0, s)
+t0 = time.perf_counter()
+for i in range(int(sys.argv[2]), int(sys.argv[3])):
+    simulate_roll(cfg, i, s)
+print(time.perf_counter() - t0)
+"""
+
+
+def plain_processes(per_class: int, k: int, parallel: int) -> float:
+    """Wall time of ``parallel`` independent processes each simulating k rolls (slowest one)."""
+    procs = [subprocess.Popen([sys.executable, "-c", _PLAIN, str(per_class), str(j * k),
+                               str((j + 1) * k)], stdout=subprocess.PIPE,
+                              stderr=subprocess.DEVNULL, text=True) for j in range(parallel)]
+    return max(float(p.communicate()[0].strip().splitlines()[-1]) for p in procs)
 
 
 def main() -> None:
@@ -45,6 +71,10 @@ def main() -> None:
             result[f"seconds_{w}_workers"] = s["seconds"]
     if 1 in rates and 2 in rates:
         result["scaling_efficiency_1_to_2"] = round(rates[2] / (2 * rates[1]), 3)
+        k = max(1, min(8, cfg.n_rolls // 2))
+        alone = plain_processes(args.per_class, k, 1)
+        both = plain_processes(args.per_class, k, 2)
+        result["machine_ceiling_1_to_2"] = round(alone / both, 3)
     result["target_rolls_per_hour"] = 5000
     print(json.dumps(result))
 
