@@ -211,6 +211,15 @@ def config_from_toml(path: str | Path) -> dict[str, Any]:
     extra = set(data) - _TOML_KEYS
     if extra:
         raise ConfigError(f"config file {path}: unknown keys {sorted(extra)}")
+    try:
+        return _convert(data)
+    except (TypeError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise ConfigError(f"config file {path}: {e}") from None
+        raise ConfigError(f"config file {path}: a value has the wrong type ({e})") from None
+
+
+def _convert(data: dict[str, Any]) -> dict[str, Any]:
     kw: dict[str, Any] = {}
     for k, v in data.items():
         if k == "x_range_mm":
@@ -222,7 +231,13 @@ def config_from_toml(path: str | Path) -> dict[str, Any]:
                 raise ConfigError("custom_objects must be an array of tables")
             kw["custom_objects"] = tuple(_custom_object(c) for c in v)
         elif k == "objects":
+            if not isinstance(v, list):
+                raise ConfigError("objects must be a list of names")
             kw["objects"] = tuple(str(x) for x in v)
+        elif k == "random_angle":
+            if not isinstance(v, bool):
+                raise ConfigError("random_angle must be true or false")
+            kw[k] = v
         elif k in ("object_friction", "strip_friction", "rubber_friction", "mass_scale",
                    "push_torque_nm", "noise_pa"):
             kw[k] = Range.of(v, k)

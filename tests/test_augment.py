@@ -204,3 +204,13 @@ def test_cli_rejects_bad_augment_input(tmp_path):
         assert res.returncode == 2, args
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("body", ['x_range_mm = "a"', "objects = 5", "random_angle = 3",
+                                  'per_class = "x"', "seed = -2", "noise_pa = [5, 1]",
+                                  '[[custom_objects]]\nname = "p"\nsides = "many"'])
+def test_bad_config_values_are_one_clear_error(body, tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(body + "\n")
+    with pytest.raises(ConfigError):
+        build_config(str(cfg))
