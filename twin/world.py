@@ -83,7 +83,7 @@ class SimWorld:
         self.params = params or PhysicsParams()
         self.dt = 1.0 / self.params.physics_hz
         self.steps = 0
-        self._cid = pb.connect(pb.DIRECT)
+        self._cid = _acquire_client()
         try:
             self._build(x0_m, angle0_rad, palm_width_m)
         except Exception:
@@ -276,11 +276,17 @@ class SimWorld:
         return self._cid
 
     def close(self) -> None:
+        """Release the physics client: kept for the next world of this process (connecting
+        costs ~19 ms here, more than loading both URDFs; every parameter is set again on build,
+        and resetSimulation clears the rest)."""
         if self._cid is not None and self._cid >= 0:
-            try:
-                pb.disconnect(physicsClientId=self._cid)
-            except pb.error:
-                pass
+            if len(_IDLE_CLIENTS) < 4 and pb.isConnected(physicsClientId=self._cid):
+                _IDLE_CLIENTS.append(self._cid)
+            else:
+                try:
+                    pb.disconnect(physicsClientId=self._cid)
+                except pb.error:
+                    pass
             self._cid = -1
 
     def __enter__(self) -> SimWorld:
@@ -288,6 +294,18 @@ class SimWorld:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+#: DIRECT clients of closed worlds, reused by the next world of this process.
+_IDLE_CLIENTS: list[int] = []
+
+
+def _acquire_client() -> int:
+    while _IDLE_CLIENTS:
+        cid = _IDLE_CLIENTS.pop()
+        if pb.isConnected(physicsClientId=cid):
+            return cid
+    return pb.connect(pb.DIRECT)
 
 
 def _or(x: float | None, default: float) -> float:
