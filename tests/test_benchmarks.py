@@ -17,6 +17,7 @@ SMOKE = {
     "solver_iterations.py": ["--iterations", "150", "--objects", "cylinder"],
     "augment_throughput.py": ["--per-class", "1", "--workers", "1", "--shard-size", "3"],
     "augment_memory.py": ["--small", "3", "--large", "6", "--workers", "1"],
+    "world_choices.py": [],
 }
 
 

@@ -276,9 +276,9 @@ class SimWorld:
         return self._cid
 
     def close(self) -> None:
-        """Release the physics client: kept for the next world of this process (connecting
-        costs ~19 ms here, more than loading both URDFs; every parameter is set again on build,
-        and resetSimulation clears the rest)."""
+        """Release the physics client: kept for the next world of this process. Connecting
+        costs ~16 ms here, four times loading both URDFs (benchmarks/world_choices.py); every
+        parameter is set again on build, and resetSimulation clears the rest."""
         if self._cid is not None and self._cid >= 0:
             if len(_IDLE_CLIENTS) < 4 and pb.isConnected(physicsClientId=self._cid):
                 _IDLE_CLIENTS.append(self._cid)
