@@ -73,6 +73,27 @@ class Range:
         raise ConfigError(f"{name} must be a number or [low, high], got {value!r}")
 
 
+def _fixed(name: str) -> Range:
+    """The simulation's default for a sampled parameter, as a constant range."""
+    from dataclasses import fields as dc_fields
+
+    if name == "object_friction":
+        value = next(f.default for f in dc_fields(PrismSpec) if f.name == "friction")
+    elif name in ("strip_friction", "rubber_friction"):
+        from urdf.spec import DEFAULT_GRIPPER
+
+        value = getattr(DEFAULT_GRIPPER, name)
+    elif name == "push_torque_nm":
+        from twin.procedure import TABLE_I
+
+        value = TABLE_I.push_torque_nm
+    else:
+        from twin.sensor import BarometerParams
+
+        value = BarometerParams().noise_pa
+    return Range(float(value), float(value))
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     """One dataset's generator settings; with (seed, index) it fixes every roll."""
@@ -84,12 +105,14 @@ class AugmentConfig:
     palm: str = "dynamic"
     x_range_m: float = 0.020  # paper III-C: within 20 mm centred on the array midpoint
     random_angle: bool = True  # paper III-C: "at a random angle"
-    object_friction: Range = field(default_factory=lambda: Range(1.0, 1.0))
-    strip_friction: Range = field(default_factory=lambda: Range(1.2, 1.2))
-    rubber_friction: Range = field(default_factory=lambda: Range(1.5, 1.5))
+    # Defaults: the simulation's own values, from their one source each (urdf.spec for the
+    # surfaces, Table I for the pushing torque, the sensor model for the noise).
+    object_friction: Range = field(default_factory=lambda: _fixed("object_friction"))
+    strip_friction: Range = field(default_factory=lambda: _fixed("strip_friction"))
+    rubber_friction: Range = field(default_factory=lambda: _fixed("rubber_friction"))
     mass_scale: Range = field(default_factory=lambda: Range(1.0, 1.0))
-    push_torque_nm: Range = field(default_factory=lambda: Range(0.10, 0.10))
-    noise_pa: Range = field(default_factory=lambda: Range(5.0, 5.0))
+    push_torque_nm: Range = field(default_factory=lambda: _fixed("push_torque_nm"))
+    noise_pa: Range = field(default_factory=lambda: _fixed("noise_pa"))
     taxel_gain_spread: float = 0.0
     taxel_offset_sd_pa: float = 0.0
     hole_offset_tolerance_m: float = 0.0
@@ -273,7 +296,25 @@ class RollSample:
     label: int
     prism: PrismSpec
     values: dict[str, float]
-    sensor_seed: np.random.SeedSequence
+    sensor_seed: np.random.SeedSequence  # the sensor-unit variation stream
+    seed: int = 0
+
+    def roll_config(self, cfg: AugmentConfig):
+        """The :class:`twin.roll.RollConfig` of this roll (``etroll roll --seed S --index I``
+        with the same settings builds the same one)."""
+        from twin.roll import RollConfig
+        from twin.world import PhysicsParams
+
+        v = self.values
+        physics = PhysicsParams(object_friction=v["object_friction"],
+                                strip_friction=v["strip_friction"],
+                                rubber_friction=v["rubber_friction"],
+                                object_mass_scale=v["mass_scale"])
+        builtin = ALL_OBJECTS.get(self.prism.name) == self.prism
+        return RollConfig(object_name=self.prism.name, x0_m=v["x0_m"],
+                          angle0_rad=v["angle0_rad"], palm=cfg.palm, seed=cfg.seed,
+                          index=self.index, physics=physics, push_torque_nm=v["push_torque_nm"],
+                          custom_object=None if builtin else self.prism)
 
 
 def sample_roll(cfg: AugmentConfig, index: int) -> RollSample:
@@ -284,14 +325,15 @@ def sample_roll(cfg: AugmentConfig, index: int) -> RollSample:
     classes = cfg.classes
     label = index % len(classes)
     prism = classes[label]
-    ss = np.random.SeedSequence([cfg.seed, index])
-    physics_ss, sensor_ss = ss.spawn(2)
-    rng = np.random.default_rng(physics_ss)
-    period = 2 * math.pi if prism.is_cylinder else 2 * math.pi / prism.sides
-    x_u, angle_u = rng.random(), rng.random()  # always drawn: toggling one shifts nothing
+    from twin.procedure import draw_initial_pose
+    from twin.seeds import roll_streams
+
+    pose_ss, sensor_ss, _noise = roll_streams(cfg.seed, index)
+    rng = np.random.default_rng(pose_ss)
+    x0, angle0 = draw_initial_pose(prism, rng, cfg.x_range_m, cfg.random_angle)
     v = {
-        "x0_m": (x_u - 0.5) * cfg.x_range_m,
-        "angle0_rad": angle_u * period if cfg.random_angle else 0.0,
+        "x0_m": x0,
+        "angle0_rad": angle0,
         "object_friction": cfg.object_friction.draw(rng),
         "strip_friction": cfg.strip_friction.draw(rng),
         "rubber_friction": cfg.rubber_friction.draw(rng),
@@ -299,4 +341,5 @@ def sample_roll(cfg: AugmentConfig, index: int) -> RollSample:
         "push_torque_nm": cfg.push_torque_nm.draw(rng),
         "noise_pa": cfg.noise_pa.draw(rng),
     }
-    return RollSample(index=index, label=label, prism=prism, values=v, sensor_seed=sensor_ss)
+    return RollSample(index=index, label=label, prism=prism, values=v, sensor_seed=sensor_ss,
+                      seed=cfg.seed)

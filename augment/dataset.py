@@ -121,8 +121,8 @@ def _path(f: Field) -> str:
 
 def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool) -> None:
     """(Re)write the master file of virtual datasets over every shard, atomically."""
-    from twin import __version__
-    from twin.io import write_atomically
+    from common import __version__
+    from common.files import write_hdf5_atomically
     from twin.procedure import TABLE_I
     from twin.taxels import unit
 
@@ -163,7 +163,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool) 
         g["intercept"].attrs["unit"] = "Pa"
         g.attrs["masses_kg"] = np.asarray(cal.masses_kg)
 
-    write_atomically(out, fill)
+    write_hdf5_atomically(out, fill)
 
 
 # ------------------------------------------------------------------ reading

@@ -48,24 +48,19 @@ class GeneratorError(RuntimeError):
 
 # ------------------------------------------------------------------ one roll, one shard
 def simulate_roll(cfg: AugmentConfig, index: int, samples: int) -> dict[str, np.ndarray]:
-    """Roll ``index`` of the dataset: every array padded to ``samples`` rows."""
+    """Roll ``index`` of the dataset: every array padded to ``samples`` rows. The roll runs and
+    is sensed by the same functions as ``etroll roll`` (twin.roll.run_roll, twin.taxels.
+    sense_roll), from the same random streams (twin.seeds.roll_streams)."""
     from twin.procedure import ProcedureError
-    from twin.roll import RollConfig, run_roll
-    from twin.taxels import roll_line_loads, sense, unit
-    from twin.world import PhysicsParams
+    from twin.roll import run_roll
+    from twin.taxels import sense_roll, unit
 
     s = sample_roll(cfg, index)
     v = s.values
-    physics = PhysicsParams(object_friction=v["object_friction"],
-                            strip_friction=v["strip_friction"],
-                            rubber_friction=v["rubber_friction"], object_mass_scale=v["mass_scale"])
-    rc = RollConfig(object_name=s.prism.name, x0_m=v["x0_m"], angle0_rad=v["angle0_rad"],
-                    palm=cfg.palm, seed=index, physics=physics, push_torque_nm=v["push_torque_nm"],
-                    custom_object=s.prism if s.prism.name not in _builtin() else None)
     base, calibration = unit()
-    sensor_rng = np.random.default_rng(s.sensor_seed)
-    array = base.varied(sensor_rng, cfg.taxel_gain_spread, cfg.taxel_offset_sd_pa,
-                        cfg.hole_offset_tolerance_m, noise_pa=v["noise_pa"])
+    array = base.varied(np.random.default_rng(s.sensor_seed), cfg.taxel_gain_spread,
+                        cfg.taxel_offset_sd_pa, cfg.hole_offset_tolerance_m,
+                        noise_pa=v["noise_pa"])
     out = empty_roll(samples, array.holes_m.size)
     out["label"] = np.int16(s.label)
     for name, _ in SAMPLED:
@@ -74,13 +69,11 @@ def simulate_roll(cfg: AugmentConfig, index: int, samples: int) -> dict[str, np.
     out["taxel_baseline_pa"] = array.baselines_pa
     out["taxel_hole_m"] = array.holes_m
     try:
-        roll = run_roll(rc)
+        roll = run_roll(s.roll_config(cfg))
     except ProcedureError:
         out["status"] = np.int8(STATUS_FAILED)
         return out
-    grid, q = roll_line_loads(roll, array.params)
-    ext = (-array.params.strip_width_m / 2, array.params.strip_width_m / 2)
-    tr = sense(q, grid, ext, array, calibration, sensor_rng, roll.rate_hz)
+    tr = sense_roll(roll, array, calibration)
     n = min(roll.samples, samples)
     out["status"] = np.int8(STATUS_OK if roll.samples <= samples else STATUS_TRUNCATED)
     out["length"] = np.int32(n)
@@ -123,7 +116,7 @@ def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
                   rows: Callable[[], Iterator[dict[str, np.ndarray]]]) -> None:
     """Write a shard roll by roll (memory: one roll, whatever the shard size) under a
     temporary name, fsync, rename into place."""
-    from twin.io import write_atomically
+    from common.files import write_hdf5_atomically
 
     def fill(f: h5py.File) -> None:
         f.attrs["format"] = SHARD_FORMAT
@@ -146,7 +139,7 @@ def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
                 ds[j] = row[name]
         f.attrs["complete"] = True
 
-    write_atomically(path, fill)
+    write_hdf5_atomically(path, fill)
 
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: int,

@@ -25,7 +25,7 @@ def peak_rss_mb(n_rolls: int, workers: int, out: Path) -> tuple[float, float]:
     code = ("import resource, subprocess, sys; "
             "subprocess.run(sys.argv[1:], check=True); "
             "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-    res = subprocess.run([sys.executable, "-c", code, sys.executable, "-m", "twin.cli",
+    res = subprocess.run([sys.executable, "-c", code, sys.executable, "-m", "etroll",
                           "augment", "--per-class", str(per_class), "--workers", str(workers),
                           "--out", str(out), "--no-progress"], capture_output=True, text=True,
                          check=True)

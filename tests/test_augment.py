@@ -84,7 +84,7 @@ def test_one_index_alone_reproduces_its_row(one_worker):
 
 def test_resume_after_sigkill_equals_uninterrupted(one_worker, tmp_path):
     out = tmp_path / "d.h5"
-    cmd = [sys.executable, "-m", "twin.cli", "augment", "--per-class", "2", "--seed", "11",
+    cmd = [sys.executable, "-m", "etroll", "augment", "--per-class", "2", "--seed", "11",
            "--workers", "1", "--shard-size", "2", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sdir = shard_dir(out)
@@ -106,7 +106,7 @@ def test_resume_after_sigkill_equals_uninterrupted(one_worker, tmp_path):
 def test_second_generator_is_refused(tmp_path):
     out = tmp_path / "d.h5"
     with exclusive(out):
-        res = subprocess.run([sys.executable, "-m", "twin.cli", "augment", "--per-class", "1",
+        res = subprocess.run([sys.executable, "-m", "etroll", "augment", "--per-class", "1",
                               "--out", str(out), "--no-progress"], capture_output=True,
                              text=True, timeout=120)
     assert res.returncode == 2
@@ -141,7 +141,7 @@ def test_corrupted_and_foreign_files_are_reported(one_worker, tmp_path):
     junk = tmp_path / "junk.h5"
     junk.write_bytes(b"not hdf5 at all")
     assert "not an HDF5 file" in check(junk)[0]
-    res = subprocess.run([sys.executable, "-m", "twin.cli", "dataset", "check", str(junk)],
+    res = subprocess.run([sys.executable, "-m", "etroll", "dataset", "check", str(junk)],
                          capture_output=True, text=True)
     assert res.returncode == 1 and "not an HDF5 file" in res.stderr
 
@@ -198,7 +198,7 @@ def test_ray_backend_matches_local(tmp_path, one_worker):
 def test_cli_rejects_bad_augment_input(tmp_path):
     for args in (["--per-class", "0"], ["--objects", "sphere"], ["--workers", "-2"],
                  ["--config", str(tmp_path / "none.toml")], ["--out", str(tmp_path)]):
-        res = subprocess.run([sys.executable, "-m", "twin.cli", "augment", *args,
+        res = subprocess.run([sys.executable, "-m", "etroll", "augment", *args,
                               "--no-progress"], capture_output=True, text=True, timeout=120,
                              cwd=tmp_path)
         assert res.returncode == 2, args

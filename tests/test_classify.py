@@ -11,8 +11,8 @@ import pytest
 
 from augment.config import build_config
 from augment.generate import generate
+from etroll.cli import main
 from learn.data import load_traces
-from twin.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +68,6 @@ def test_predict_a_single_roll_file(small_dataset, tmp_path, capsys):
 ])
 def test_bad_input(args, small_dataset):
     args = [a.format(ds=small_dataset) for a in args]
-    res = subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "etroll", *args], capture_output=True,
                          text=True, timeout=300)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr

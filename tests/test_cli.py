@@ -9,11 +9,11 @@ import sys
 
 import pytest
 
-from twin.cli import main
+from etroll.cli import main
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "etroll", *args], capture_output=True, text=True,
                           timeout=300)
 
 

@@ -20,50 +20,14 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 
 import h5py
 
+from common.files import write_hdf5_atomically
+
 ROLL_FORMAT = "etroll-roll"
 ROLL_FORMAT_VERSION = 1
-
-
-def check_writable(path: str | os.PathLike[str]) -> Path:
-    """Raise ``OSError`` with a clear message unless ``path`` can be created or replaced."""
-    p = Path(path)
-    parent = p.parent if str(p.parent) else Path(".")
-    if p.is_dir():
-        raise OSError(f"{p} is a directory")
-    if not parent.is_dir():
-        raise OSError(f"directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise OSError(f"directory {parent} is not writable")
-    if p.exists() and not os.access(p, os.W_OK):
-        raise OSError(f"{p} is not writable")
-    return p
-
-
-def write_atomically(path: str | os.PathLike[str], fill: Callable[[h5py.File], None]) -> Path:
-    """Create an HDF5 file at ``path`` through ``fill(file)``: written to a temporary file in
-    the same directory and renamed into place, so a crash never leaves a half-written file."""
-    p = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            fill(f)
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)  # the data are on disk before the name points at them
-        finally:
-            os.close(fd)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
 
 
 def _ds(f: h5py.Group, name: str, data, unit: str, doc: str = "") -> None:
@@ -73,9 +37,10 @@ def _ds(f: h5py.Group, name: str, data, unit: str, doc: str = "") -> None:
         d.attrs["doc"] = doc
 
 
-def save_roll(roll, path: str | os.PathLike[str], taxels: dict | None = None) -> Path:
-    """Write a :class:`twin.roll.Roll` (and optional sensor traces) to ``path``."""
-    from twin import __version__
+def save_roll(roll, path: str | os.PathLike[str], taxels=None, force: bool = True) -> Path:
+    """Write a :class:`twin.roll.Roll` (and its :class:`twin.taxels.TaxelTraces`, if given) to
+    ``path``, atomically; ``force=False`` refuses an existing file."""
+    from common import __version__
 
     def fill(f: h5py.File) -> None:
         f.attrs["format"] = ROLL_FORMAT
@@ -96,12 +61,12 @@ def save_roll(roll, path: str | os.PathLike[str], taxels: dict | None = None) ->
         _ds(f, "strip_contacts", roll.strip_contacts, "m, m, N",
             "along, across (strip frame), normal force; zero-force rows are padding")
         _ds(f, "pad_contacts", roll.pad_contacts, "m, m, N")
-        if taxels:
+        if taxels is not None:
             g = f.create_group("taxels")
-            for name, (data, unit, doc) in taxels.items():
+            for name, (data, unit, doc) in taxels.as_file_dict().items():
                 _ds(g, name, data, unit, doc)
 
-    return write_atomically(path, fill)
+    return write_hdf5_atomically(path, fill, force=force)
 
 
 def read_roll_file(path: str | os.PathLike[str]) -> dict:

@@ -10,6 +10,18 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+
+def save_figure(fig, path: str | os.PathLike[str], dpi: int = 110, force: bool = True) -> None:
+    """Save a matplotlib figure atomically as PNG (a regular file only; see common.files) and
+    close it."""
+    from common.files import write_atomically
+
+    try:
+        write_atomically(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"), force=force)
+    finally:
+        plt.close(fig)
+
+
 #: Paper Fig. 10: line plots "between 18 and 32 seconds".
 FIG10_WINDOW_S = (18.0, 32.0)
 
@@ -22,7 +34,7 @@ def pick_channels(traces, window: slice, count: int = 2) -> list[int]:
 
 
 def fig10(roll, traces, path: str | os.PathLike[str], window_s: tuple[float, float] | None = None,
-          channels: list[int] | None = None) -> list[int]:
+          channels: list[int] | None = None, force: bool = True) -> list[int]:
     """Temporal heatmap of the ten used channels and line plots of two of them, over the same
     time window (default 18-32 s, as the paper's Fig. 10). Returns the plotted channels
     (0-based)."""
@@ -53,13 +65,12 @@ def fig10(roll, traces, path: str | os.PathLike[str], window_s: tuple[float, flo
                  f"{np.degrees(s.angle0_rad):.0f} deg, {s.palm} palm (moving average 20)",
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, force=force)
     return channels
 
 
 def frames_figure(images: list[tuple[str, np.ndarray]], path: str | os.PathLike[str],
-                  columns: int = 5) -> None:
+                  columns: int = 5, force: bool = True) -> None:
     """Lay out rendered frames (title, RGB image) in a grid and save it."""
     rows = (len(images) + columns - 1) // columns
     fig, axes = plt.subplots(rows, columns, figsize=(3 * columns, 2.6 * rows), squeeze=False)
@@ -69,5 +80,4 @@ def frames_figure(images: list[tuple[str, np.ndarray]], path: str | os.PathLike[
         ax.imshow(img)
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path, dpi=80, force=force)

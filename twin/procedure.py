@@ -71,6 +71,22 @@ TABLE_I = Procedure(phases=(
 PALM_STUDY = Procedure(phases=TABLE_I.phases[:2])
 
 
+#: Paper III-C: objects placed "randomly within a range of 20 millimeters centered at the sensor
+#: array's midpoint, and at a random angle".
+INITIAL_RANGE_M = 0.020
+
+
+def draw_initial_pose(obj, rng, range_m: float = INITIAL_RANGE_M, random_angle: bool = True
+                      ) -> tuple[float, float]:
+    """Table I step 1 as the paper varied it (III-C): (x0_m, angle0_rad) for a
+    :class:`urdf.spec.PrismSpec`, x0 uniform in +-range/2 about the array midpoint, the angle
+    uniform over the prism's symmetry period. Always two draws from ``rng``, so the draws after
+    them do not depend on ``random_angle``."""
+    period = 2 * math.pi if obj.is_cylinder else 2 * math.pi / obj.sides
+    x_u, angle_u = rng.random(), rng.random()
+    return float((x_u - 0.5) * range_m), float(angle_u * period) if random_angle else 0.0
+
+
 class ProcedureError(RuntimeError):
     """The procedure could not finish (a phase timed out: the object jammed or was lost)."""
 

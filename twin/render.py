@@ -24,22 +24,27 @@ def snapshot(world: SimWorld, width: int = 320, height: int = 240,
     return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
 
 
-def roll_frames(config, times_s: list[float], width: int = 320, height: int = 240
-                ) -> list[tuple[float, np.ndarray]]:
-    """Run the Table I roll of ``config`` and render the hand at the requested times."""
-    from twin.controllers import make_palm_controller
-    from twin.procedure import TABLE_I, run_procedure
+def roll_frames(config, times_s: list[float], width: int = 320, height: int = 240,
+                procedure=None) -> list[tuple[float, np.ndarray]]:
+    """Run the roll of ``config`` through :func:`twin.roll.run_roll` (the same code path and
+    settings as ``etroll roll``; rendering does not change the roll) and render the hand at the
+    requested times; times past the end show the final pose."""
+    from twin.procedure import TABLE_I
+    from twin.roll import run_roll
 
-    config.validate()
     wanted = sorted(times_s)
     frames: list[tuple[float, np.ndarray]] = []
-    with SimWorld(config.prism, x0_m=config.x0_m, angle0_rad=config.angle0_rad,
-                  params=config.physics) as world:
-        def hook(k: int, state, phase: int) -> None:
-            while len(frames) < len(wanted) and state.time_s >= wanted[len(frames)] - 1e-9:
-                frames.append((state.time_s, snapshot(world, width, height, distance_m=0.25)))
 
-        run_procedure(world, TABLE_I, make_palm_controller(config.palm), on_sample=hook)
-        while len(frames) < len(wanted):  # times past the end: the final pose
-            frames.append((world.time_s, snapshot(world, width, height, distance_m=0.25)))
+    def render(world: SimWorld) -> np.ndarray:
+        return snapshot(world, width, height, distance_m=0.25)
+
+    def on_tick(world: SimWorld, k: int, state, phase: int) -> None:
+        while len(frames) < len(wanted) and state.time_s >= wanted[len(frames)] - 1e-9:
+            frames.append((state.time_s, render(world)))
+
+    def on_finish(world: SimWorld) -> None:
+        while len(frames) < len(wanted):
+            frames.append((world.time_s, render(world)))
+
+    run_roll(config, procedure or TABLE_I, on_tick=on_tick, on_finish=on_finish)
     return frames

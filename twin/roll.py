@@ -7,6 +7,7 @@ steps in between run bare), so a 33 s roll costs little more than its stepping.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -15,7 +16,8 @@ from scipy.integrate import cumulative_trapezoid
 from twin.controllers import FixedPalm, PalmController, make_palm_controller
 from twin.geometry import surface_frames
 from twin.gripper import Finger, GripperState
-from twin.procedure import TABLE_I, Procedure, run_procedure
+from twin.procedure import INITIAL_RANGE_M, TABLE_I, Procedure, draw_initial_pose, run_procedure
+from twin.seeds import roll_streams
 from twin.world import MAX_CONTACTS, PhysicsParams, SimWorld
 from urdf.spec import DEFAULT_GRIPPER, GripperSpec, PrismSpec, resolve_object
 
@@ -30,6 +32,7 @@ class RollConfig:
     palm: str = "dynamic"  # dynamic (eq. 5), fixed, proportional
     fixed_width_m: float = 0.0685  # for palm="fixed" (paper Fig. 2)
     seed: int = 0
+    index: int = 0  # roll index within the seed (a dataset's roll number): see roll_streams
     physics: PhysicsParams = field(default_factory=PhysicsParams)
     push_torque_nm: float | None = None  # None: the procedure's (Table I default)
     custom_object: PrismSpec | None = None  # a user-supplied prism instead of object_name
@@ -41,8 +44,8 @@ class RollConfig:
     def validate(self, gripper: GripperSpec = DEFAULT_GRIPPER) -> None:
         obj = self.prism
         make_palm_controller(self.palm)
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if self.seed < 0 or self.index < 0:
+            raise ValueError(f"seed and index must be >= 0, got {self.seed}, {self.index}")
         # the object must start wholly on the taxel strip
         mid = gripper.taxels.midpoint_along_finger_m
         lo = gripper.strip_start_m - mid + obj.circumradius_m
@@ -157,6 +160,7 @@ class Roll:
             "object": self.config.object_name,
             "palm": self.config.palm,
             "seed": self.config.seed,
+            "index": self.config.index,
             "x0_mm": self.config.x0_m * 1e3,
             "angle0_deg": math.degrees(self.config.angle0_rad),
             "duration_s": round(self.duration_s, 3),
@@ -176,19 +180,12 @@ class Roll:
         return asdict(self.config)
 
 
-#: Paper III-C: objects placed "randomly within a range of 20 millimeters centered at the sensor
-#: array's midpoint, and at a random angle".
-INITIAL_RANGE_M = 0.020
-
-
-def initial_pose(object_name: str | PrismSpec, seed: int,
-                 range_m: float = INITIAL_RANGE_M) -> tuple[float, float]:
-    """The paper's random initial pose from a seed: (x0_m, angle0_rad), x0 uniform in
-    +-range/2 about the array midpoint, the angle uniform over the prism's symmetry period."""
-    obj = resolve_object(object_name)
-    rng = np.random.default_rng([seed, 0])  # stream 0 of this seed: the initial pose
-    period = 2 * math.pi if obj.is_cylinder else 2 * math.pi / obj.sides
-    return float(rng.uniform(-range_m / 2, range_m / 2)), float(rng.uniform(0.0, period))
+def initial_pose(object_name: str | PrismSpec, seed: int, index: int = 0,
+                 range_m: float = INITIAL_RANGE_M, random_angle: bool = True
+                 ) -> tuple[float, float]:
+    """The initial pose of roll ``index`` of ``seed``: the first draws of its pose stream."""
+    rng = np.random.default_rng(roll_streams(seed, index)[0])
+    return draw_initial_pose(resolve_object(object_name), rng, range_m, random_angle)
 
 
 class _Recorder:
@@ -250,9 +247,16 @@ class _Recorder:
         return out
 
 
+#: A frame hook: ``hook(world, k, state, phase_index)`` after the k-th 45 Hz sample is
+#: recorded. It may look at the world (render it, read contacts) but must not change it.
+FrameHook = Callable[[SimWorld, int, GripperState, int], None]
+
+
 def run_roll(config: RollConfig, procedure: Procedure = TABLE_I,
-             palm: PalmController | None = None) -> Roll:
-    """Simulate one roll of ``config`` through ``procedure`` and return its record."""
+             palm: PalmController | None = None, on_tick: FrameHook | None = None,
+             on_finish: Callable[[SimWorld], None] | None = None) -> Roll:
+    """Simulate one roll of ``config`` through ``procedure`` and return its record: the one
+    function that builds and runs a roll, for ``etroll roll``, ``snapshot`` and ``augment``."""
     config.validate()
     if palm is None:
         palm = make_palm_controller(config.palm, config.fixed_width_m)
@@ -262,7 +266,15 @@ def run_roll(config: RollConfig, procedure: Procedure = TABLE_I,
     with SimWorld(config.prism, x0_m=config.x0_m, angle0_rad=config.angle0_rad,
                   palm_width_m=width, params=config.physics) as world:
         rec = _Recorder(world)
-        run_procedure(world, procedure, palm, on_sample=rec)
+        if on_tick is None:
+            hook = rec
+        else:
+            def hook(k: int, state: GripperState, phase: int) -> None:
+                rec(k, state, phase)
+                on_tick(world, k, state, phase)
+        run_procedure(world, procedure, palm, on_sample=hook)
+        if on_finish is not None:
+            on_finish(world)
         mass = world.object_mass_kg
         spec = world.spec
     a = rec.arrays(spec)

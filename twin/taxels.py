@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from twin.geometry import surface_frames
 from twin.gripper import Finger
+from twin.seeds import roll_streams
 from twin.sensor import (
     BarometerArray,
     BarometerParams,
@@ -136,14 +137,18 @@ def across_extent(object_y_m: float, object_length_m: float, strip_width_m: floa
 
 def sense_roll(roll, array: BarometerArray | None = None, calibration: Calibration | None = None,
                relaxation: bool = True, noise: bool = True) -> TaxelTraces:
-    """Taxel traces for a :class:`twin.roll.Roll`, noise seeded by the roll's seed."""
+    """The one way a roll is sensed (``etroll roll``, the generator, snapshots): stage 0 from the
+    roll's physics and pose, then stages 1-7 with ``array`` (default: the project's unit) and
+    the noise stream of the roll's (seed, index) (:func:`twin.roll.roll_streams`)."""
     if array is None or calibration is None:
         array, calibration = unit()
     obj = roll.config.prism
     ext = np.array([across_extent(float(y), obj.height_m, array.params.strip_width_m)
                     for y in roll.object_pos_m[:, 1]])
     grid, q = roll_line_loads(roll, array.params)
-    rng = np.random.default_rng([roll.config.seed, 1]) if noise else None
+    rng = None
+    if noise:
+        rng = np.random.default_rng(roll_streams(roll.config.seed, roll.config.index)[2])
     return sense(q, grid, ext, array, calibration, rng, roll.rate_hz, relaxation=relaxation,
                  with_drift=noise)
 

@@ -20,7 +20,6 @@ with quiet_fds():  # pybullet prints its build time when imported
 
 import urdf
 from twin.gripper import Finger, GripperState
-from urdf.build import object_urdf_path
 from urdf.spec import DEFAULT_GRIPPER, GripperSpec, PrismSpec, resolve_object
 
 #: Most contact points PyBullet reports for one convex pair (its manifold holds four); we keep
@@ -135,7 +134,7 @@ class SimWorld:
         # centred between the two finger surfaces
         cx = -(xs[0] + xs[1]) / 2
         cz = g.palm_height_m + g.taxels.midpoint_along_finger_m + x0_m
-        self.body = pb.loadURDF(str(object_urdf_path(self.obj)), basePosition=(cx, 0, cz),
+        self.body = pb.loadURDF(str(urdf.object_urdf_path(self.obj)), basePosition=(cx, 0, cz),
                                 baseOrientation=pb.getQuaternionFromEuler((0, angle0_rad, 0)),
                                 # the primitive cylinder, not PyBullet's default hull of it
                                 flags=pb.URDF_USE_INERTIA_FROM_FILE | pb.URDF_USE_IMPLICIT_CYLINDER,
@@ -149,6 +148,13 @@ class SimWorld:
                           rollingFriction=0.0, restitution=0.0, linearDamping=0.0,
                           angularDamping=0.0, physicsClientId=c)
         self.object_mass_kg = mass
+        # PyBullet reports and resets a base's pose in its inertial frame, which it may shift to
+        # the centre of mass and turn to the inertia's principal axes (for a prism with
+        # Ixx = Izz and tiny off-diagonal terms it turned it 45 deg). Every pose that leaves the
+        # world is the link (mesh) frame: compose with the inverse local inertial frame.
+        local_pos, local_orn = pb.getDynamicsInfo(self.body, -1, physicsClientId=c)[3:5]
+        self._inertial_inv = pb.invertTransform(local_pos, local_orn)
+        self._com_offset = np.asarray(local_pos, dtype=float)
 
         # dual rack and pinion: one motor on the left rack, the right rack geared to it
         # (URDF <mimic> is ignored by PyBullet; gearRatio -1 with the joints' opposite axes).
@@ -221,18 +227,28 @@ class SimWorld:
 
     # ------------------------------------------------------------------ observations
     def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """Object position (m) and orientation quaternion (x, y, z, w) in the base frame."""
-        pos, orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
+        """Pose of the object's link (mesh) frame in the base frame: position (m) and
+        orientation quaternion (x, y, z, w). Not PyBullet's inertial frame."""
+        pos, orn = self.object_pose_raw()
         return np.asarray(pos), np.asarray(orn)
 
     def object_pose_raw(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        return pb.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
+        """:meth:`object_pose` as tuples (cheap enough for every tick)."""
+        pos, orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
+        return pb.multiplyTransforms(pos, orn, *self._inertial_inv)
 
     def object_velocity_raw(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        return pb.getBaseVelocity(self.body, physicsClientId=self._cid)
+        """Linear velocity of the link frame's origin and angular velocity, base frame."""
+        lin, ang = pb.getBaseVelocity(self.body, physicsClientId=self._cid)
+        if not self._com_offset.any():
+            return lin, ang
+        com_pos, com_orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=self._cid)
+        link_pos, _ = pb.multiplyTransforms(com_pos, com_orn, *self._inertial_inv)
+        r = np.subtract(link_pos, com_pos)  # v(link origin) = v(com) + w x r
+        return tuple(np.add(lin, np.cross(ang, r)).tolist()), ang
 
     def object_velocity(self) -> tuple[np.ndarray, np.ndarray]:
-        lin, ang = pb.getBaseVelocity(self.body, physicsClientId=self._cid)
+        lin, ang = self.object_velocity_raw()
         return np.asarray(lin), np.asarray(ang)
 
     def surface_contacts(self, finger: Finger) -> ContactSet:

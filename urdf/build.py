@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -163,8 +163,9 @@ def gripper_urdf(g: GripperSpec = DEFAULT_GRIPPER) -> str:
 @dataclass(frozen=True)
 class MassProperties:
     mass_kg: float
-    inertia_kg_m2: np.ndarray  # about the centre of mass, object frame
+    inertia_kg_m2: np.ndarray  # about the centre of mass, axes of the object frame
     solid_volume_m3: float
+    center_of_mass_m: np.ndarray = field(default_factory=lambda: np.zeros(3))  # object frame
 
 
 def prism_mesh(obj: PrismSpec, inset_m: float = 0.0) -> trimesh.Trimesh:
@@ -191,10 +192,36 @@ def mass_properties(obj: PrismSpec) -> MassProperties:
     rho = obj.density_kg_m3
     v_o, v_i = outer.volume, inner.volume
     mass = rho * (v_o - v_i) + obj.infill * rho * v_i
-    # trimesh's moment_inertia is for unit density, about the centre of mass (here the origin)
-    i_o, i_i = outer.moment_inertia, inner.moment_inertia
+    # The shell and the infill each about the part's own centre of mass (trimesh's
+    # moment_inertia_frame moves each solid's unit-density tensor there, parallel axes).
+    m_o, m_i = rho * v_o, rho * v_i  # masses if both were solid
+    com = (m_o * outer.center_mass - (1 - obj.infill) * m_i * inner.center_mass) / mass
+    frame = np.eye(4)
+    frame[:3, 3] = com
+    i_o, i_i = outer.moment_inertia_frame(frame), inner.moment_inertia_frame(frame)
     inertia = rho * (i_o - i_i) + obj.infill * rho * i_i
-    return MassProperties(float(mass), np.asarray(inertia), float(v_o))
+    return MassProperties(float(mass), principal_clean(inertia), float(v_o),
+                          _clean(com, obj.circumradius_m))
+
+
+def _clean(x: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """Round-off (below 1e-9 of ``scale``, default the largest entry) set to exactly zero."""
+    x = np.asarray(x, dtype=float).copy()
+    ref = scale if scale is not None else float(np.abs(x).max(initial=0.0))
+    x[np.abs(x) < 1e-9 * max(ref, 1e-300)] = 0.0
+    return x
+
+
+def principal_clean(inertia: np.ndarray) -> np.ndarray:
+    """The inertia tensor, symmetrised, with round-off off-diagonal terms set to exactly zero.
+
+    PyBullet diagonalises any tensor with a non-zero off-diagonal term and then reports and
+    resets the body in that principal frame: for a prism with Ixx = Izz, round-off of 1e-22 was
+    enough to turn it 45 deg about the prism axis. Exact zeros keep the inertial frame on the
+    mesh frame wherever the object's symmetry allows it (a genuinely asymmetric user prism keeps
+    its off-diagonal terms; the world composes the inertial frame back in that case)."""
+    i = (np.asarray(inertia, dtype=float) + np.asarray(inertia, dtype=float).T) / 2
+    return _clean(i, float(np.trace(i)))
 
 
 def object_urdf(obj: PrismSpec) -> str:
@@ -211,7 +238,7 @@ def object_urdf(obj: PrismSpec) -> str:
         origin = '<origin xyz="0 0 0" rpy="0 0 0"/>'
     return (
         f'{_HEADER}<robot name="{obj.name}">\n  <link name="{obj.name}">\n'
-        f"{_inertial(mp.mass_kg, mp.inertia_kg_m2)}"
+        f"{_inertial(mp.mass_kg, mp.inertia_kg_m2, mp.center_of_mass_m)}"
         f'    <visual>{origin}{geom_v}<material name="{obj.name}"><color rgba="{_vec(obj.rgba)}"/>'
         f"</material></visual>\n"
         f"    <collision>{origin}{geom_c}</collision>\n"
@@ -226,13 +253,9 @@ def mesh_obj_text(obj: PrismSpec) -> str:
                                            header=None)
 
 
-def object_urdf_path(obj: PrismSpec) -> Path:
-    """The URDF of ``obj``: the committed file for a registered object, else one generated on
-    demand into a per-spec cache directory (user-supplied prisms)."""
-    from urdf.spec import ALL_OBJECTS
-
-    if ALL_OBJECTS.get(obj.name) == obj:
-        return URDF_DIR / f"{obj.name}.urdf"
+def generated_object_urdf(obj: PrismSpec) -> Path:
+    """The URDF of a user-supplied prism, generated on demand into a per-spec cache directory
+    (built-in objects use the committed files: :func:`urdf.object_urdf_path`)."""
     import hashlib
     import os
     import tempfile

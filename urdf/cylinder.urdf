@@ -5,7 +5,7 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="0.0153098952"/>
-      <inertia ixx="4.59120703e-06" ixy="-7.47909137e-23" ixz="-5.60914831e-25" iyy="2.05516444e-06" iyz="2.17921425e-22" izz="4.59120703e-06"/>
+      <inertia ixx="4.59120703e-06" ixy="0" ixz="0" iyy="2.05516444e-06" iyz="0" izz="4.59120703e-06"/>
     </inertial>
     <visual><origin xyz="0 0 0" rpy="1.57079633 0 0"/><geometry><cylinder radius="0.015" length="0.05"/></geometry><material name="cylinder"><color rgba="0.2 0.5 0.85 1"/></material></visual>
     <collision><origin xyz="0 0 0" rpy="1.57079633 0 0"/><geometry><cylinder radius="0.015" length="0.05"/></geometry></collision>

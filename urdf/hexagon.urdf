@@ -5,7 +5,7 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="0.0168832703"/>
-      <inertia ixx="5.18907441e-06" ixy="-1.7095066e-23" ixz="-1.7095066e-22" iyy="2.51844241e-06" iyz="-7.6927797e-23" izz="5.18907441e-06"/>
+      <inertia ixx="5.18907441e-06" ixy="0" ixz="0" iyy="2.51844241e-06" iyz="0" izz="5.18907441e-06"/>
     </inertial>
     <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/hexagon.obj" scale="1 1 1"/></geometry><material name="hexagon"><color rgba="0.85 0.55 0.15 1"/></material></visual>
     <collision><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/hexagon.obj" scale="1 1 1"/></geometry></collision>

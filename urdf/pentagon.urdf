@@ -5,7 +5,7 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="0.0177050434"/>
-      <inertia ixx="5.51871049e-06" ixy="5.5871135e-24" ixz="-1.27291781e-22" iyy="2.79515272e-06" iyz="-3.76091452e-22" izz="5.51871049e-06"/>
+      <inertia ixx="5.51871049e-06" ixy="0" ixz="0" iyy="2.79515272e-06" iyz="0" izz="5.51871049e-06"/>
     </inertial>
     <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/pentagon.obj" scale="1 1 1"/></geometry><material name="pentagon"><color rgba="0.6 0.3 0.8 1"/></material></visual>
     <collision><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/pentagon.obj" scale="1 1 1"/></geometry></collision>

@@ -5,7 +5,7 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="0.0194951213"/>
-      <inertia ixx="6.28263169e-06" ixy="-6.93125528e-38" ixz="-9.9907395e-23" iyy="3.48965617e-06" iyz="1.02570396e-22" izz="6.28263169e-06"/>
+      <inertia ixx="6.28263169e-06" ixy="0" ixz="0" iyy="3.48965617e-06" iyz="0" izz="6.28263169e-06"/>
     </inertial>
     <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/square.obj" scale="1 1 1"/></geometry><material name="square"><color rgba="0.3 0.7 0.3 1"/></material></visual>
     <collision><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/square.obj" scale="1 1 1"/></geometry></collision>

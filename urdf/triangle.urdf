@@ -5,7 +5,7 @@
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="0.0253249054"/>
-      <inertia ixx="9.29467706e-06" ixy="-5.29947046e-22" ixz="-1.25873464e-21" iyy="6.79979451e-06" iyz="0" izz="9.29467706e-06"/>
+      <inertia ixx="9.29467706e-06" ixy="0" ixz="0" iyy="6.79979451e-06" iyz="0" izz="9.29467706e-06"/>
     </inertial>
     <visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/triangle.obj" scale="1 1 1"/></geometry><material name="triangle"><color rgba="0.8 0.3 0.3 1"/></material></visual>
     <collision><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="meshes/triangle.obj" scale="1 1 1"/></geometry></collision>

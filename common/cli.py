@@ -1,0 +1,128 @@
+"""Command-line conventions shared by every package's commands.
+
+Every bad input ends in one line on stderr (``etroll CMD: error: ...``) and exit status 2, and no
+output file is left behind. Printed numbers are rounded to what they mean (no 16-digit floats,
+no ``-0.0``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """One-line errors; ``--help`` shows every default."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> None:  # one line, not usage + line
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def clean(value: Any, digits: int = 4) -> Any:
+    """Round floats to ``digits`` significant decimals (at least 3 after the point for small
+    values), turn ``-0.0`` into ``0.0`` and numpy scalars into Python ones, recursively."""
+    if isinstance(value, dict):
+        return {k: clean(v, digits) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [clean(v, digits) for v in value]
+    if hasattr(value, "item") and callable(value.item) and getattr(value, "ndim", 1) == 0:
+        value = value.item()
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return value
+        if value == 0:
+            return 0.0
+        mag = math.floor(math.log10(abs(value)))
+        value = round(value, max(3, digits - 1 - mag))
+        return value + 0.0  # -0.0 -> 0.0
+    return value
+
+
+def print_summary(summary: dict, as_json: bool) -> None:
+    summary = clean(summary)
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return
+    width = max(map(len, summary), default=0)
+    for k, v in summary.items():
+        print(f"{k:>{width}}: {v}")
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    return f"{n} {word if n == 1 else (many or word + 's')}"
+
+
+def whole_number(minimum: int) -> Any:
+    """An argparse type: a whole number >= ``minimum`` (one message for every bound)."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {v}")
+        return v
+
+    parse.__name__ = f"whole number >= {minimum}"
+    return parse
+
+
+nonneg_int = whole_number(0)
+positive_int = whole_number(1)
+
+
+def finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    v = finite_float(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return v
+
+
+def output_path(path: str | None, *, force: bool = True, suffixes: tuple[str, ...] = ()
+                ) -> str | None:
+    """Check an output path before the work (see :func:`common.files.check_output`); with
+    ``suffixes``, refuse any other file extension. Raises :class:`CliError`."""
+    if path is None:
+        return None
+    from pathlib import Path
+
+    from common.files import OutputError, check_output
+
+    if suffixes and Path(path).suffix.lower() not in suffixes:
+        raise CliError(f"{path}: unsupported format {Path(path).suffix or '(none)'}; "
+                       f"use {' or '.join(suffixes)}")
+    try:
+        check_output(path, force=force)
+    except OutputError as e:
+        raise CliError(str(e)) from None
+    return path
+
+
+def wrote(path: Any) -> None:
+    """The line every command prints after writing a file."""
+    print(f"written to {path}")

@@ -1,0 +1,113 @@
+"""Output files: checked before the computation, written atomically, regular files only.
+
+A user's output path may be new, or an existing regular file (replaced atomically: written to a
+temporary file in the same directory, fsynced and renamed over it). A symlink is followed to its
+target, which must itself be a regular file or new. Devices, fifos, sockets and directories are
+refused with one clear message and never replaced.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+class OutputError(OSError):
+    """An output path that cannot or must not be written; the message is one line."""
+
+
+def check_output(path: str | os.PathLike[str], *, force: bool = True) -> Path:
+    """Check that ``path`` may be written, before any work is done, and return the path that
+    will really be written (a symlink resolved to its target).
+
+    Raises :class:`OutputError` for a directory, a device, a fifo or a socket, a missing or
+    unwritable parent directory, an unwritable file, and (with ``force=False``) an existing file.
+    """
+    p = Path(path)
+    if str(path) == "":
+        raise OutputError("empty output path")
+    if p.is_symlink():
+        p = Path(os.path.realpath(p))
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        st = None
+    except OSError as e:
+        raise OutputError(f"{path}: {e.strerror}") from None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise OutputError(f"{path} is a directory")
+        if not stat.S_ISREG(st.st_mode):
+            raise OutputError(f"{path} is not a regular file (a device, fifo or socket); "
+                              "refusing to replace it")
+        if not force:
+            raise OutputError(f"{path} exists; pass --force to replace it")
+        if not os.access(p, os.W_OK):
+            raise OutputError(f"{path} is not writable")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(f"directory {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"directory {parent} is not writable")
+    # /proc, /sys and the like accept no new files although access() says yes: try one.
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=parent)
+    except OSError as e:
+        raise OutputError(f"cannot create files in {parent}: {e.strerror}") from None
+    os.close(fd)
+    os.unlink(probe)
+    return p
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_atomically(path: str | os.PathLike[str], fill: Callable[[str], Any], *,
+                     force: bool = True) -> Path:
+    """Create or replace the regular file at ``path`` through ``fill(tmp_path)``, which writes the
+    whole content to ``tmp_path``. The temporary file lives beside the target, is fsynced and
+    renamed into place, so a crash never leaves a half-written file; it gets the permissions a
+    new file would get under the umask (0666 & ~umask), or the replaced file's mode."""
+    p = check_output(path, force=force)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    os.close(fd)
+    try:
+        fill(tmp)
+        try:
+            mode = stat.S_IMODE(os.stat(p).st_mode)
+        except FileNotFoundError:
+            mode = 0o666 & ~_umask()
+        os.chmod(tmp, mode)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)  # the data are on disk before the name points at them
+        finally:
+            os.close(fd)
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return p
+
+
+def write_hdf5_atomically(path: str | os.PathLike[str], fill: Callable[[Any], None], *,
+                          force: bool = True) -> Path:
+    """:func:`write_atomically` for an HDF5 file: ``fill(h5py.File)``."""
+    import h5py
+
+    def _fill(tmp: str) -> None:
+        with h5py.File(tmp, "w") as f:
+            fill(f)
+
+    return write_atomically(path, _fill, force=force)
+
+
+def write_text_atomically(path: str | os.PathLike[str], text: str, *, force: bool = True) -> Path:
+    return write_atomically(path, lambda tmp: Path(tmp).write_text(text), force=force)

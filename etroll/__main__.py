@@ -1,0 +1,3 @@
+from etroll.cli import main
+
+raise SystemExit(main())
