@@ -9,8 +9,8 @@ Layout of a roll file (all SI, units in each dataset's ``unit`` attribute)::
     /theta_dot        (T, 2)    rad/s
     /torque           (T, 2)    N m
     /palm_width       (T,)      m
-    /object_pos       (T, 3)    m
-    /object_quat      (T, 4)    quaternion x, y, z, w
+    /object_pos       (T, 3)    m      link (mesh) frame origin, attrs['object_pose_frame']
+    /object_quat      (T, 4)    quaternion x, y, z, w of the link frame
     /strip_contacts   (T, 8, 3) along m, across m, normal force N (zero-force padding)
     /pad_contacts     (T, 8, 3)
     /taxels/...       raw and calibrated readings when a sensor model was applied
@@ -27,7 +27,12 @@ import h5py
 from common.files import write_hdf5_atomically
 
 ROLL_FORMAT = "etroll-roll"
-ROLL_FORMAT_VERSION = 1
+ROLL_FORMAT_VERSION = 2  # 2: object poses in the link (mesh) frame, roll index in the config
+
+#: The convention of every stored object pose (rolls and datasets), said in the files' attrs.
+OBJECT_POSE_FRAME = ("object URDF link (mesh) frame in the hand's base frame (x along the palm "
+                     "towards the rubber finger, y along the prism axis, z up the fingers); not "
+                     "PyBullet's inertial frame")
 
 
 def _ds(f: h5py.Group, name: str, data, unit: str, doc: str = "") -> None:
@@ -49,6 +54,7 @@ def save_roll(roll, path: str | os.PathLike[str], taxels=None, force: bool = Tru
         f.attrs["config"] = json.dumps(roll.config_dict())
         f.attrs["summary"] = json.dumps(roll.summary())
         f.attrs["rate_hz"] = roll.rate_hz
+        f.attrs["object_pose_frame"] = OBJECT_POSE_FRAME
         f.attrs["phase_names"] = json.dumps(list(roll.phase_names))
         _ds(f, "t", roll.t_s, "s")
         _ds(f, "phase", roll.phase, "1", "index into attrs['phase_names']")
