@@ -1,16 +1,38 @@
-"""The engine boundary: only the simulation layer (twin/world.py, twin/render.py) imports
-pybullet; the controllers, procedure and sensor model import neither pybullet nor the world."""
+"""The layers and the engine boundary, checked on the source (every import, top-level or inside a
+function) and, for the run-time rules, in a fresh process.
+
+    common/                      leaf: imports nothing of the project
+    urdf/spec.py                 the documented dimensions (urdf/build.py: the generator)
+    twin/                        simulation, controllers, procedure, sensor model
+    augment/                     datasets of rolls            (uses twin)
+    learn/                       features and models          (uses twin's filter, augment's reader)
+    real/                        hardware                     (uses twin's interfaces)
+    etroll/                      the command line on top      (uses every package)
+"""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("twin", "urdf", "augment", "learn", "real")
+PACKAGES = ("common", "etroll", "twin", "urdf", "augment", "learn", "real")
 ENGINE = {"twin/world.py", "twin/render.py"}
 ENGINE_FREE = {"twin/controllers.py", "twin/procedure.py", "twin/sensor.py", "twin/taxels.py",
-               "twin/gripper.py", "twin/geometry.py"}
+               "twin/gripper.py", "twin/geometry.py", "twin/seeds.py"}
+#: package -> project packages it must never import
+FORBIDDEN = {
+    "common": set(PACKAGES) - {"common"},
+    "urdf": {"etroll", "twin", "augment", "learn", "real"},
+    "twin": {"etroll", "augment", "learn", "real"},
+    "augment": {"etroll", "learn", "real"},
+    "learn": {"etroll", "real"},
+    "real": {"etroll", "augment", "learn"},
+}
 
 
 def imports(path: Path) -> set[str]:
@@ -19,18 +41,25 @@ def imports(path: Path) -> set[str]:
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             names |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module)
     return names
 
 
+def modules(pkg: str):
+    for path in sorted((ROOT / pkg).rglob("*.py")):
+        yield path.relative_to(ROOT).as_posix(), imports(path)
+
+
 def test_only_the_simulation_layer_imports_pybullet():
-    offenders = []
-    for pkg in PACKAGES:
-        for path in (ROOT / pkg).rglob("*.py"):
-            rel = path.relative_to(ROOT).as_posix()
-            if any(n.split(".")[0] == "pybullet" for n in imports(path)) and rel not in ENGINE:
-                offenders.append(rel)
+    offenders = [rel for pkg in PACKAGES for rel, names in modules(pkg)
+                 if any(n.split(".")[0] == "pybullet" for n in names) and rel not in ENGINE]
+    assert offenders == []
+
+
+def test_only_real_talks_to_hardware_libraries():
+    offenders = [rel for pkg in PACKAGES if pkg != "real" for rel, names in modules(pkg)
+                 if {n.split(".")[0] for n in names} & {"dynamixel_sdk", "serial"}]
     assert offenders == []
 
 
@@ -38,3 +67,26 @@ def test_engine_free_modules_do_not_reach_the_world():
     for rel in ENGINE_FREE:
         names = imports(ROOT / rel)
         assert not names & {"pybullet", "twin.world", "twin.render", "twin.roll"}, rel
+
+
+@pytest.mark.parametrize("pkg", sorted(FORBIDDEN))
+def test_layers(pkg):
+    offenders = [(rel, n) for rel, names in modules(pkg) for n in names
+                 if n.split(".")[0] in FORBIDDEN[pkg]]
+    assert offenders == []
+
+
+def test_only_the_urdf_package_reaches_the_generator():
+    offenders = [rel for pkg in PACKAGES if pkg != "urdf" for rel, names in modules(pkg)
+                 if "urdf.build" in names or "trimesh" in {n.split(".")[0] for n in names}]
+    assert offenders == []
+
+
+def test_a_built_in_roll_imports_neither_the_generator_nor_trimesh():
+    code = ("import sys; from twin.roll import RollConfig, run_roll; "
+            "from twin.procedure import PALM_STUDY; "
+            "run_roll(RollConfig('hexagon'), PALM_STUDY); "
+            "print(sorted(m for m in ('urdf.build', 'trimesh') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    assert res.stdout.strip().splitlines()[-1] == "[]"
