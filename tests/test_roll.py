@@ -23,9 +23,31 @@ def test_table_i_duration_and_samples_match_paper(roll_of, name):
     assert 1450 <= r.samples <= 1550
     assert np.allclose(np.diff(r.t_s), 1 / 45, atol=1 / 240)
     # each sample is the physics step nearest to k / 45 s (sensor stage 4)
-    from twin.sensor import sample_steps
+    nearest = np.rint(np.arange(r.samples) * 240.0 / 45.0) / 240.0
+    np.testing.assert_allclose(r.t_s, nearest, atol=1e-12)
 
-    np.testing.assert_allclose(r.t_s, sample_steps(r.samples, 45.0, 240.0) / 240.0, atol=1e-12)
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_each_phase_lasts_its_angle_over_the_profile_speed(roll_of, name):
+    """Table I's angles (44, 88 and 44 deg) at the pulling finger's profile velocity give each
+    rolling step's duration; the recorded pulling finger moves at that speed, and a step ends
+    within its dwell plus a short settling after the angle is covered."""
+    r = roll_of(name)
+    for index, phase in enumerate(TABLE_I.phases):
+        sel = np.flatnonzero(r.phase == index)
+        span_s = r.t_s[sel[-1]] - r.t_s[sel[0]]
+        if index == 0:  # the grasp: the fingers are already perpendicular
+            assert span_s < 2 * phase.hold_s + 1.0
+            continue
+        start = TABLE_I.phases[index - 1].target_theta_rad
+        angle = abs(phase.target_theta_rad - start)
+        travel_s = angle / phase.speed_rad_s
+        assert travel_s <= span_s <= travel_s + phase.hold_s + 1.0, (phase.name, span_s)
+        theta = r.theta_rad[sel, phase.pulling]
+        moving = np.abs(r.theta_dot_rad_s[sel, phase.pulling]) > 0.5 * phase.speed_rad_s
+        rate = np.median(np.abs(r.theta_dot_rad_s[sel, phase.pulling][moving]))
+        assert rate == pytest.approx(phase.speed_rad_s, rel=0.05)
+        assert abs(theta[-1] - phase.target_theta_rad) < math.radians(1.0)
 
 
 @pytest.mark.parametrize("name", OBJECTS)

@@ -20,22 +20,49 @@ def hexagon_rolls():
             for i, (x, a) in enumerate(poses)]
 
 
-def test_edge_peaks_are_wider_than_face_peaks(hexagon_rolls):
-    face_w, edge_w = [], []
-    for r in hexagon_rolls:
-        grid, q = roll_line_loads(r, BarometerParams())
-        loaded = (q > 0).sum(axis=1) * (grid[1] - grid[0])
-        tr = sense_roll(r, noise=False, relaxation=False)
+def _vertex_changes(roll) -> np.ndarray:
+    """Samples at which the physics' strip contact moves from one vertex (edge of the prism) to
+    the next: the moments a face lands on the strip. From the physics alone: the contact
+    centroid in the object's frame, nearest polygon vertex."""
+    from scipy.spatial.transform import Rotation
+
+    p = roll.contact_centroid_world_m[:, 0]
+    ok = np.isfinite(p[:, 0])
+    rot = Rotation.from_quat(roll.object_quat_xyzw).as_matrix()
+    local = np.einsum("tji,tj->ti", rot, p - roll.object_pos_m)  # object frame
+    v = roll.config.prism.polygon_xz()
+    dist = np.hypot(local[:, 0, None] - v[:, 0], local[:, 2, None] - v[:, 1])
+    nearest = np.argmin(dist, axis=1)
+    assert np.median(dist.min(axis=1)[ok]) < 2e-3  # pivoting on a vertex most of the time
+    return np.flatnonzero(ok[1:] & ok[:-1] & (nearest[1:] != nearest[:-1])) + 1
+
+
+@pytest.mark.parametrize("name", ["hexagon", "square", "triangle", "pentagon"])
+def test_edge_peaks_are_wider_than_face_peaks(name):
+    """Paper Fig. 11: an edge the object pivots on makes a wide peak, a face landing a brief
+    one. Peaks are labelled from the physics (a peak within 0.25 s of the contact passing to
+    the next vertex is a face peak), widths measured on the model's traces."""
+    from twin.roll import initial_pose
+
+    face_s, edge_s = [], []
+    for seed in (0, 1):
+        x0, a0 = initial_pose(name, seed)
+        roll = run_roll(RollConfig(name, x0_m=x0, angle0_rad=a0, seed=seed))
+        changes = _vertex_changes(roll)
+        assert changes.size >= 2  # the roll passes over at least one face each way
+        tr = sense_roll(roll, noise=False, relaxation=False)
         for c in tr.used_channels:
             y = tr.calibrated_n[:, c]
             peaks, _ = find_peaks(y, height=0.05, prominence=0.02)
             if peaks.size == 0:
                 continue
-            widths = peak_widths(y, peaks, rel_height=0.5)[0]
+            widths = peak_widths(y, peaks, rel_height=0.5)[0] / roll.rate_hz
             for p, w in zip(peaks, widths, strict=True):
-                (face_w if loaded[p] > 0.5 * HEX_SIDE_M else edge_w).append(w)
-    assert len(face_w) >= 3 and len(edge_w) >= 10
-    assert np.median(edge_w) > 5 * np.median(face_w)
+                at_face = np.abs(changes - p).min() <= 0.25 * roll.rate_hz
+                (face_s if at_face else edge_s).append(w)
+    assert len(face_s) >= 3 and len(edge_s) >= 3
+    assert np.median(edge_s) > 5 * np.median(face_s)
+    assert np.median(edge_s) > 1.0  # s: an edge pivots for seconds at 5.65 deg/s
 
 
 def test_force_from_physics_is_conserved_by_the_foundation(hexagon_rolls):

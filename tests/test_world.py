@@ -72,3 +72,15 @@ def test_object_mass_comes_from_trimesh():
 def test_unknown_object_is_rejected():
     with pytest.raises(ValueError, match="unknown object"):
         SimWorld("sphere")
+
+
+@pytest.mark.parametrize("physics_hz", [240.0, 333.0, 1000.0])
+def test_45_hz_samples_land_on_the_nearest_physics_step(physics_hz):
+    """Sampling (sensor stage 4) is the procedure's loop: advance(k / 45) stops at the physics
+    step nearest to k / 45 s, within half a step, at any physics rate."""
+    from twin.world import PhysicsParams
+
+    with SimWorld("cylinder", params=PhysicsParams(physics_hz=physics_hz)) as w:
+        for k in range(1, 60):
+            w.advance(k / 45.0)
+            assert abs(w.time_s - k / 45.0) <= 0.5 / physics_hz + 1e-12
