@@ -145,3 +145,16 @@ def test_high_constant_gain_oscillates_where_eq5_does_not():
     smooth = run_roll(cfg, TABLE_I, palm=ParallelPalmController())
     shaky = run_roll(cfg, TABLE_I, palm=ProportionalPalmController(0.4))
     assert _roughness(shaky) > 10 * _roughness(smooth)
+
+
+def test_palm_study_explanation_is_computed_from_the_run():
+    from twin.studies import no_slip_rotation_deg, palm_study
+
+    # the no-slip figure quoted for the paper's set-up: W0 = 68.5 mm, R = 15 mm, 44 deg
+    assert no_slip_rotation_deg(0.0685, 0.015, 44.0) == pytest.approx(82.3, abs=0.05)
+    res = palm_study()
+    assert res["dynamic"]["rotation_deg"] == pytest.approx(res["no_slip_rotation_deg"], abs=2.0)
+    text = res["explanation"]
+    assert f"{res['no_slip_rotation_deg']:.1f} deg" in text
+    assert f"{res['fixed']['rotation_deg']:.1f} deg" in text
+    assert "notes/" not in text

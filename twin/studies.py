@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from twin.procedure import PALM_STUDY
 from twin.roll import RollConfig, run_roll
 
@@ -13,26 +15,49 @@ PAPER_PALM_STUDY = {
     "rotation_increase_pct": 137.9,
 }
 
-EXPLANATION = (
-    "Arc = length of the cylinder's circumference that touched the sensing strip, measured from "
-    "the contact point's angle in the object's frame (it equals the contact's travel along the "
-    "strip: no slip). Dynamic palm: rolling without slip between parallel fingers predicts an "
-    "object rotation of W0 tan(44 deg) / (2 R) - 44 deg = 82.3 deg for W0 = 68.5 mm, which the "
-    "simulation follows; the paper's 86.6 deg is 4 deg more, which this rigid-body model does not"
-    " explain (the rubber's compliance and the real palm's settling are not modelled). Fixed "
-    "palm: a rigid 30 mm cylinder cannot stay between parallel fingers at a fixed 68.5 mm, so the"
-    " pushing finger stays more upright (about 57 deg when the pulling finger reaches 46 deg) and"
-    " the object turns 43-44 deg, as the prototype in notes/pybullet.md found; the paper's 36.4 "
-    "deg with a 21.0 mm arc implies 80 deg of rotation relative to the sensing finger, i.e. a "
-    "sensing finger that kept nearly parallel, which rigid fingers at a fixed width cannot do."
-)
+def no_slip_rotation_deg(width_m: float, radius_m: float, theta_deg: float) -> float:
+    """Object rotation when a cylinder of ``radius_m`` rolls without slip between fingers kept
+    parallel, starting perpendicular at palm width ``width_m``, while the pulling finger turns by
+    ``theta_deg``: the contact travels W0 tan(theta) / 2 along each finger, so the object turns
+    W0 tan(theta) / (2 R) relative to the fingers, less the fingers' own turn."""
+    th = math.radians(theta_deg)
+    return math.degrees(width_m * math.tan(th) / (2 * radius_m) - th)
+
+
+def _explanation(out: dict, fixed_roll, dyn_width_m: float, radius_m: float,
+                 theta_deg: float) -> str:
+    """The paragraph under the table, every figure in it computed from this run."""
+    predicted = no_slip_rotation_deg(dyn_width_m, radius_m, theta_deg)
+    sensing, rubber = (math.degrees(x) for x in fixed_roll.theta_rad[-1])  # from +x
+    paper_relative = math.degrees(PAPER_PALM_STUDY["fixed"]["contact_arc_mm"] * 1e-3 / radius_m)
+    d = out["dynamic"]["rotation_deg"]
+    return (
+        "Arc = length of the cylinder's circumference that touched the sensing strip, from the "
+        "contact point's angle in the object's frame (with no slip it equals the contact's "
+        f"travel along the strip). Dynamic palm: rolling without slip between parallel fingers "
+        f"predicts W0 tan({theta_deg:.0f} deg) / (2 R) - {theta_deg:.0f} deg = "
+        f"{predicted:.1f} deg for W0 = {dyn_width_m * 1e3:.1f} mm; the simulation gives "
+        f"{d:.1f} deg. The paper's {PAPER_PALM_STUDY['dynamic']['rotation_deg']} deg is "
+        f"{PAPER_PALM_STUDY['dynamic']['rotation_deg'] - d:.1f} deg more, which this rigid-body "
+        "model does not explain (the rubber's compliance and the real palm's settling are not "
+        "modelled). Fixed palm: a rigid cylinder cannot stay between parallel fingers at a fixed "
+        f"width, so the pushing (sensing) finger stays more upright ({sensing:.0f} deg when the "
+        f"pulling finger ends at {rubber:.0f} deg) and the object turns "
+        f"{out['fixed']['rotation_deg']:.1f} deg. The paper's "
+        f"{PAPER_PALM_STUDY['fixed']['rotation_deg']} deg with a "
+        f"{PAPER_PALM_STUDY['fixed']['contact_arc_mm']} mm arc implies {paper_relative:.0f} deg "
+        "of rolling relative to the sensing finger, i.e. a sensing finger that kept nearly "
+        "parallel, which rigid fingers at a fixed width cannot do."
+    )
 
 
 def palm_study(seed: int = 0) -> dict:
     """Roll the 30 mm cylinder 44 deg with a fixed 68.5 mm palm and with the eq. (5) palm."""
     out: dict = {}
+    rolls = {}
     for mode in ("fixed", "dynamic"):
         roll = run_roll(RollConfig("cylinder", palm=mode, seed=seed), PALM_STUDY)
+        rolls[mode] = roll
         s = roll.summary()
         out[mode] = {"rotation_deg": s["rotation_deg"], "contact_arc_mm": s["contact_arc_mm"],
                      "contact_travel_mm": s["contact_span_mm"], "max_slip_mm": s["max_slip_mm"],
@@ -40,6 +65,11 @@ def palm_study(seed: int = 0) -> dict:
     f, d = out["fixed"], out["dynamic"]
     out["arc_increase_pct"] = round(100 * (d["contact_arc_mm"] / f["contact_arc_mm"] - 1), 1)
     out["rotation_increase_pct"] = round(100 * (d["rotation_deg"] / f["rotation_deg"] - 1), 1)
+    obj = rolls["dynamic"].config.prism
+    theta_deg = math.degrees(abs(PALM_STUDY.phases[-1].target_theta_rad - math.pi / 2))
+    out["no_slip_rotation_deg"] = round(no_slip_rotation_deg(
+        float(rolls["dynamic"].palm_width_m[0]), obj.inscribed_diameter_m / 2, theta_deg), 1)
     out["paper"] = PAPER_PALM_STUDY
-    out["explanation"] = EXPLANATION
+    out["explanation"] = _explanation(out, rolls["fixed"], float(rolls["dynamic"].palm_width_m[0]),
+                                      obj.inscribed_diameter_m / 2, theta_deg)
     return out
