@@ -115,7 +115,7 @@ def test_palm_study_dynamic_beats_fixed(roll_of):
     dyn = roll_of("cylinder", "dynamic", True).summary()
     # paper Fig. 2: +62.9 % arc; require a clear gain of the same kind
     assert dyn["contact_arc_mm"] > 1.4 * fixed["contact_arc_mm"]
-    # rolling without slip between parallel fingers (notes/pybullet.md):
+    # rolling without slip between parallel fingers (docs/sources.md):
     # W0 tan(theta) / (2 R) - theta for W0 = 68.5 mm, theta = 44 deg
     predicted = math.degrees(0.0685 * math.tan(math.radians(44)) / 0.030 - math.radians(44))
     assert dyn["rotation_deg"] == pytest.approx(predicted, rel=0.05)

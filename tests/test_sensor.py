@@ -18,7 +18,6 @@ from twin.sensor import (
     gap_profile,
     moving_average,
     relax,
-    sample_steps,
     surface_pressure,
 )
 
@@ -41,6 +40,28 @@ def test_public_api_shapes():
     # holes sit off the package centres, each within its package
     off = b.holes_m - b.centers_m
     assert np.all(np.abs(off) > 0) and np.all(np.abs(off) < P.layout.package_length_m / 2)
+
+
+@pytest.mark.parametrize("positions, forces, message", [
+    ([[0.0, np.nan]], [0.2], "positions_m must be finite"),
+    ([[0.0, 0.0]], [np.nan], "forces_n must be finite"),
+    ([[0.0, 0.0]], [np.inf], "forces_n must be finite"),
+    ([[0.0, 0.0], [0.01, 0.0]], [0.2, -0.1], r"forces_n must be >= 0.*-0.1 N"),
+    # (2, K) with K = 3: reshape(-1, 2) would have made three wrong points of it
+    ([[0.0, 0.01, 0.02], [0.0, 0.001, 0.002]], [0.1, 0.2, 0.3], r"transposed\? pass positions_m.T"),
+    ([[0.0, 0.0], [0.01, 0.0]], [0.2], "2 positions but 1 forces"),
+    ([[0.0, 0.0, 0.0]], [0.2], r"must be \(K, 2\)"),
+    ([[0.0, 0.0]], [[0.2]], r"forces_n must be \(K,\)"),
+])
+def test_read_refuses_bad_point_loads(positions, forces, message):
+    with pytest.raises(ValueError, match=message):
+        ARRAY.read(np.array(positions, float), np.array(forces, float))
+
+
+def test_read_accepts_one_load_as_a_pair_and_no_load():
+    one = ARRAY.read(np.array([0.004, 0.001]), np.array(0.3))
+    np.testing.assert_array_equal(one, ARRAY.read(np.array([[0.004, 0.001]]), np.array([0.3])))
+    np.testing.assert_array_equal(ARRAY.read(np.zeros((0, 2)), np.zeros(0)), ARRAY.baselines_pa)
 
 
 def test_zero_reading_with_no_contact():
@@ -188,18 +209,10 @@ def test_relaxation_of_a_held_load():
     k = int(8 * fs) - 1
     expected = P.relaxation_fraction * (1 - math.exp(-t[k] / P.relaxation_tau_s))
     assert 1 - y[k, 0] / 1000.0 == pytest.approx(expected, rel=0.03)
-    assert 0.02 < 1 - y[k, 0] / 1000.0 < 0.035  # notes: 2.4-2.6 % over 8 s in the best rubber
+    assert 0.02 < 1 - y[k, 0] / 1000.0 < 0.035  # sources: 2.4-2.6 % over 8 s
     assert -0.035 < y[k + 2, 0] / 1000.0 < 0  # released: undershoots within -3 %
     off = replace(P, relaxation_fraction=0.0)
     np.testing.assert_array_equal(relax(x, off, fs), x)
-
-
-# ------------------------------------------------------------------------ stage 4
-@pytest.mark.parametrize("physics_hz", [240.0, 500.0, 1000.0, 333.0])
-def test_sampling_is_independent_of_physics_rate(physics_hz):
-    steps = sample_steps(1500, 45.0, physics_hz)
-    ideal = np.arange(1500) / 45.0
-    assert np.abs(steps / physics_hz - ideal).max() <= 0.5 / physics_hz + 1e-12
 
 
 # ------------------------------------------------------------------------ stage 5

@@ -83,7 +83,7 @@ def test_cylinder_mass_and_inertia_match_closed_form():
     mp = mass_properties(obj)
     assert mp.mass_kg == pytest.approx(mass, rel=2e-3)
     assert mp.inertia_kg_m2[1, 1] == pytest.approx(i_axis, rel=2e-3)
-    # a part of 15-20 g: the range notes/pybullet.md found stable at 240 Hz
+    # a part of 15-20 g: the range docs/sources.md found stable at 240 Hz
     assert 0.010 < mp.mass_kg < 0.025
 
 

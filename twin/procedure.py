@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 from twin.controllers import PalmController, other, push_torque
 from twin.gripper import Finger, Gripper, GripperState
+from urdf.spec import DEFAULT_GRIPPER
 
-#: Recording and control rate, Hz (paper III-C: barometers collected at 45 Hz).
-SAMPLE_RATE_HZ = 45.0
+#: Recording and control rate, Hz: the taxels' sampling rate (paper III-C, urdf.spec).
+SAMPLE_RATE_HZ = DEFAULT_GRIPPER.taxels.sample_rate_hz
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class Phase:
 @dataclass(frozen=True)
 class Procedure:
     phases: tuple[Phase, ...]
-    push_torque_nm: float = 0.10  # assumption: ~56 mA Goal Current; notes/pybullet.md prototype
+    push_torque_nm: float = 0.10  # assumption: ~56 mA Goal Current; docs/sources.md prototype
     rate_hz: float = SAMPLE_RATE_HZ
     target_tolerance_rad: float = math.radians(0.5)  # assumption
     parallel_tolerance_rad: float = math.radians(1.0)  # assumption

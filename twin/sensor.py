@@ -1,6 +1,6 @@
 """The barometric taxel array: an engine-free model of two TakkStrip 2 strips under rubber.
 
-Stages, each usable and tested alone (paper II-A, III-B; ../shared/notes/barometer-data.md):
+Stages, each usable and tested alone (paper II-A, III-B; docs/sources.md):
 
 0. contact to surface pressure: the rubber as an elastic (Winkler) foundation turns the normal
    force and the object's boundary near the strip into a pressure profile along the strip
@@ -12,7 +12,9 @@ Stages, each usable and tested alone (paper II-A, III-B; ../shared/notes/baromet
    (:meth:`BarometerArray.digitize`); stages 1+2 together are :meth:`BarometerArray.read`;
 3. the rubber's viscoelastic relaxation and the chips' drift, on a trace (:func:`relax`,
    :func:`drift`), switchable;
-4. sampling at 45 Hz from the physics steps (:func:`sample_steps`);
+4. sampling at 45 Hz is not computed here: the procedure loop (:mod:`twin.procedure`) reads the
+   state at each sample instant k / 45 s, which the world rounds to the nearest physics step
+   (:meth:`twin.world.SimWorld.advance`), so this model sees one sample per 45 Hz tick;
 5. calibration with the paper's weights (:func:`calibrate`);
 6. the faulty base taxel: twelve raw channels kept, ``used_channels`` marks the paper's ten;
 7. the paper's moving average of 20 samples (:func:`moving_average`, scipy).
@@ -26,8 +28,6 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import signal
-from scipy.ndimage import uniform_filter1d
 from scipy.special import erf
 
 from urdf.spec import DEFAULT_GRIPPER, TaxelLayout
@@ -46,12 +46,12 @@ class BarometerParams:
     """Everything that defines a barometric array's response. Defaults: a TakkStrip 2 pair."""
 
     layout: TaxelLayout = field(default_factory=lambda: DEFAULT_GRIPPER.taxels)
-    # Spatial kernel. notes/barometer-data.md: near-Gaussian, FWHM 4.4-5.8 mm (median 4.9) at a
+    # Spatial kernel. docs/sources.md: near-Gaussian, FWHM 4.4-5.8 mm (median 4.9) at a
     # 6 mm pitch. Assumption: the TakkStrip's rubber spreads in proportion to its 7.5 mm pitch,
     # 4.9 x 7.5 / 6 = 6.1 mm; isotropic (same across).
     fwhm_along_m: float = 6.1e-3
     fwhm_across_m: float = 6.1e-3
-    # Far field dips slightly negative, -0.4 % to -4 % of peak at 7-10 mm (notes): a wider
+    # Far field dips slightly negative, -0.4 % to -4 % of peak at 7-10 mm (docs/sources.md): a wider
     # Gaussian subtracted; 2 % at 2.5 x the width puts the dip at about -1 % near 9 mm.
     dip_fraction: float = 0.02
     dip_width_ratio: float = 2.5
@@ -61,29 +61,31 @@ class BarometerParams:
     # whole rubber; our taxel sees a point load), and the calibration weights (<= 0.29 N,
     # paper III-B) stay well inside the linear range.
     gain_pa_per_n: float = 6700.0
-    gain_spread: float = 0.15  # relative sd between taxels of one unit; notes: up to ~40 %
+    # relative sd between taxels of one unit; docs/sources.md: up to ~40 % between neighbours
+    gain_spread: float = 0.15
     # Absolute pressure with no load, Pa: atmosphere (101.325 kPa) plus the cast rubber's
-    # preload (assumption: 2 kPa; the notes saw clamping set baselines over tens of kPa).
+    # preload (assumption: 2 kPa; recordings in docs/sources.md saw clamping move baselines
+    # over tens of kPa).
     baseline_pa: float = 103325.0
     baseline_spread_pa: float = 500.0  # between taxels; assumption
     # Chip range (datasheet: Bosch BMP280, 300-1100 hPa; the paper names Bosch barometers):
-    # readings pin at the ceiling, as the notes' recordings pin at a hard ceiling.
+    # readings pin at the ceiling, as recorded barometers do (docs/sources.md).
     floor_pa: float = 30000.0
     ceiling_pa: float = 110000.0
     quantum_pa: float = 0.16  # datasheet: BMP280 resolution at ultra-high resolution setting
-    noise_pa: float = 5.0  # sd; notes: 4.7-5.1 Pa in the better assemblies, not load-dependent
-    # Viscoelastic relaxation (notes): 2.4-2.6 % over an 8 s hold in the best assembly,
+    # sd, Pa; docs/sources.md: 4.7-5.1 Pa in the better assemblies, not load-dependent
+    noise_pa: float = 5.0
+    # Viscoelastic relaxation (docs/sources.md): 2.4-2.6 % over an 8 s hold in the best assembly,
     # single-exponential time constants 1.7-3.7 s. We take 3 % with tau = 2.5 s.
     relaxation_fraction: float = 0.03
     relaxation_tau_s: float = 2.5
-    drift_sd_pa_per_s: float = 50.0 / 60.0  # notes: usually < 100 Pa/min
+    drift_sd_pa_per_s: float = 50.0 / 60.0  # docs/sources.md: usually < 100 Pa/min
     # The rubber as an elastic (Winkler) foundation: surface pressure = k * local indentation.
     # k = E / h with E = 1.0 MPa (cast urethane/silicone of Shore ~30A, TakkTile-class rubber)
     # over h = 3 mm (assumption), N/m^3. It decides how an edge's force concentrates and how a
     # landing face spreads its force.
     foundation_modulus_n_m3: float = 1.0e6 / 3.0e-3
     profile_step_m: float = 0.25e-3  # grid on which surface pressure is resolved
-    sample_rate_hz: float = 45.0  # paper III-C
     filter_window: int = 20  # paper III-C, Fig. 10: moving average of 20 samples
     faulty_channels: tuple[int, ...] = (0,)  # paper III-C: a faulty sensor at the base
 
@@ -94,6 +96,10 @@ class BarometerParams:
     @property
     def used_channels(self) -> tuple[int, ...]:
         return self.layout.used_channels
+
+    @property
+    def sample_rate_hz(self) -> float:
+        return self.layout.sample_rate_hz
 
     @property
     def saturation_force_n(self) -> float:
@@ -239,8 +245,44 @@ class BarometerArray:
 
     def read(self, positions_m: np.ndarray, forces_n: np.ndarray,
              rng: np.random.Generator | None = None) -> np.ndarray:
-        """Raw readings (n,) Pa for point loads: stages 1 and 2 (noise only with ``rng``)."""
-        return self.digitize(self.pressure_points(positions_m, forces_n), rng)
+        """Raw readings (n,) Pa for point loads: stages 1 and 2 (noise only with ``rng``).
+
+        ``positions_m`` (K, 2): (along, across) of each load in the strip frame, m (one load
+        may be given as (2,)); ``forces_n`` (K,): normal forces, N, finite and >= 0. Raises
+        ValueError for NaN or infinite values, negative forces, a (2, K) positions array
+        (transposed), or different K in the two arrays."""
+        pos, f = _check_point_loads(positions_m, forces_n)
+        return self.digitize(self.pressure_points(pos, f), rng)
+
+
+def _check_point_loads(positions_m: np.ndarray, forces_n: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Validated point loads for :meth:`BarometerArray.read`: positions (K, 2), forces (K,)."""
+    pos = np.asarray(positions_m, dtype=float)
+    f = np.asarray(forces_n, dtype=float)
+    if pos.ndim == 1 and pos.size == 2:
+        pos = pos[None, :]  # one load, (along, across)
+    if f.ndim == 0:
+        f = f[None]
+    if pos.ndim == 2 and pos.shape[1] != 2 and pos.shape[0] == 2:
+        raise ValueError(f"positions_m must be (K, 2) rows of (along, across), got shape "
+                         f"{pos.shape}: transposed? pass positions_m.T")
+    if not (pos.ndim == 2 and pos.shape[1] == 2) and pos.size:
+        raise ValueError(f"positions_m must be (K, 2) rows of (along, across), got shape "
+                         f"{pos.shape}")
+    if f.ndim != 1:
+        raise ValueError(f"forces_n must be (K,), one force per load, got shape {f.shape}")
+    pos = pos.reshape(-1, 2)
+    if pos.shape[0] != f.size:
+        raise ValueError(f"{pos.shape[0]} positions but {f.size} forces: positions_m (K, 2) "
+                         "and forces_n (K,) need the same K")
+    if not np.isfinite(pos).all():
+        raise ValueError("positions_m must be finite (no NaN or inf)")
+    if not np.isfinite(f).all():
+        raise ValueError("forces_n must be finite (no NaN or inf)")
+    if (f < 0).any():
+        raise ValueError(f"forces_n must be >= 0 (a normal force pushes), got {f.min():g} N")
+    return pos, f
 
 
 # --------------------------------------------------------------------- stage 0: contact
@@ -363,13 +405,15 @@ def relax(pressure_pa: np.ndarray, params: BarometerParams, rate_hz: float | Non
     """Viscoelastic relaxation of the rubber on a trace: y = x - r * lowpass_tau(x).
 
     Under a held load the reading creeps down by the fraction r with time constant tau; after
-    release it undershoots by r and recovers (notes: -1 % to +3 %). A first-order discrete
+    release it undershoots by r and recovers (docs/sources.md: -1 % to +3 %). A first-order discrete
     low-pass (exact for a zero-order hold, scipy.signal.lfilter), zero initial state."""
     r, tau = params.relaxation_fraction, params.relaxation_tau_s
     if r == 0:
         return np.asarray(pressure_pa, dtype=float)
     fs = rate_hz or params.sample_rate_hz
     k = math.exp(-1.0 / (fs * tau))
+    from scipy import signal  # ~0.4 s to import (scipy 1.17): only where relaxation runs
+
     low = signal.lfilter([1.0 - k], [1.0, -k], pressure_pa, axis=axis)
     return pressure_pa - r * low
 
@@ -380,13 +424,6 @@ def drift(n_samples: int, params: BarometerParams, rng: np.random.Generator,
     fs = rate_hz or params.sample_rate_hz
     rates = rng.normal(0.0, params.drift_sd_pa_per_s, size=params.n_taxels)
     return np.arange(n_samples)[:, None] / fs * rates
-
-
-# --------------------------------------------------------------------- stage 4: sampling
-def sample_steps(n_samples: int, rate_hz: float, physics_hz: float) -> np.ndarray:
-    """Physics step index nearest to each sample instant k / rate_hz (sample-and-hold of the
-    physics state), for any physics rate."""
-    return np.rint(np.arange(n_samples) * (physics_hz / rate_hz)).astype(np.int64)
 
 
 # --------------------------------------------------------------------- stage 5: calibration
@@ -433,5 +470,7 @@ def calibrate(array: BarometerArray, rng: np.random.Generator | None = None,
 # --------------------------------------------------------------------- stage 7: filter
 def moving_average(trace: np.ndarray, window: int = 20, axis: int = 0) -> np.ndarray:
     """The paper's moving-average filter (window 20 samples, Fig. 10), centred, edges held."""
+    from scipy.ndimage import uniform_filter1d
+
     return uniform_filter1d(np.asarray(trace, dtype=float), size=window, axis=axis,
                             mode="nearest")

@@ -17,7 +17,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from twin.geometry import surface_frames
 from twin.gripper import Finger
@@ -87,10 +86,12 @@ class TaxelTraces:
 
 def sense(line_load_n_m: np.ndarray, grid_m: np.ndarray, across_extent_m,
           array: BarometerArray, calibration: Calibration, rng: np.random.Generator | None,
-          rate_hz: float = 45.0, relaxation: bool = True, with_drift: bool = True
+          rate_hz: float | None = None, relaxation: bool = True, with_drift: bool = True
           ) -> TaxelTraces:
-    """Stages 1-7 on a trace of surface line loads (T, J) N/m along ``grid_m``."""
+    """Stages 1-7 on a trace of surface line loads (T, J) N/m along ``grid_m``, sampled at
+    ``rate_hz`` (default: the array's own rate)."""
     p = array.params
+    rate_hz = rate_hz or p.sample_rate_hz
     ext = np.broadcast_to(np.asarray(across_extent_m, dtype=float), (line_load_n_m.shape[0], 2))
     pressure = array.pressure_profile(grid_m, line_load_n_m, ext[:, 0], ext[:, 1])
     if relaxation:
@@ -156,6 +157,8 @@ def sense_roll(roll, array: BarometerArray | None = None, calibration: Calibrati
 def boundary_in_strip_frame(roll) -> tuple[np.ndarray, np.ndarray]:
     """The object's mid-plane cross-section in the strip frame, (along, normal distance from the
     rubber surface): (T, V) polygon vertices, or (T, 1) the centre for a cylinder."""
+    from scipy.spatial.transform import Rotation
+
     obj = roll.config.prism
     xz = np.zeros((1, 2)) if obj.is_cylinder else obj.polygon_xz()
     local = np.stack([xz[:, 0], np.zeros(len(xz)), xz[:, 1]], axis=1)  # (V, 3) object frame

@@ -29,11 +29,12 @@ MAX_CONTACTS = 8
 
 @dataclass(frozen=True)
 class PhysicsParams:
-    """Physics settings of one world. Defaults: ../shared/notes/pybullet.md (measured there to
+    """Physics settings of one world. Defaults: docs/sources.md (measured there to
     roll a 30 mm cylinder without visible slip) and urdf.spec for the surfaces."""
 
-    physics_hz: float = 240.0  # PyBullet default step; notes: 1 kHz slips less, costs 4x
-    gravity_m_s2: float = 9.81  # along -z (fingers point up: the most stable orientation, notes)
+    physics_hz: float = 240.0  # PyBullet's default; docs/sources.md: 1 kHz slips less, costs 4x
+    # along -z: fingers point up, the most stable orientation (docs/sources.md)
+    gravity_m_s2: float = 9.81
     # Measured here (benchmarks/solver_iterations.py, README): at PyBullet's default of 50 the
     # pulling finger overran its 5.65 deg/s profile on the square (p99 8.9, max 16 deg/s) and
     # the square slipped 4 mm; at 150 the profile holds (p99 5.7 deg/s cylinder and hexagon,

@@ -60,7 +60,7 @@ class TaxelLayout:
     manufactured"). Assumption: a 7.5 mm pitch within and across the two strips, which fits
     twelve taxels plus margins on the 132 mm finger with the array midpoint at l_mid = 85 mm
     (paper eq. 5), and puts the middle ten taxels (2-11) under the +-33 mm the contact travels
-    during a parallel-palm roll (measured, ../shared/notes/pybullet.md).
+    during a parallel-palm roll (measured, docs/sources.md).
     """
 
     n_per_strip: int = 6  # paper II-A: six barometers per TakkStrip 2
@@ -76,6 +76,7 @@ class TaxelLayout:
     hole_direction: tuple[int, ...] = (+1, +1)
     used_channels: tuple[int, ...] = tuple(range(1, 11))  # paper III-C: middle ten of twelve
     # (0-based indices 1..10, i.e. taxels 2-11; taxel 1 at the finger base was faulty)
+    sample_rate_hz: float = 45.0  # paper III-C: the barometers were collected at 45 Hz
 
     @property
     def n_taxels(self) -> int:
@@ -117,12 +118,12 @@ class GripperSpec:
     # Rack and pinion (paper Fig. 3). Pinion pitch radius: assumption (module 1, 24 teeth).
     pinion_radius_m: float = 0.012
     # Surface friction coefficients (PyBullet multiplies the two surfaces'). Sources:
-    # ../shared/notes/pybullet.md measured rolling without slip at object 1.0 / rubber 1.5;
+    # docs/sources.md measured rolling without slip at object 1.0 / rubber 1.5;
     # the cast rubber over the barometers is taken as 1.2 (assumption: a square prism slides
-    # between parallel plates unless the product exceeds ~1 on both sides, same notes).
+    # between parallel plates unless the product exceeds ~1 on both sides, same source).
     rubber_friction: float = 1.5
     strip_friction: float = 1.2
-    spinning_friction: float = 0.002  # notes: keeps the line contact from collapsing
+    spinning_friction: float = 0.002  # docs/sources.md: keeps the line contact from collapsing
     servo: ServoSpec = field(default_factory=ServoSpec)
     taxels: TaxelLayout = field(default_factory=TaxelLayout)
 
@@ -154,7 +155,7 @@ class PrismSpec:
     # defaults of 2 perimeters x 0.4 mm nozzle = 0.8 mm, 4 layers x 0.2 mm = 0.8 mm skins.
     shell_thickness_m: float = 0.0008
     density_kg_m3: float = PLA_DENSITY
-    friction: float = 1.0  # PLA surface; notes/pybullet.md
+    friction: float = 1.0  # PLA surface; docs/sources.md
     rgba: tuple[float, float, float, float] = (0.85, 0.55, 0.15, 1.0)
     vertex_angle_offset_rad: float = 0.0  # rotates the polygon about y in its own frame
     # A user-supplied convex cross-section instead of a regular polygon: (x, z) vertices in m,
