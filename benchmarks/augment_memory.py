@@ -17,6 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
+#: Target: peak RSS for the large dataset / for the small one, dimensionless (issue 4).
+TARGET_RATIO = 1.10
+
 
 def peak_rss_mb(n_rolls: int, workers: int, out: Path) -> tuple[float, float]:
     per_class = math.ceil(n_rolls / 3)
@@ -46,7 +49,8 @@ def main() -> None:
             out[f"seconds_{n}"] = round(secs, 1)
     out["ratio_large_to_small"] = round(out[f"peak_rss_mb_{args.large}"] /
                                         out[f"peak_rss_mb_{args.small}"], 3)
-    out["target_ratio"] = 1.10
+    out["target_ratio"] = TARGET_RATIO
+    out["target_met"] = bool(out["ratio_large_to_small"] <= TARGET_RATIO)
     print(json.dumps(out))
 
 

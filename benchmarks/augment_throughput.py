@@ -22,6 +22,11 @@ from augment.config import build_config
 from augment.dataset import max_samples
 from augment.generate import generate, simulate_roll
 
+#: Targets (issue 4): Table I rolls per hour on this 2-core machine, and the scaling efficiency
+#: rolls/hour(2 workers) / (2 x rolls/hour(1 worker)), dimensionless.
+TARGET_ROLLS_PER_HOUR = 5000
+TARGET_SCALING = 0.90
+
 _PLAIN = """
 import sys, time
 from augment.config import build_config
@@ -75,7 +80,13 @@ def main() -> None:
         alone = plain_processes(args.per_class, k, 1)
         both = plain_processes(args.per_class, k, 2)
         result["machine_ceiling_1_to_2"] = round(alone / both, 3)
-    result["target_rolls_per_hour"] = 5000
+    best = max(args.workers)  # the target is for all of this machine's cores (2)
+    result["target_rolls_per_hour"] = TARGET_ROLLS_PER_HOUR
+    result["target_met"] = bool(rates[best] >= TARGET_ROLLS_PER_HOUR)
+    result["target_measured_with_workers"] = best
+    if "scaling_efficiency_1_to_2" in result:
+        result["target_scaling_1_to_2"] = TARGET_SCALING
+        result["scaling_target_met"] = bool(result["scaling_efficiency_1_to_2"] >= TARGET_SCALING)
     print(json.dumps(result))
 
 

@@ -18,6 +18,9 @@ import twin.roll
 from twin.roll import RollConfig, run_roll
 from twin.world import SimWorld
 
+#: Target: whole roll / its bare stepSimulation calls, dimensionless (issue 2).
+TARGET_RATIO = 1.2
+
 
 class TimedWorld(SimWorld):
     stepping_s = 0.0
@@ -51,7 +54,8 @@ def main() -> None:
         "roll_s": round(statistics.median(totals), 3),
         "bare_stepping_s": round(statistics.median(bare), 3),
         "us_per_step": round(statistics.median(bare) / steps * 1e6, 1),
-        "ratio": round(statistics.median(ratios), 3), "target_ratio": 1.2,
+        "ratio": round(statistics.median(ratios), 3), "target_ratio": TARGET_RATIO,
+        "target_met": bool(statistics.median(ratios) <= TARGET_RATIO),
     }))
 
 

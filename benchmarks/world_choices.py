@@ -1,6 +1,7 @@
 """Two choices of twin/world.py, measured: (1) the implicit cylinder against PyBullet's default
 hull of a URDF cylinder, in the palm study (rotation, contact arc against contact travel);
 (2) what a world costs to set up: a new DIRECT connection against loading both URDFs.
+Target: the implicit cylinder's contact travel equals the touched arc within 0.5 mm.
 
     python benchmarks/world_choices.py
 """
@@ -16,6 +17,10 @@ import urdf
 from twin.procedure import PALM_STUDY
 from twin.roll import RollConfig, run_roll
 from twin.world import pb
+
+#: Target: |contact travel along the strip - touched arc| for the implicit cylinder in the palm
+#: study, mm (rolling without slip; the bound of tests/test_roll.py's no-slip test).
+TARGET_ARC_VS_TRAVEL_MM = 0.5
 
 
 def palm_study(implicit: bool) -> dict:
@@ -33,7 +38,8 @@ def palm_study(implicit: bool) -> dict:
         world_module.pb.loadURDF = original
     return {"rotation_deg": s["rotation_deg"], "contact_arc_mm": s["contact_arc_mm"],
             "contact_travel_mm": s["contact_span_mm"],
-            "arc_vs_travel_pct": round(100 * (s["contact_span_mm"] / s["contact_arc_mm"] - 1), 1)}
+            "arc_vs_travel_pct": round(100 * (s["contact_span_mm"] / s["contact_arc_mm"] - 1), 1),
+            "arc_vs_travel_mm": round(abs(s["contact_span_mm"] - s["contact_arc_mm"]), 2)}
 
 
 def setup_costs(repeat: int = 7) -> dict:
@@ -53,8 +59,10 @@ def setup_costs(repeat: int = 7) -> dict:
 
 
 def main() -> None:
-    print(json.dumps({"implicit_cylinder": palm_study(True), "hull_cylinder": palm_study(False),
-                      **setup_costs()}))
+    implicit = palm_study(True)
+    print(json.dumps({"implicit_cylinder": implicit, "hull_cylinder": palm_study(False),
+                      **setup_costs(), "target_arc_vs_travel_mm": TARGET_ARC_VS_TRAVEL_MM,
+                      "target_met": bool(implicit["arc_vs_travel_mm"] <= TARGET_ARC_VS_TRAVEL_MM)}))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
-"""Every benchmark script runs (a tiny smoke run), so none of them rots. The figures they
-print belong in the README, not in assertions."""
+"""Every benchmark script runs (a tiny smoke run), so none of them rots, and prints the fields
+its README figures come from, its target and whether the target was met. The figures belong in
+the README, not in assertions."""
 
 from __future__ import annotations
 
@@ -11,13 +12,29 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks"
+#: name: (quick-mode arguments, fields every JSON line must have)
 SMOKE = {
-    "roll_overhead.py": ["--repeat", "1"],
-    "sensor_read.py": ["--repeat", "200"],
-    "solver_iterations.py": ["--iterations", "150", "--objects", "cylinder"],
-    "augment_throughput.py": ["--per-class", "1", "--workers", "1", "--shard-size", "3"],
-    "augment_memory.py": ["--small", "3", "--large", "6", "--workers", "1"],
-    "world_choices.py": [],
+    "roll_overhead.py": (["--repeat", "1"],
+                         {"roll_s", "bare_stepping_s", "us_per_step", "ratio"}),
+    "sensor_read.py": (["--repeat", "1", "--read-repeat", "200"],
+                       {"samples", "run_roll_s", "sense_roll_s", "sense_us_per_sample",
+                        "sense_per_physics", "target_sense_per_physics", "read"}),
+    "solver_iterations.py": (["--iterations", "150", "--objects", "cylinder"],
+                             {"iterations", "roll_s", "pull_speed_p99_deg_s", "max_slip_mm",
+                              "target_max_slip_mm"}),
+    "augment_throughput.py": (["--per-class", "1", "--workers", "1", "--shard-size", "3"],
+                              {"one_roll_s", "rolls_per_hour_1_workers",
+                               "target_rolls_per_hour"}),
+    "augment_memory.py": (["--small", "3", "--large", "6", "--workers", "1"],
+                          {"peak_rss_mb_3", "peak_rss_mb_6", "ratio_large_to_small",
+                           "target_ratio"}),
+    "world_choices.py": ([], {"implicit_cylinder", "hull_cylinder", "connect_ms",
+                              "load_both_urdfs_ms", "target_arc_vs_travel_mm"}),
+    "startup.py": (["--repeat", "1"],
+                   {"roll_process_s", "minimal_process_s", "ratio", "target_ratio",
+                    "minimal_stepping_s", "roll_stepping_s", "python_start_s",
+                    "import_numpy_pybullet_s", "import_project_s",
+                    "import_scipy_at_run_time_s"}),
 }
 
 
@@ -26,9 +43,18 @@ def test_every_benchmark_has_a_smoke_run():
 
 
 @pytest.mark.parametrize("name", sorted(SMOKE))
-def test_benchmark_runs_and_prints_json(name):
-    res = subprocess.run([sys.executable, str(BENCH / name), *SMOKE[name]], capture_output=True,
+def test_benchmark_runs_and_prints_its_figures_and_target(name):
+    args, fields = SMOKE[name]
+    res = subprocess.run([sys.executable, str(BENCH / name), *args], capture_output=True,
                          text=True, timeout=600)
     assert res.returncode == 0, res.stderr
-    lines = [ln for ln in res.stdout.splitlines() if ln.strip()]
-    assert lines and all(isinstance(json.loads(ln), dict) for ln in lines)
+    lines = [json.loads(ln) for ln in res.stdout.splitlines() if ln.strip()]
+    assert lines and all(isinstance(d, dict) for d in lines)
+    for d in lines:
+        assert fields <= set(d), fields - set(d)
+        assert isinstance(d["target_met"], bool)
+        assert any(k.startswith("target_") and k != "target_met" for k in d)
+    if name == "sensor_read.py":  # the secondary figure keeps its own target
+        read = lines[0]["read"]
+        assert {"read_us", "python_loop_us", "target_us"} <= set(read)
+        assert isinstance(read["target_met"], bool)

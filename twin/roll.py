@@ -11,7 +11,6 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
-from scipy.integrate import cumulative_trapezoid
 
 from twin.controllers import FixedPalm, PalmController, make_palm_controller
 from twin.geometry import surface_frames
@@ -104,6 +103,8 @@ class Roll:
         """Accumulated tangential slip (T, 2) at each finger's contact, m: the integral of the
         relative velocity of object and finger material points at the contact centroid, along
         the finger; restarted whenever contact is lost. Rolling without slip keeps it ~0."""
+        from scipy.integrate import cumulative_trapezoid
+
         g = DEFAULT_GRIPPER
         out = np.zeros((self.samples, 2))
         for f in Finger:
