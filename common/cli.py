@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from typing import Any
 
@@ -113,6 +114,11 @@ def output_path(path: str | None, *, force: bool = True, suffixes: tuple[str, ..
 
     from common.files import OutputError, check_output
 
+    if os.path.exists(path) and not os.path.isfile(path):  # a device, fifo, directory: say so
+        try:
+            check_output(path, force=force)
+        except OutputError as e:
+            raise CliError(str(e)) from None
     if suffixes and Path(path).suffix.lower() not in suffixes:
         raise CliError(f"{path}: unsupported format {Path(path).suffix or '(none)'}; "
                        f"use {' or '.join(suffixes)}")
@@ -121,6 +127,25 @@ def output_path(path: str | None, *, force: bool = True, suffixes: tuple[str, ..
     except OutputError as e:
         raise CliError(str(e)) from None
     return path
+
+
+def output_dir(path: str | None, names: tuple[str, ...], *, force: bool = True) -> str | None:
+    """Check an output directory and the files ``names`` it will receive, before the work,
+    creating nothing (see :func:`common.files.check_output_dir`). Raises :class:`CliError`."""
+    if path is None:
+        return None
+    from common.files import OutputError, check_output_dir
+
+    try:
+        check_output_dir(path, names, force=force)
+    except OutputError as e:
+        raise CliError(str(e)) from None
+    return path
+
+
+def warn(prog: str, message: str) -> None:
+    """One warning line on stderr: ``etroll CMD: warning: ...`` (the work goes on)."""
+    sys.stderr.write(f"{prog}: warning: {message}\n")
 
 
 def wrote(path: Any) -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import stat
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +61,36 @@ def check_output(path: str | os.PathLike[str], *, force: bool = True) -> Path:
     os.close(fd)
     os.unlink(probe)
     return p
+
+
+def check_output_dir(path: str | os.PathLike[str], names: Iterable[str] = (), *,
+                     force: bool = True) -> Path:
+    """Check, before any work and without creating anything, that the directory ``path`` may
+    receive the files ``names``: an existing directory whose files ``names`` pass
+    :func:`check_output`, or a new one whose nearest existing ancestor is a directory where
+    directories can be created. Raises :class:`OutputError`."""
+    d = Path(path)
+    if str(path) == "":
+        raise OutputError("empty output directory")
+    if d.exists() or d.is_symlink():
+        if not d.is_dir():
+            raise OutputError(f"{path} exists and is not a directory")
+        for name in names:
+            check_output(d / name, force=force)
+        return d
+    ancestor = d.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputError(f"{ancestor} is not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise OutputError(f"directory {ancestor} is not writable")
+    try:  # /proc and the like refuse new entries although access() says yes: try one
+        probe = tempfile.mkdtemp(prefix=f".{d.name}.", suffix=".probe", dir=ancestor)
+    except OSError as e:
+        raise OutputError(f"cannot create directories in {ancestor}: {e.strerror}") from None
+    os.rmdir(probe)
+    return d
 
 
 def _umask() -> int:

@@ -7,7 +7,20 @@ import json
 
 import numpy as np
 
-from common.cli import CliError, nonneg_int, positive_int
+from common.cli import (
+    CliError,
+    clean,
+    nonneg_int,
+    output_dir,
+    output_path,
+    plural,
+    warn,
+    whole_number,
+    wrote,
+)
+
+#: What ``classify --out DIR`` writes into DIR.
+CLASSIFY_OUTPUTS = ("confusion.png", "peaks.png", "results.json")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,16 +34,32 @@ def _add_classify(sub: argparse._SubParsersAction) -> None:
                        "and cross-validate the six Table III models (features -> PCA 95 % -> "
                        "model), beside the paper's accuracies.")
     p.add_argument("dataset", help="an etroll augment dataset")
-    p.add_argument("--cv", type=positive_int, default=3, help="folds (default 3)")
-    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--cv", type=whole_number(2), default=3, help="folds (>= 2)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="random seed (>= 0)")
     p.add_argument("--method", choices=["paper", "improved"], default="paper",
-                   help="peak detector (default: the paper's)")
+                   help="peak detector")
     p.add_argument("--single-roll", action="store_true",
                    help="use one rolling motion only (one peak per taxel, 40 features)")
-    p.add_argument("--out", default=None, help="directory for the figures and results.json")
+    p.add_argument("--out", default=None,
+                   help=f"directory for the figures and results ({', '.join(CLASSIFY_OUTPUTS)})")
     p.add_argument("--save-model", default=None, help="save the best model (skops) here")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--force", action="store_true", help="replace existing output files")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=cmd_classify)
+
+
+def _dataset_status(path: str, used: int, prog: str) -> None:
+    """Warn (stderr) when a dataset's rolls are not all usable: how many are used, and why
+    the others are not."""
+    from augment.dataset import load
+
+    status = load(path, fields=("status",))["status"]
+    if used == status.size:
+        return
+    why = [f"{int((status == code).sum())} {word}" for code, word in
+           ((1, "failed"), (2, "truncated"), (-1, "missing")) if (status == code).any()]
+    warn(prog, f"{path}: incomplete dataset, using {used} of {plural(int(status.size), 'roll')}"
+         f" ({', '.join(why)})")
 
 
 def cmd_classify(args: argparse.Namespace) -> int:
@@ -39,28 +68,28 @@ def cmd_classify(args: argparse.Namespace) -> int:
     from augment.dataset import DatasetError
     from learn.data import load_traces
     from learn.features import PeakFeatures, detector_stats
-    from learn.models import PAPER_PCA_COMPONENTS, PAPER_TABLE_III, evaluate
+    from learn.models import PAPER_PCA_COMPONENTS, PAPER_TABLE_III, check_folds, evaluate
 
-    out_dir = Path(args.out) if args.out else None
+    # every output is checked before the work, and nothing is created until it is done
+    output_dir(args.out, CLASSIFY_OUTPUTS, force=args.force)
+    output_path(args.save_model, force=args.force, suffixes=(".skops",))
     try:
-        if out_dir is not None:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        if args.save_model:
-            from common.files import check_output
-
-            check_output(args.save_model)
         data = load_traces(args.dataset, "single" if args.single_roll else "full")
     except (DatasetError, ValueError, OSError) as e:
         raise CliError(str(e)) from None
     X, y, names = data["X"], data["y"], data["label_names"]
     counts = np.bincount(y, minlength=len(names))
-    if counts.min() < args.cv:
-        raise CliError(f"each class needs at least --cv {args.cv} rolls; got "
-                       f"{dict(zip(names, counts.tolist(), strict=True))}")
+    try:
+        check_folds(y, args.cv, args.seed)
+    except ValueError as e:
+        raise CliError(f"--cv {args.cv}: {e} (usable rolls: "
+                       f"{', '.join(f'{c} {n}' for n, c in zip(names, counts, strict=True))})"
+                       ) from None
+    _dataset_status(args.dataset, len(y), "etroll classify")
     feats = PeakFeatures(method=args.method, n_peaks=1 if args.single_roll else 2)
     res = evaluate(X, y, cv=args.cv, seed=args.seed, features=feats)
     best = max(res["models"], key=res["models"].get)
-    summary = {"models": {k: round(v, 4) for k, v in res["models"].items()},
+    summary = {"models": res["models"],
                "pca_components": res["pca_components"],
                "pca_components_per_fold": res["pca_components_per_fold"],
                "n_features": res["n_features"], "best": best, "rolls": int(len(y)),
@@ -68,32 +97,47 @@ def cmd_classify(args: argparse.Namespace) -> int:
                "window": "single" if args.single_roll else "full",
                "detector": detector_stats(X, method=args.method),
                "paper": {"models": PAPER_TABLE_III, "pca_components": PAPER_PCA_COMPONENTS}}
-    if out_dir is not None:
+    written: list[str] = []
+    if args.out is not None:
+        from common.files import write_text_atomically
         from learn.plots import confusion_figure, peaks_figure
 
-        confusion_figure(res["confusion"][best], names,
+        out_dir = Path(args.out)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        present = [k for k in range(len(names)) if counts[k] > 0]
+        confusion_figure(res["confusion"][best], [names[k] for k in present],
                          f"{best}: {res['models'][best]:.1%} ({args.cv}-fold)",
-                         out_dir / "confusion.png")
-        firsts = [int(np.flatnonzero(y == k)[0]) for k in range(len(names))]
+                         out_dir / "confusion.png", force=args.force)
+        firsts = [int(np.flatnonzero(y == k)[0]) for k in present]
         peaks_figure([X[i] for i in firsts], [names[y[i]] for i in firsts],
-                     out_dir / "peaks.png", method=args.method)
+                     out_dir / "peaks.png", method=args.method, force=args.force)
         summary["confusion_matrix"] = res["confusion"][best].tolist()
-        (out_dir / "results.json").write_text(json.dumps(summary, indent=2))
+        write_text_atomically(out_dir / "results.json", json.dumps(clean(summary), indent=2),
+                              force=args.force)
+        written += [str(out_dir / name) for name in CLASSIFY_OUTPUTS]
     if args.save_model:
         from learn.models import make_pipelines, save_model
 
         model = make_pipelines(args.seed, feats, n_train=len(y))[best].fit(X, y)
-        save_model(model, args.save_model, names)
+        try:
+            save_model(model, args.save_model, names, force=args.force)
+        except OSError as e:  # checked before the work; only a race gets here
+            raise CliError(str(e)) from None
         summary["model_file"] = args.save_model
+        written.append(args.save_model)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(clean(summary), indent=2))
         return 0
-    print(f"{len(y)} rolls, {', '.join(f'{n} {c}' for n, c in zip(names, counts, strict=True))};"
-          f" {res['n_features']} features, PCA kept {res['pca_components']} components "
-          f"(paper {PAPER_PCA_COMPONENTS})")
+    print(f"{plural(len(y), 'roll')}, "
+          f"{', '.join(f'{c} {n}' for n, c in zip(names, counts, strict=True))}; "
+          f"{plural(res['n_features'], 'feature')}, PCA kept "
+          f"{plural(res['pca_components'], 'component')} (paper {PAPER_PCA_COMPONENTS})")
     print(f"{'model':24} {'ours':>8} {'paper':>8}")
     for name, acc in res["models"].items():
         print(f"{name:24} {acc:>8.1%} {PAPER_TABLE_III[name]:>8.1%}")
+    print(f"best: {best}")
+    for path in written:
+        wrote(path)
     return 0
 
 
@@ -104,7 +148,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
                        "--save-model`.")
     p.add_argument("--model", required=True, help="skops model file")
     p.add_argument("input", help="dataset or roll file (HDF5)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the predictions as JSON")
     p.set_defaults(func=cmd_predict)
 
 
@@ -115,6 +159,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from learn.data import load_roll_trace, load_traces
     from learn.models import ModelFileError, load_model
 
+    prog = "etroll predict"
     try:
         model, names = load_model(args.model)
         try:
@@ -124,19 +169,37 @@ def cmd_predict(args: argparse.Namespace) -> int:
             raise CliError(f"{args.input}: not an HDF5 file") from None
         if kind == DATASET_FORMAT:
             data = load_traces(args.input)
-            X, truth = data["X"], data["y"]
+            X = data["X"]
+            truth = [data["label_names"][int(k)] for k in data["y"]]
         else:
             X, truth = load_roll_trace(args.input), None
+        pred = model.predict(X)
     except (ModelFileError, DatasetError, ValueError, OSError) as e:
         raise CliError(str(e)) from None
-    pred = model.predict(X)
-    out = {"predictions": [names[int(k)] for k in pred]}
+    predicted = [names[int(k)] for k in pred]
+    out: dict = {"predictions": predicted}
     if truth is not None:
-        out["accuracy"] = round(float((pred == truth).mean()), 4)
+        _dataset_status(args.input, len(truth), prog)
+        unseen = sorted(set(truth) - set(names))
+        if unseen:
+            n_unseen = sum(t in unseen for t in truth)
+            warn(prog, f"{args.input}: the model never saw the "
+                 f"{'class' if len(unseen) == 1 else 'classes'} {', '.join(unseen)} "
+                 f"({plural(n_unseen, 'roll')}); it knows {', '.join(names)}, so those rolls "
+                 "count as wrong")
+            out["unseen_classes"] = unseen
+        hits = [p == t for p, t in zip(predicted, truth, strict=True)]
+        out["accuracy"] = float(np.mean(hits))
+        if unseen:
+            known = [h for h, t in zip(hits, truth, strict=True) if t not in unseen]
+            out["accuracy_known_classes"] = float(np.mean(known)) if known else None
+    out = clean(out)
     if args.json:
         print(json.dumps(out, indent=2))
-    else:
-        print(", ".join(out["predictions"]))
-        if "accuracy" in out:
-            print(f"accuracy: {out['accuracy']:.1%}")
+        return 0
+    print(", ".join(out["predictions"]))
+    if "accuracy" in out:
+        print(f"accuracy: {out['accuracy']:.1%} over {plural(len(truth), 'roll')}")
+    if out.get("accuracy_known_classes") is not None:
+        print(f"accuracy on the classes the model knows: {out['accuracy_known_classes']:.1%}")
     return 0

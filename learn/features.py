@@ -21,9 +21,12 @@ paper reports (Fig. 14: one wide peak split in two, or only part of it marked): 
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import ndimage
 from sklearn.base import BaseEstimator, TransformerMixin
 
@@ -50,6 +53,46 @@ class Peak:
         return (self.amplitude, ttp, width, skew)
 
 
+def check_rate(fs: float) -> float:
+    """The sample rate as a float, or ValueError unless it is a finite number > 0 (Hz)."""
+    if isinstance(fs, bool) or not isinstance(fs, numbers.Real) or not math.isfinite(fs) \
+            or fs <= 0:
+        raise ValueError(f"sample rate fs must be a finite number > 0 (Hz), got {fs!r}")
+    return float(fs)
+
+
+def check_trace(trace: ArrayLike) -> np.ndarray:
+    """A trace as a float (T, C) array (a 1-D trace is one channel), or ValueError: not 1-D
+    or 2-D, no samples, more channels than samples (a (C, T) trace passed transposed), an
+    infinite value, or NaN inside a channel's valid part. NaN is padding only before the
+    first or after the last finite sample (as :mod:`learn.data` pads short rolls and blanks
+    samples outside an analysis window)."""
+    x = np.asarray(trace, dtype=float)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2:
+        raise ValueError(f"trace must be (T samples, C channels), got shape {x.shape}")
+    if x.shape[0] == 0:
+        raise ValueError("trace has no samples")
+    if x.shape[0] < x.shape[1]:
+        raise ValueError(f"trace must be (T samples, C channels), got shape {x.shape}: fewer "
+                         f"samples than channels, so probably (C, T); pass trace.T")
+    finite = np.isfinite(x)
+    if finite.all():
+        return x
+    if np.isinf(x).any():
+        t, c = np.argwhere(np.isinf(x))[0]
+        raise ValueError(f"trace is infinite at sample {t} of channel {c}")
+    seen_before = np.logical_or.accumulate(finite, axis=0)
+    seen_after = np.logical_or.accumulate(finite[::-1], axis=0)[::-1]
+    holes = ~finite & seen_before & seen_after
+    if holes.any():
+        t, c = np.argwhere(holes)[0]
+        raise ValueError(f"trace has NaN at sample {t} of channel {c}, inside its valid part "
+                         "(NaN is allowed only as padding before or after the samples)")
+    return x
+
+
 def threshold(channel: np.ndarray, units: float = THRESHOLD_UNITS,
               fraction: float = THRESHOLD_FRACTION) -> float:
     """Table II: 0.05 units, or 20 % of the channel's maximum reading, whichever is larger."""
@@ -58,12 +101,13 @@ def threshold(channel: np.ndarray, units: float = THRESHOLD_UNITS,
     return max(units, fraction * peak)
 
 
-def detect_peaks(channel: np.ndarray, fs: float = 45.0, method: str = "paper",
+def detect_peaks(channel: ArrayLike, fs: float = 45.0, method: str = "paper",
                  units: float = THRESHOLD_UNITS, fraction: float = THRESHOLD_FRACTION,
                  merge_gap_s: float = 0.5, min_width_s: float = 0.2,
                  hysteresis: float = 0.5) -> list[Peak]:
     """All peaks of one channel, in time order. NaN (padding, or outside an analysis window)
     counts as below the threshold."""
+    fs = check_rate(fs)
     if method not in METHODS:
         raise ValueError(f"unknown peak method {method!r}; choose from {', '.join(METHODS)}")
     x = np.nan_to_num(np.asarray(channel, dtype=float), nan=-np.inf)
@@ -97,16 +141,22 @@ def detect_peaks(channel: np.ndarray, fs: float = 45.0, method: str = "paper",
     return peaks
 
 
-def peak_features(trace: np.ndarray, fs: float = 45.0, n_peaks: int = 2, method: str = "paper",
+def peak_features(trace: ArrayLike, fs: float = 45.0, n_peaks: int = 2, method: str = "paper",
                   **detector: float) -> np.ndarray:
-    """Table II features of a (T, C) trace: shape (C, n_peaks, 4), features in Table II's order
+    """Table II features of a (T, C) trace (calibrated readings, N; a 1-D trace is one
+    channel) sampled at ``fs`` Hz: shape (C, n_peaks, 4), features in Table II's order
     (amplitude, time_to_peak_s, width_s, skewness). The ``n_peaks`` largest peaks of each
-    channel, in time order; a missing peak is all zeros."""
-    x = np.asarray(trace, dtype=float)
-    if x.ndim == 1:
-        x = x[:, None]
-    if x.ndim != 2:
-        raise ValueError(f"trace must be (T, C), got shape {x.shape}")
+    channel, in time order; a missing peak is all zeros.
+
+    Raises ValueError for ``fs`` not a finite number > 0, ``n_peaks`` < 1, an unknown method,
+    and a trace that :func:`check_trace` refuses (transposed, infinite, NaN inside the valid
+    part; NaN padding before or after is fine)."""
+    fs = check_rate(fs)
+    if isinstance(n_peaks, bool) or not isinstance(n_peaks, numbers.Integral) or n_peaks < 1:
+        raise ValueError(f"n_peaks must be a whole number >= 1, got {n_peaks!r}")
+    if method not in METHODS:
+        raise ValueError(f"unknown peak method {method!r}; choose from {', '.join(METHODS)}")
+    x = check_trace(trace)
     out = np.zeros((x.shape[1], n_peaks, len(FEATURES)))
     for c in range(x.shape[1]):
         peaks = detect_peaks(x[:, c], fs, method, **detector)
@@ -116,7 +166,7 @@ def peak_features(trace: np.ndarray, fs: float = 45.0, n_peaks: int = 2, method:
     return out
 
 
-def detector_stats(X: np.ndarray, fs: float = 45.0, method: str = "paper",
+def detector_stats(X: ArrayLike, fs: float = 45.0, method: str = "paper",
                    channels: tuple[int, ...] = tuple(range(1, 11))) -> dict[str, float]:
     """How a detector sees a set of traces (n, T, C): mean peaks per channel, the fraction of
     channels with more than two peaks (which the 2-peak vector must drop) and with none."""
@@ -153,22 +203,26 @@ class PeakFeatures(TransformerMixin, BaseEstimator):
         self.merge_gap_s = merge_gap_s
         self.min_width_s = min_width_s
 
-    def _check(self, X) -> np.ndarray:
+    def _check(self, X: ArrayLike) -> np.ndarray:  # noqa: N803
         X = np.asarray(X, dtype=float)
         if X.ndim != 3:
             raise ValueError(f"PeakFeatures expects (n_rolls, samples, channels), got {X.shape}")
+        if X.shape[1] < X.shape[2]:
+            raise ValueError(f"PeakFeatures expects (n_rolls, samples, channels), got {X.shape}:"
+                             " fewer samples than channels, so probably transposed")
+        check_rate(self.fs)
         if max(self.channels) >= X.shape[2]:
             raise ValueError(f"channel {max(self.channels)} not in traces of {X.shape[2]}")
         if self.method not in METHODS:
             raise ValueError(f"unknown peak method {self.method!r}")
         return X
 
-    def fit(self, X, y=None):  # noqa: N803 (scikit-learn convention)
+    def fit(self, X: ArrayLike, y: ArrayLike | None = None) -> PeakFeatures:  # noqa: N803
         X = self._check(X)
         self.n_features_in_ = X.shape[2]
         return self
 
-    def transform(self, X) -> np.ndarray:  # noqa: N803
+    def transform(self, X: ArrayLike) -> np.ndarray:  # noqa: N803
         X = self._check(X)
         ch = list(self.channels)
         det = {"units": self.units, "fraction": self.fraction}
@@ -178,5 +232,5 @@ class PeakFeatures(TransformerMixin, BaseEstimator):
                 for x in X]
         return np.asarray(rows)
 
-    def get_feature_names_out(self, input_features=None) -> np.ndarray:
+    def get_feature_names_out(self, input_features: ArrayLike | None = None) -> np.ndarray:
         return np.asarray(feature_names(tuple(self.channels), self.n_peaks), dtype=object)

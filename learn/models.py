@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from sklearn.base import clone
@@ -78,15 +79,44 @@ def make_pipelines(seed: int = 0, features: PeakFeatures | None = None,
             for name, model in _models(seed, knn_k).items()}
 
 
+def check_folds(y: np.ndarray, cv: int, seed: int = 0) -> int:
+    """Check that stratified ``cv``-fold cross-validation can train every Table III model on
+    the labels ``y``, and return the smallest training fold. Raises ValueError (one line):
+    fewer than 2 folds or 2 classes, a class with fewer rolls than folds, or training folds
+    no larger than the number of classes (Linear Discriminant needs more rows than classes)."""
+    y = np.asarray(y)
+    if isinstance(cv, bool) or not isinstance(cv, int | np.integer) or cv < 2:
+        raise ValueError(f"cross-validation needs at least 2 folds, got {cv!r}")
+    if y.ndim != 1 or y.size == 0:
+        raise ValueError(f"labels must be a non-empty 1-D array, got shape {y.shape}")
+    classes, counts = np.unique(y, return_counts=True)
+    if classes.size < 2:
+        raise ValueError(f"classification needs at least 2 classes, got {classes.size}")
+    if counts.min() < cv:
+        raise ValueError(f"{cv}-fold cross-validation needs at least {cv} rolls in each class; "
+                         f"the smallest class has {int(counts.min())}")
+    folds = StratifiedKFold(n_splits=cv, shuffle=True, random_state=seed)
+    n_train = min(len(tr) for tr, _ in folds.split(np.zeros((y.size, 1)), y))
+    if n_train <= classes.size:
+        raise ValueError(f"{cv}-fold cross-validation trains on {n_train} rolls per fold, but "
+                         f"Linear Discriminant needs more training rolls than the "
+                         f"{classes.size} classes; use more rolls per class")
+    return n_train
+
+
 def evaluate(X: np.ndarray, y: np.ndarray, cv: int = 3, seed: int = 0,
-             features: PeakFeatures | None = None) -> dict:
+             features: PeakFeatures | None = None) -> dict[str, Any]:
     """Stratified ``cv``-fold cross-validated accuracy of every model (features computed once
-    and shared: the feature step is stateless, so this equals running each full pipeline)."""
+    and shared: the feature step is stateless, so this equals running each full pipeline).
+    Raises ValueError when the folds cannot train every model (see :func:`check_folds`)."""
+    y = np.asarray(y)
+    if len(X) != y.size:
+        raise ValueError(f"{len(X)} traces but {y.size} labels")
+    n_train = check_folds(y, cv, seed)
     feats = (features or PeakFeatures()).fit(X)
     F = feats.transform(X)
     folds = StratifiedKFold(n_splits=cv, shuffle=True, random_state=seed)
-    results: dict = {"models": {}, "confusion": {}, "predictions": {}}
-    n_train = min(len(tr) for tr, _ in folds.split(F, y))
+    results: dict[str, Any] = {"models": {}, "confusion": {}, "predictions": {}}
     for name, pipe in make_pipelines(seed, feats, n_train=n_train).items():
         head = Pipeline(pipe.steps[1:])  # scaler, PCA, model on the shared features
         pred = cross_val_predict(head, F, y, cv=folds)
@@ -129,15 +159,18 @@ class ModelFileError(ValueError):
     """A model file that is missing, foreign, or holds types we do not trust."""
 
 
-def save_model(model: Pipeline, path: str | os.PathLike[str], label_names: list[str]) -> Path:
-    """Write a fitted pipeline with skops (no pickle: loading cannot run arbitrary code)."""
+def save_model(model: Pipeline, path: str | os.PathLike[str], label_names: list[str], *,
+               force: bool = True) -> Path:
+    """Write a fitted pipeline with skops (no pickle: loading cannot run arbitrary code),
+    atomically, to a regular file only (see :func:`common.files.write_atomically`; with
+    ``force=False`` an existing file is refused). Returns the path written (a symlink
+    resolved to its target)."""
     import skops.io as sio
 
-    p = Path(path)
-    tmp = p.with_name(f".{p.name}.tmp")
-    sio.dump({"model": model, "label_names": list(label_names), "format": "etroll-model-1"}, tmp)
-    os.replace(tmp, p)
-    return p
+    from common.files import write_atomically
+
+    obj = {"model": model, "label_names": list(label_names), "format": "etroll-model-1"}
+    return write_atomically(path, lambda tmp: sio.dump(obj, tmp), force=force)
 
 
 def load_model(path: str | os.PathLike[str]) -> tuple[Pipeline, list[str]]:

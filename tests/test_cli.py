@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from etroll.cli import main
@@ -25,14 +27,70 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
     ["roll", "--angle-deg", "inf"],
     ["roll", "--palm", "wobbly"],
     ["roll", "--out", "/nonexistent-dir/roll.h5"],
+    ["roll", "--out", "/dev/null"],  # a device is never replaced
+    ["roll", "--out", "{tmp}/fifo.h5"],
+    ["snapshot", "--width", "8", "--out", "{tmp}/s.png"],
     ["nonsense"],
 ])
 def test_bad_input_one_line_exit_2(args, tmp_path):
-    res = run_cli(*args)
+    os.mkfifo(tmp_path / "fifo.h5")
+    res = run_cli(*(a.format(tmp=tmp_path) for a in args))
     assert res.returncode == 2
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "error" in lines[0], res.stderr
     assert "Traceback" not in res.stderr
+    assert [q.name for q in tmp_path.iterdir()] == ["fifo.h5"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["roll", "--out", "/dev/null"], "/dev/null is not a regular file"),
+    (["roll", "--out", "{tmp}/fifo.h5"], "fifo.h5 is not a regular file"),
+    (["roll", "--out", "{tmp}/link-to-fifo.h5"], "link-to-fifo.h5 is not a regular file"),
+    (["roll", "--out", "/proc/x.h5"], "cannot create files in /proc"),
+    (["roll", "--plot", "/proc/x.png"], "cannot create files in /proc"),
+    (["roll", "--plot", "{tmp}/out.txt"], "unsupported format .txt; use .png"),
+    (["roll", "--out", "{tmp}/old.h5"], "old.h5 exists; pass --force to replace it"),
+    (["snapshot", "--out", "{tmp}/old.png"], "old.png exists; pass --force to replace it"),
+    (["snapshot", "--out", "/dev/null"], "/dev/null is not a regular file"),
+])
+def test_outputs_are_checked_before_the_roll(args, message, tmp_path, monkeypatch, capsys):
+    import twin.roll
+
+    def computed(*a, **k):
+        raise AssertionError("the roll ran before its outputs were checked")
+
+    monkeypatch.setattr(twin.roll, "run_roll", computed)
+    os.mkfifo(tmp_path / "fifo.h5")
+    (tmp_path / "link-to-fifo.h5").symlink_to("fifo.h5")
+    for name in ("old.h5", "old.png"):
+        (tmp_path / name).write_text("keep")
+    before = sorted(tmp_path.iterdir())
+    assert main([a.format(tmp=tmp_path) for a in args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert sorted(tmp_path.iterdir()) == before
+    assert (tmp_path / "old.h5").read_text() == "keep"
+
+
+def test_out_through_a_symlink_writes_its_target(tmp_path, capsys):
+    link, target = tmp_path / "link.h5", tmp_path / "data" / "target.h5"
+    target.parent.mkdir()
+    link.symlink_to(target)
+    assert main(["roll", "--object", "square", "--out", str(link)]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"written to {target}"
+    assert link.is_symlink() and target.is_file()
+    from twin.io import read_roll_file
+
+    assert read_roll_file(link)["config"]["object_name"] == "square"
+    assert main(["roll", "--out", str(link)]) == 2  # now an existing file: --force needed
+    assert "exists; pass --force" in capsys.readouterr().err
+
+
+def test_urdf_check_says_so_on_success():
+    res = subprocess.run([sys.executable, "-m", "urdf.build", "--check"], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert re.fullmatch(r"urdf: \d+ generated files up to date\n", res.stdout)
 
 
 def test_unwritable_out_leaves_no_file(tmp_path):
@@ -83,10 +141,51 @@ def test_help_for_every_subcommand():
         assert res.returncode == 0 and "usage" in res.stdout
 
 
-def test_snapshot_writes_png(tmp_path):
+def png_size(path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+def test_snapshot_writes_png(tmp_path, capsys):
     out = tmp_path / "f.png"
     assert main(["snapshot", "--object", "cylinder", "--times", "0", "0.2", "--out", str(out)]) == 0
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert capsys.readouterr().out == f"written to {out}\n"
+    width, height = png_size(out)
+    assert width == 2 * 480 and height > 360  # two 480 x 360 frames at their own resolution
+
+
+def test_snapshot_frames_mark_the_sensing_and_the_rubber_finger():
+    from twin.render import finger_pixels, label_fingers, snapshot
+    from twin.world import SimWorld
+
+    with SimWorld("square") as world:
+        plain = snapshot(world)
+        labelled = snapshot(world, labels=True)
+        from twin.render import _camera
+
+        view, proj = _camera(world, 480, 360, 0.26, 0.0, -5.0, (0.0, 0.0, 0.07))
+        px = finger_pixels(world, view, proj, 480, 360)
+    assert plain.shape == labelled.shape == (360, 480, 3) and plain.dtype == np.uint8
+    # seen from -y, the sensing finger (at -x) is on the left, both inside the frame
+    assert 0 < px["sensing"][0] < 240 < px["rubber"][0] < 480
+    assert 0 < px["sensing"][1] < 360 and 0 < px["rubber"][1] < 360
+    changed = np.any(plain != labelled, axis=2)
+    assert changed[:40, :200].any() and changed[:40, 280:].any()  # a name in each top corner
+    u, v = (int(round(c)) for c in px["sensing"])
+    assert changed[v - 8:v + 9, u - 8:u + 9].any()  # and a mark on the finger
+    np.testing.assert_array_equal(label_fingers(plain, {}), plain)
+
+
+def test_fig10_says_its_time_window(roll_of, monkeypatch):
+    import twin.plots
+    from twin.taxels import sense_roll
+
+    figs = []
+    monkeypatch.setattr(twin.plots, "save_figure", lambda fig, path, **k: figs.append(fig))
+    roll = roll_of("hexagon")
+    twin.plots.fig10(roll, sense_roll(roll), "unused.png")
+    assert "18-32 s" in figs[0]._suptitle.get_text()
 
 
 def test_snapshot_bad_times(tmp_path):

@@ -160,3 +160,113 @@ def test_model_file_roundtrip_and_refusal(tmp_path):
     junk.write_bytes(b"nope")
     with pytest.raises(ModelFileError):
         load_model(junk)
+
+
+# ------------------------------------------------------------------ input validation
+@pytest.mark.parametrize("fs", [0.0, -45.0, float("nan"), float("inf"), True, "45"])
+def test_peak_features_refuses_a_bad_rate(fs):
+    with pytest.raises(ValueError, match="sample rate fs must be a finite number > 0"):
+        peak_features(np.zeros((100, 2)), fs)
+
+
+def test_peak_features_refuses_nan_inside_but_accepts_padding():
+    x = triangle(1500, 100, 300, 500, 1.0)[:, None].repeat(3, axis=1)
+    padded = x.copy()
+    padded[1200:] = np.nan  # learn.data pads short rolls at the end
+    padded[:50] = np.nan  # and blanks samples outside an analysis window
+    np.testing.assert_array_equal(peak_features(padded, FS), peak_features(x, FS))
+    holed = x.copy()
+    holed[250, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN at sample 250 of channel 1, inside"):
+        peak_features(holed, FS)
+    x[10, 2] = np.inf
+    with pytest.raises(ValueError, match="infinite at sample 10 of channel 2"):
+        peak_features(x, FS)
+
+
+def test_peak_features_refuses_a_transposed_trace():
+    x = np.column_stack([triangle(1500, 100 + 50 * c, 300 + 50 * c, 500 + 50 * c, 1.0)
+                         for c in range(10)])
+    assert peak_features(x, FS).shape == (10, 2, 4)
+    with pytest.raises(ValueError, match=r"got shape \(10, 1500\).*pass trace.T"):
+        peak_features(x.T, FS)  # (C, T): would silently be 1500 channels of 10 samples
+    with pytest.raises(ValueError, match="fewer samples than channels"):
+        PeakFeatures().fit(np.stack([x, x]).transpose(0, 2, 1))
+    with pytest.raises(ValueError, match="n_peaks"):
+        peak_features(x, FS, n_peaks=0)
+    with pytest.raises(ValueError, match="no samples"):
+        peak_features(np.zeros((0, 3)), FS)
+
+
+def test_folds_too_small_for_the_models_say_so():
+    from learn.models import check_folds
+
+    y = np.repeat([0, 1, 2], 2)
+    with pytest.raises(ValueError, match="trains on 3 rolls per fold.*Linear Discriminant"):
+        check_folds(y, 2)
+    with pytest.raises(ValueError, match="needs at least 3 rolls in each class"):
+        check_folds(y, 3)
+    with pytest.raises(ValueError, match="at least 2 folds"):
+        check_folds(y, 1)
+    with pytest.raises(ValueError, match="at least 2 classes"):
+        check_folds(np.zeros(6, int), 2)
+    assert check_folds(np.repeat([0, 1, 2], 3), 3) == 6
+    X, y = synthetic_dataset(2)
+    with pytest.raises(ValueError, match="Linear Discriminant"):  # not sklearn's traceback
+        evaluate(X, y, cv=2)
+
+
+def test_save_model_is_atomic_and_refuses_what_it_must_not_replace(tmp_path):
+    from common.files import OutputError
+
+    X, y = synthetic_dataset(3)
+    model = make_pipelines(seed=0, n_train=9)["KNN"].fit(X, y)
+    target = tmp_path / "target.skops"
+    link = tmp_path / "link.skops"
+    link.symlink_to(target.name)
+    assert save_model(model, link, ["a", "b", "c"]) == target  # the link's target is written
+    assert link.is_symlink() and load_model(link)[1] == ["a", "b", "c"]
+    with pytest.raises(OutputError, match="exists; pass --force"):
+        save_model(model, target, ["a", "b", "c"], force=False)
+    with pytest.raises(OutputError, match="not a regular file"):
+        save_model(model, "/dev/null", ["a", "b", "c"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.skops", "target.skops"]
+
+
+# ------------------------------------------------------------------ figures
+def captured_figure(monkeypatch):
+    import learn.plots
+
+    figs = []
+    monkeypatch.setattr(learn.plots, "_save", lambda fig, path, dpi, force: figs.append(fig))
+    return figs
+
+
+def test_confusion_figure_labels_fit_five_classes(monkeypatch):
+    from learn.plots import confusion_figure
+
+    figs = captured_figure(monkeypatch)
+    names = ["cylinder", "hexagon", "square", "triangle", "pentagon"]
+    confusion_figure(np.eye(5, dtype=int) * 30, names, "KNN: 100.0% (3-fold)", "c.png")
+    ax = figs[0].axes[0]
+    ticks = ax.get_xticklabels()
+    assert [t.get_text() for t in ticks] == names and all(t.get_rotation() > 0 for t in ticks)
+    assert ax.get_xlabel() == "predicted class" and ax.get_ylabel() == "true class"
+    with pytest.raises(ValueError, match="does not match"):
+        confusion_figure(np.eye(3), names, "t", "c.png")
+
+
+def test_peaks_figure_has_a_legend_and_units(monkeypatch):
+    from learn.plots import peaks_figure
+
+    figs = captured_figure(monkeypatch)
+    x = np.column_stack([triangle(900, 100 + 40 * c, 200 + 40 * c, 300 + 40 * c, 0.5)
+                         for c in range(12)])
+    peaks_figure([x, x], ["cylinder", "square"], "p.png")
+    fig = figs[0]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    for marker in ("peak start", "peak end", "peak (amplitude)", "temporal mid-point",
+                   "threshold (Table II)"):
+        assert marker in labels
+    assert all(ax.get_ylabel().endswith("(N)") for ax in fig.axes)
+    assert "(s)" in fig.axes[-1].get_xlabel()

@@ -10,7 +10,15 @@ import argparse
 import json
 import math
 
-from common.cli import CliError, finite_float, nonneg_int, output_path, print_summary, wrote
+from common.cli import (
+    CliError,
+    finite_float,
+    nonneg_int,
+    output_path,
+    print_summary,
+    whole_number,
+    wrote,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -134,6 +142,8 @@ def _add_snapshot(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(object="hexagon")
     p.add_argument("--times", type=finite_float, nargs="+", default=[0.5, 9.0, 17.0, 25.0, 33.0],
                    help="seconds from the start of the procedure")
+    p.add_argument("--width", type=whole_number(16), default=480, help="frame width, pixels")
+    p.add_argument("--height", type=whole_number(16), default=360, help="frame height, pixels")
     p.add_argument("--out", required=True, help="PNG to write")
     p.set_defaults(func=cmd_snapshot)
 
@@ -146,8 +156,10 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
     from twin.plots import frames_figure
     from twin.render import roll_frames
 
-    frames = roll_frames(config, args.times)
+    frames = roll_frames(config, args.times, width=args.width, height=args.height)
     frames_figure([(f"{args.object} t = {t:.1f} s", img) for t, img in frames], args.out,
-                  columns=min(5, len(frames)), force=args.force)
+                  columns=min(5, len(frames)), force=args.force,
+                  caption="seen from -y, the rolling plane: left, the sensing finger (the "
+                  "taxel strip, dark); right, the rubber finger (red pad)")
     wrote(args.out)
     return 0

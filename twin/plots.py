@@ -61,8 +61,8 @@ def fig10(roll, traces, path: str | os.PathLike[str], window_s: tuple[float, flo
     ax_l.legend(loc="upper right")
     ax_l.grid(alpha=0.3)
     s = roll.config
-    fig.suptitle(f"{s.object_name}: seed {s.seed}, x0 {s.x0_m * 1e3:+.1f} mm, angle "
-                 f"{np.degrees(s.angle0_rad):.0f} deg, {s.palm} palm (moving average 20)",
+    fig.suptitle(f"{s.object_name}, {lo:g}-{hi:g} s: seed {s.seed}, x0 {s.x0_m * 1e3:+.1f} mm, "
+                 f"angle {np.degrees(s.angle0_rad):.0f} deg, {s.palm} palm (moving average 20)",
                  fontsize=10)
     fig.tight_layout()
     save_figure(fig, path, dpi=110, force=force)
@@ -70,14 +70,26 @@ def fig10(roll, traces, path: str | os.PathLike[str], window_s: tuple[float, flo
 
 
 def frames_figure(images: list[tuple[str, np.ndarray]], path: str | os.PathLike[str],
-                  columns: int = 5, force: bool = True) -> None:
-    """Lay out rendered frames (title, RGB image) in a grid and save it."""
+                  columns: int = 5, force: bool = True, dpi: int = 100,
+                  caption: str | None = None) -> None:
+    """Lay out rendered frames (title, RGB image) in a grid at their own resolution (one image
+    pixel per figure pixel at ``dpi``) and save it; ``caption`` goes under the grid."""
+    if not images:
+        raise ValueError("no frames to lay out")
+    columns = max(1, min(columns, len(images)))
     rows = (len(images) + columns - 1) // columns
-    fig, axes = plt.subplots(rows, columns, figsize=(3 * columns, 2.6 * rows), squeeze=False)
+    h, w = images[0][1].shape[:2]
+    title_in, caption_in = 0.3, 0.35 if caption else 0.0
+    fig, axes = plt.subplots(rows, columns, squeeze=False,
+                             figsize=(columns * w / dpi, rows * (h / dpi + title_in) + caption_in))
     for ax in axes.ravel():
         ax.axis("off")
     for ax, (title, img) in zip(axes.ravel(), images, strict=False):
-        ax.imshow(img)
-        ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=80, force=force)
+        ax.imshow(img, interpolation="nearest")
+        ax.set_title(title, fontsize=10)
+    if caption:
+        fig.text(0.5, 0.01, caption, ha="center", va="bottom", fontsize=9)
+    height_in = fig.get_figheight()
+    fig.subplots_adjust(left=0, right=1, bottom=caption_in / height_in,
+                        top=1 - title_in / height_in, wspace=0.02, hspace=title_in / (h / dpi))
+    save_figure(fig, path, dpi=dpi, force=force)

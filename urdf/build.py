@@ -296,15 +296,22 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m urdf.build", description=__doc__)
     ap.add_argument("--check", action="store_true", help="exit 1 if a generated file is stale")
     args = ap.parse_args(argv)
+    from common.cli import plural, wrote
+
     if args.check:
         stale = stale_files()
         for p in stale:
             print(f"stale: {p.relative_to(URDF_DIR.parent)}", file=sys.stderr)
-        return 1 if stale else 0
+        if stale:
+            print(f"urdf: {plural(len(stale), 'generated file')} stale; run `python -m "
+                  "urdf.build` and commit the result", file=sys.stderr)
+            return 1
+        print(f"urdf: {plural(len(generated_files()), 'generated file')} up to date")
+        return 0
     MESH_DIR.mkdir(exist_ok=True)
     for path, text in generated_files().items():
         path.write_text(text)
-        print(f"wrote {path.relative_to(URDF_DIR.parent)}")
+        wrote(path.relative_to(URDF_DIR.parent))
     return 0
 
 
