@@ -79,7 +79,12 @@ def frames_figure(images: list[tuple[str, np.ndarray]], path: str | os.PathLike[
     columns = max(1, min(columns, len(images)))
     rows = (len(images) + columns - 1) // columns
     h, w = images[0][1].shape[:2]
-    title_in, caption_in = 0.3, 0.35 if caption else 0.0
+    if caption:  # wrapped to the grid's width (about 6 px a character at 9 pt and 100 dpi)
+        import textwrap
+
+        caption = textwrap.fill(caption, width=max(20, int(columns * w / dpi * 100 / 6)))
+    title_in = 0.3
+    caption_in = 0.15 + 0.17 * (caption.count("\n") + 1) if caption else 0.0
     fig, axes = plt.subplots(rows, columns, squeeze=False,
                              figsize=(columns * w / dpi, rows * (h / dpi + title_in) + caption_in))
     for ax in axes.ravel():

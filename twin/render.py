@@ -70,7 +70,7 @@ def label_fingers(image: np.ndarray, pixels: dict[str, tuple[float, float]]) -> 
         text = FINGER_LABELS[key]
         x0, y0, x1, y1 = draw.textbbox((0, 0), text, font=font)
         tw, th = x1 - x0, y1 - y0
-        tx = pad if side == "left" else w - pad - tw
+        tx = pad + 4 if side == "left" else w - pad - tw - 6
         ty = pad
         box = (tx - 4, ty - 2, tx + tw + 6, ty + th + 5)
         draw.rectangle(box, fill=(255, 255, 255), outline=colours[key])
