@@ -225,10 +225,15 @@ def _custom_object(d: dict[str, Any]) -> PrismSpec:
 
 def config_from_toml(path: str | Path) -> dict[str, Any]:
     """Keyword arguments for :class:`AugmentConfig` from a TOML file (mm converted to m)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"config file {path} is a directory")
     try:
-        data = tomllib.loads(Path(path).read_text())
+        data = tomllib.loads(p.read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file {path} not found") from None
+    except OSError as e:
+        raise ConfigError(f"config file {path}: {e.strerror or e}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"config file {path}: {e}") from None
     extra = set(data) - _TOML_KEYS

@@ -200,3 +200,10 @@ def test_roll_plot_writes_fig10(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert len(summary["plot_channels"]) == 2 and len(summary["taxel_peak_n"]) == 10
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_config_that_is_a_directory_is_one_line(tmp_path):
+    res = run_cli("augment", "--config", str(tmp_path), "--out", str(tmp_path / "d.h5"))
+    assert res.returncode == 2 and "directory" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not (tmp_path / "d.h5").exists()

@@ -180,9 +180,9 @@ class BarometerArray:
     # ----------------------------------------------------------------- stage 1: spatial
     def pressure_points(self, positions_m: np.ndarray, forces_n: np.ndarray) -> np.ndarray:
         """Pressure above baseline (n,) Pa for point loads at ``positions_m`` (K, 2) (along,
-        across) with normal forces ``forces_n`` (K,). Linear, no saturation."""
-        pos = np.asarray(positions_m, dtype=float).reshape(-1, 2)
-        f = np.asarray(forces_n, dtype=float).reshape(-1)
+        across) with normal forces ``forces_n`` (K,). Linear, no saturation. Inputs are checked
+        as in :meth:`read`."""
+        pos, f = _check_point_loads(positions_m, forces_n)
         if f.size == 0:
             return np.zeros(self.holes_m.size)
         dx = pos[:, :1] - self.holes_m  # (K, n)
