@@ -86,7 +86,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
                        f"{', '.join(f'{c} {n}' for n, c in zip(names, counts, strict=True))})"
                        ) from None
     _dataset_status(args.dataset, len(y), "etroll classify")
-    feats = PeakFeatures(method=args.method, n_peaks=1 if args.single_roll else 2)
+    feats = PeakFeatures(fs=data["rate_hz"], channels=data["used_channels"], method=args.method,
+                         n_peaks=1 if args.single_roll else 2)
     res = evaluate(X, y, cv=args.cv, seed=args.seed, features=feats)
     best = max(res["models"], key=res["models"].get)
     summary = {"models": res["models"],
@@ -95,7 +96,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
                "n_features": res["n_features"], "best": best, "rolls": int(len(y)),
                "classes": names, "method": args.method,
                "window": "single" if args.single_roll else "full",
-               "detector": detector_stats(X, method=args.method),
+               "detector": detector_stats(X, fs=data["rate_hz"], method=args.method,
+                                          channels=data["used_channels"]),
                "paper": {"models": PAPER_TABLE_III, "pca_components": PAPER_PCA_COMPONENTS}}
     written: list[str] = []
     if args.out is not None:
@@ -110,7 +112,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
                          out_dir / "confusion.png", force=args.force)
         firsts = [int(np.flatnonzero(y == k)[0]) for k in present]
         peaks_figure([X[i] for i in firsts], [names[y[i]] for i in firsts],
-                     out_dir / "peaks.png", method=args.method, force=args.force)
+                     out_dir / "peaks.png", method=args.method, force=args.force,
+                     fs=data["rate_hz"], used=data["used_channels"])
         summary["confusion_matrix"] = res["confusion"][best].tolist()
         write_text_atomically(out_dir / "results.json", json.dumps(clean(summary), indent=2),
                               force=args.force)

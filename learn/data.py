@@ -43,7 +43,8 @@ def load_traces(path: str | os.PathLike[str], window: str = "full") -> dict:
         keep = d["phase"][ok] == phase_names.index(SINGLE_ROLL_PHASE)
         X[~keep] = np.nan
     return {"X": X, "y": d["label"][ok].astype(int), "label_names": d["label_names"],
-            "index": ok, "rate_hz": d["rate_hz"]}
+            "index": ok, "rate_hz": d["rate_hz"],
+            "used_channels": tuple(int(c) for c in d["used_channels"])}
 
 
 def load_roll_trace(path: str | os.PathLike[str]) -> np.ndarray:

@@ -30,10 +30,16 @@ from numpy.typing import ArrayLike
 from scipy import ndimage
 from sklearn.base import BaseEstimator, TransformerMixin
 
+from urdf.spec import DEFAULT_GRIPPER
+
 FEATURES = ("amplitude", "time_to_peak_s", "width_s", "skewness")
 THRESHOLD_UNITS = 0.05  # Table II note a
 THRESHOLD_FRACTION = 0.20  # Table II note a
 METHODS = ("paper", "improved")
+
+#: The paper's taxel rate (Hz, III-C) and its middle ten channels: one source, urdf.spec.
+PAPER_RATE_HZ = DEFAULT_GRIPPER.taxels.sample_rate_hz
+PAPER_CHANNELS = DEFAULT_GRIPPER.taxels.used_channels
 
 
 @dataclass(frozen=True)
@@ -101,7 +107,7 @@ def threshold(channel: np.ndarray, units: float = THRESHOLD_UNITS,
     return max(units, fraction * peak)
 
 
-def detect_peaks(channel: ArrayLike, fs: float = 45.0, method: str = "paper",
+def detect_peaks(channel: ArrayLike, fs: float = PAPER_RATE_HZ, method: str = "paper",
                  units: float = THRESHOLD_UNITS, fraction: float = THRESHOLD_FRACTION,
                  merge_gap_s: float = 0.5, min_width_s: float = 0.2,
                  hysteresis: float = 0.5) -> list[Peak]:
@@ -141,8 +147,8 @@ def detect_peaks(channel: ArrayLike, fs: float = 45.0, method: str = "paper",
     return peaks
 
 
-def peak_features(trace: ArrayLike, fs: float = 45.0, n_peaks: int = 2, method: str = "paper",
-                  **detector: float) -> np.ndarray:
+def peak_features(trace: ArrayLike, fs: float = PAPER_RATE_HZ, n_peaks: int = 2,
+                  method: str = "paper", **detector: float) -> np.ndarray:
     """Table II features of a (T, C) trace (calibrated readings, N; a 1-D trace is one
     channel) sampled at ``fs`` Hz: shape (C, n_peaks, 4), features in Table II's order
     (amplitude, time_to_peak_s, width_s, skewness). The ``n_peaks`` largest peaks of each
@@ -166,8 +172,8 @@ def peak_features(trace: ArrayLike, fs: float = 45.0, n_peaks: int = 2, method: 
     return out
 
 
-def detector_stats(X: ArrayLike, fs: float = 45.0, method: str = "paper",
-                   channels: tuple[int, ...] = tuple(range(1, 11))) -> dict[str, float]:
+def detector_stats(X: ArrayLike, fs: float = PAPER_RATE_HZ, method: str = "paper",
+                   channels: tuple[int, ...] = PAPER_CHANNELS) -> dict[str, float]:
     """How a detector sees a set of traces (n, T, C): mean peaks per channel, the fraction of
     channels with more than two peaks (which the 2-peak vector must drop) and with none."""
     counts = np.array([[len(detect_peaks(x[:, c], fs, method)) for c in channels] for x in X])
@@ -176,7 +182,7 @@ def detector_stats(X: ArrayLike, fs: float = 45.0, method: str = "paper",
             "channels_without_peak": round(float((counts == 0).mean()), 4)}
 
 
-def feature_names(channels: tuple[int, ...] = tuple(range(1, 11)), n_peaks: int = 2
+def feature_names(channels: tuple[int, ...] = PAPER_CHANNELS, n_peaks: int = 2
                   ) -> list[str]:
     """Names of the flattened vector, e.g. ``taxel3_peak1_amplitude`` (taxels 1-based)."""
     return [f"taxel{c + 1}_peak{k + 1}_{f}" for c in channels for k in range(n_peaks)
@@ -190,8 +196,8 @@ class PeakFeatures(TransformerMixin, BaseEstimator):
     ``channels``: which trace columns to use (default the paper's middle ten of twelve).
     Stateless: ``fit`` only checks the input."""
 
-    def __init__(self, fs: float = 45.0, n_peaks: int = 2, method: str = "paper",
-                 channels: tuple[int, ...] = tuple(range(1, 11)),
+    def __init__(self, fs: float = PAPER_RATE_HZ, n_peaks: int = 2, method: str = "paper",
+                 channels: tuple[int, ...] = PAPER_CHANNELS,
                  units: float = THRESHOLD_UNITS, fraction: float = THRESHOLD_FRACTION,
                  merge_gap_s: float = 0.5, min_width_s: float = 0.2) -> None:
         self.fs = fs

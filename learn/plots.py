@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from sklearn.metrics import ConfusionMatrixDisplay  # noqa: E402
 
-from learn.features import check_rate, detect_peaks, threshold  # noqa: E402
+from learn.features import PAPER_CHANNELS, PAPER_RATE_HZ, check_rate, detect_peaks, threshold  # noqa: E402
 
 
 def _save(fig: plt.Figure, path: str | os.PathLike[str], dpi: int, force: bool) -> None:
@@ -48,7 +48,7 @@ def confusion_figure(cm: np.ndarray, names: list[str], title: str,
 
 
 def peaks_figure(traces: list[np.ndarray], titles: list[str], path: str | os.PathLike[str],
-                 fs: float = 45.0, rows: int = 3, used: tuple[int, ...] = tuple(range(1, 11)),
+                 fs: float = PAPER_RATE_HZ, rows: int = 3, used: tuple[int, ...] = PAPER_CHANNELS,
                  method: str = "paper", force: bool = True) -> None:
     """One column per sample, one row per channel (the sample's ``rows`` strongest used
     channels): the calibrated, filtered trace (N) against time (s) with the Table II markers,
