@@ -92,3 +92,24 @@ def test_relaxation_can_be_switched_off(roll_of):
     # creep lowers a held reading by at most a few percent
     ratio = on.calibrated_n.max() / off.calibrated_n.max()
     assert 0.95 < ratio <= 1.0
+
+
+@pytest.mark.parametrize("name", ["hexagon", "cylinder"])
+def test_streaming_sensor_is_causal_and_equals_the_offline_pipeline(name):
+    """Tick by tick, from what is known at each tick, the raw readings equal the whole-roll
+    pipeline's (same unit, same noise stream); a prefix does not depend on what follows."""
+    from twin.roll import initial_pose
+    from twin.seeds import roll_streams
+    from twin.taxels import StreamingSensor
+
+    x0, a0 = initial_pose(name, 3)
+    r = run_roll(RollConfig(name, x0_m=x0, angle0_rad=a0, seed=3))
+    offline = sense_roll(r)
+    array, cal = unit()
+    s = StreamingSensor(name, array, cal, np.random.default_rng(roll_streams(3, 0)[2]))
+    raw = np.array([s.step(r.theta_rad[k, 0], r.palm_width_m[k], r.object_pos_m[k],
+                           r.object_quat_xyzw[k], r.strip_contacts[k, :, 2].sum())
+                    for k in range(r.samples)])
+    np.testing.assert_array_equal(raw, offline.raw_pa)
+    with pytest.raises(ValueError):
+        s.step(1.5, 0.07, r.object_pos_m[0], r.object_quat_xyzw[0], float("nan"))
