@@ -22,6 +22,7 @@ import math
 import os
 import re
 import select
+import sys
 import threading
 import time
 import tty
@@ -478,6 +479,12 @@ class EmulatedBus:
     False when an outside plant calls ``set_present``. ``return_delay``: wait each servo's
     Return Delay Time (2 us/unit) before its status packet.
 
+    ``switch_interval_s``: while running, the interpreter's thread switch interval
+    (``sys.setswitchinterval``; restored by :meth:`stop`). The SDK polls the port in a busy
+    loop in the host's thread; with CPython's default 5 ms the emulator thread can wait that
+    long for the GIL, longer than the SDK's 4 ms reply window at LATENCY_TIMER = 1. ``None``
+    leaves the interval alone (an emulator in another process does not need it).
+
     ``counts``: instructions received by name (``"read"``, ``"sync_write"``, ...; ``"bad_crc"``
     for packets whose CRC failed). ``injected``: faults applied by kind.
     """
@@ -485,7 +492,7 @@ class EmulatedBus:
     def __init__(self, servos: Mapping[int, EmulatedServo] | Iterable[EmulatedServo], *,
                  faults: FaultSpec | str | None = None, rng: np.random.Generator | None = None,
                  default_plant: bool = True, return_delay: bool = True,
-                 period_s: float = 0.002) -> None:
+                 period_s: float = 0.002, switch_interval_s: float | None = 5e-5) -> None:
         if isinstance(servos, Mapping):
             items = list(servos.items())
             for dxl_id, servo in items:
@@ -507,6 +514,10 @@ class EmulatedBus:
             raise ValueError("random faults need rng=np.random.default_rng(seed)")
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
+        if switch_interval_s is not None and not switch_interval_s > 0:
+            raise ValueError(f"switch_interval_s must be > 0 or None, got {switch_interval_s}")
+        self.switch_interval_s = switch_interval_s
+        self._saved_interval: float | None = None
         self._rng = rng
         self.default_plant = default_plant
         self.return_delay = return_delay
@@ -523,6 +534,8 @@ class EmulatedBus:
         self._t_start = 0.0
         self.vanished = False
         self.error: BaseException | None = None
+        #: The last received packets as sent (raw bytes, CRC failures included), oldest first.
+        self.history: collections.deque[bytes] = collections.deque(maxlen=256)
 
     # public --------------------------------------------------------------------------------------
 
@@ -581,6 +594,9 @@ class EmulatedBus:
         self._path = os.ttyname(slave)
         self._t_start = time.monotonic()
         self._stop.clear()
+        if self.switch_interval_s is not None:
+            self._saved_interval = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval_s)
         self._thread = threading.Thread(target=self._run, name="EmulatedBus", daemon=True)
         self._thread.start()
         return self._path
@@ -591,6 +607,9 @@ class EmulatedBus:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         self._close_fds()
+        if self._saved_interval is not None:
+            sys.setswitchinterval(self._saved_interval)
+            self._saved_interval = None
 
     def __enter__(self) -> EmulatedBus:
         self.start()
@@ -676,8 +695,10 @@ class EmulatedBus:
             return
         if self.return_delay and servo is not None:
             delay = servo.get("return_delay_time") * ct.RETURN_DELAY_UNIT_S
-            if delay > 0:
-                time.sleep(delay)
+            if delay > 0:  # spin: a sleeping thread can wake milliseconds late on a busy host
+                end = time.perf_counter() + delay
+                while time.perf_counter() < end:
+                    pass
         if faults and self._rng is not None:
             if self.faults.drop and self._rng.random() < self.faults.drop:
                 self._inject("drop")
@@ -722,6 +743,7 @@ class EmulatedBus:
         return [s for s in self._servos if s.dxl_id == dxl_id]
 
     def _handle(self, pkt: p.Packet | p.BadPacket) -> None:
+        self.history.append(pkt.raw)
         if isinstance(pkt, p.BadPacket):
             self._count("bad_crc")
             level = {p.PING: 0, p.READ: 1}.get(pkt.instruction, 2)
