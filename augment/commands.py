@@ -44,7 +44,7 @@ def _add_augment(sub: argparse._SubParsersAction) -> None:
 
 def cmd_augment(args: argparse.Namespace) -> int:
     from augment.config import ConfigError, build_config
-    from augment.generate import GeneratorError, generate
+    from augment.generate import GeneratorError, Interrupted, generate
 
     if args.ray_address and args.backend != "ray":
         raise CliError("--ray-address needs --backend ray")
@@ -56,6 +56,9 @@ def cmd_augment(args: argparse.Namespace) -> int:
                            shard_size=args.shard_size)
     except (ConfigError, GeneratorError) as e:
         raise CliError(str(e)) from None
+    except Interrupted as e:  # Ctrl-C or SIGTERM: one line, the finished shards kept
+        sys.stderr.write(f"etroll augment: {e}\n")
+        return e.exit_code
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -1,7 +1,7 @@
 """The dataset layout, and reading, summarising and checking datasets.
 
-``FILE.h5`` (what the user opens) holds, at these paths, virtual datasets over the shards in
-``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
+``FILE.h5`` (what the user opens) holds, at these paths, virtual datasets over the finished
+shards in ``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
 
     /raw            (N, S, C) float32  Pa   chip output (NaN past a roll's length)
     /calibrated     (N, S, C) float32  N    through the unit's calibration
@@ -17,7 +17,29 @@
     /label_names    (K,)      str
     /calibration/{slope,intercept,r_squared}  (C,)  the unit's fit (Pa/N, Pa, 1)
     attrs: format, version, package_version, digest, config (JSON), n_rolls, samples,
-           rate_hz, shard_size, complete, used_channels
+           rate_hz, shard_size, n_shards, shards, finished_shards, complete, used_channels,
+           phase_names
+
+Format version 2 (version 1 files are refused: regenerate them):
+
+* Shard ``k`` holds rolls ``k * shard_size`` .. ``min((k + 1) * shard_size, N) - 1`` and is
+  named ``shard-<start>-<stop>-<digest>.h5`` (start, stop: 9+ digits; digest: the dataset's
+  config digest). A name thus fixes the content, so HDF5's fallback of looking for a missing
+  virtual-dataset source relative to the current directory (or ``HDF5_VDS_PREFIX``) can only
+  ever find a file of identical content, never another dataset's shard.
+* The attribute ``shards`` names the shard directory, relative to the master file's directory;
+  the VDS source paths are ``<shards>/<shard name>``, also relative, so a master copied or moved
+  together with its shard directory stays readable by plain h5py, h5ls and h5dump from any
+  working directory.
+* The virtual datasets map only the shards finished when the master was last written (it is
+  rewritten as shards finish, every few seconds, and at the end): the master's size grows with
+  the finished shards, not with N. Rows of unfinished shards read as the fill values (NaN,
+  status -1). ``finished_shards`` counts the mapped shards; ``complete`` is true once all are.
+* Every shard stores ``format`` ("etroll-dataset-shard"), ``digest``, ``start``, ``stop`` and
+  ``complete``. :func:`load`, :func:`info` and :func:`check` never read through the virtual
+  datasets: they look for the shards in the master's own directory only, verify each shard's
+  identity (digest, roll range) and read it directly; a missing shard is reported (its rows
+  stay fill values), a foreign, incomplete or unreadable one is reported and never read.
 
 Reading it takes plain h5py::
 
@@ -26,6 +48,9 @@ Reading it takes plain h5py::
         raw = f["raw"][:]                  # (N, S, 12)
         length, label = f["length"][:], f["label"][:]
         names = [n.decode() for n in f["label_names"][:]]
+
+or, verifying every shard first, ``augment.dataset.load("rolls.h5", fields=("raw", ...))``.
+See docs/dataset.md for every dataset and attribute.
 """
 
 from __future__ import annotations
@@ -33,6 +58,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +68,7 @@ import numpy as np
 
 DATASET_FORMAT = "etroll-dataset"
 SHARD_FORMAT = "etroll-dataset-shard"
-DATASET_VERSION = 1
+DATASET_VERSION = 2
 RATE_HZ = 45.0
 
 
@@ -99,15 +125,44 @@ def max_samples() -> int:
 
 
 def shard_dir(out: Path) -> Path:
+    """The shard directory the generator writes for the master file ``out``."""
     return out.with_name(out.name + ".shards")
 
 
-def shard_name(k: int) -> str:
-    return f"shard-{k:06d}.h5"
+def shard_name(digest: str, start: int, stop: int) -> str:
+    """The file name of the shard of rolls ``start``..``stop``-1 of the dataset ``digest``."""
+    return f"shard-{start:09d}-{stop:09d}-{digest}.h5"
 
 
-def shard_bounds(n: int, size: int) -> list[tuple[int, int]]:
-    return [(s, min(s + size, n)) for s in range(0, n, size)]
+_SHARD_RE = re.compile(r"^shard-(\d+)-(\d+)-([0-9a-f]+)\.h5$")
+
+
+def n_shards(n: int, size: int) -> int:
+    return -(-n // size)
+
+
+def shard_span(k: int, n: int, size: int) -> tuple[int, int]:
+    """Rolls ``start``, ``stop`` (exclusive) of shard ``k``."""
+    return k * size, min((k + 1) * size, n)
+
+
+def shard_files(sdir: Path, digest: str, n: int, size: int) -> dict[int, Path]:
+    """The shard files of dataset ``digest`` present in ``sdir``, by shard index (by name only:
+    nothing is opened). Cost: one directory listing, whatever ``n`` is."""
+    found: dict[int, Path] = {}
+    try:
+        entries = list(os.scandir(sdir))
+    except (FileNotFoundError, NotADirectoryError):
+        return found
+    for entry in entries:
+        m = _SHARD_RE.match(entry.name)
+        if not m or m.group(3) != digest:
+            continue
+        start, stop = int(m.group(1)), int(m.group(2))
+        if start % size == 0 and start < n and shard_span(start // size, n, size) == (start,
+                                                                                     stop):
+            found[start // size] = Path(entry.path)
+    return found
 
 
 def field_shape(f: Field, n: int, samples: int, n_taxels: int = N_TAXELS) -> tuple[int, ...]:
@@ -119,29 +174,34 @@ def _path(f: Field) -> str:
     return f"{f.group}/{f.name}" if f.group else f.name
 
 
-def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool) -> None:
-    """(Re)write the master file of virtual datasets over every shard, atomically."""
+def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
+                 finished: list[int] | tuple[int, ...] = ()) -> None:
+    """(Re)write the master file atomically: virtual datasets over the ``finished`` shards only
+    (its size grows with them, not with the number of rolls requested)."""
     from common import __version__
     from common.files import write_hdf5_atomically
     from twin.procedure import TABLE_I
     from twin.taxels import unit
 
     n = cfg.n_rolls
-    bounds = shard_bounds(n, shard_size)
+    digest = cfg.digest()
     rel = shard_dir(out).name
+    spans = [shard_span(k, n, shard_size) for k in sorted(finished)]
     _, cal = unit()
 
     def fill(f: h5py.File) -> None:
         f.attrs["format"] = DATASET_FORMAT
         f.attrs["version"] = DATASET_VERSION
         f.attrs["package_version"] = __version__
-        f.attrs["digest"] = cfg.digest()
+        f.attrs["digest"] = digest
         f.attrs["config"] = json.dumps(cfg.to_dict(), sort_keys=True)
         f.attrs["n_rolls"] = n
         f.attrs["samples"] = samples
         f.attrs["rate_hz"] = RATE_HZ
         f.attrs["shard_size"] = shard_size
-        f.attrs["n_shards"] = len(bounds)
+        f.attrs["n_shards"] = n_shards(n, shard_size)
+        f.attrs["shards"] = rel
+        f.attrs["finished_shards"] = len(spans)
         f.attrs["complete"] = complete
         f.attrs["used_channels"] = np.arange(1, 11)
         f.attrs["phase_names"] = json.dumps([p.name for p in TABLE_I.phases])
@@ -149,8 +209,8 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool) 
         for fld in ROLL_FIELDS:
             shape = field_shape(fld, n, samples)
             layout = h5py.VirtualLayout(shape=shape, dtype=fld.dtype)
-            for k, (s, e) in enumerate(bounds):
-                layout[s:e] = h5py.VirtualSource(f"{rel}/{shard_name(k)}", fld.name,
+            for s, e in spans:
+                layout[s:e] = h5py.VirtualSource(f"{rel}/{shard_name(digest, s, e)}", fld.name,
                                                  shape=(e - s, *shape[1:]))
             ds = f.create_virtual_dataset(_path(fld), layout, fillvalue=fld.fill)
             ds.attrs["unit"] = fld.unit
@@ -171,6 +231,8 @@ def _open(path: str | os.PathLike[str]) -> h5py.File:
     p = Path(path)
     if not p.exists():
         raise DatasetError(f"{p}: no such file")
+    if p.is_dir():
+        raise DatasetError(f"{p} is a directory, not a dataset file")
     try:
         f = h5py.File(p, "r")
     except OSError:
@@ -179,39 +241,150 @@ def _open(path: str | os.PathLike[str]) -> h5py.File:
         f.close()
         raise DatasetError(f"{p}: an HDF5 file but not an E-TRoll dataset (no format attribute "
                            f"{DATASET_FORMAT!r})")
+    version = int(f.attrs.get("version", -1))
+    if version != DATASET_VERSION:
+        f.close()
+        raise DatasetError(f"{p}: dataset format version {version}, this etroll reads version "
+                           f"{DATASET_VERSION}; regenerate it with etroll augment")
     return f
 
 
+@dataclass
+class _Shards:
+    """What a master file's shard directory holds, verified."""
+
+    good: list[tuple[int, int, Path]]  # (start, stop, path), by start
+    bad: list[str]  # one line per shard present but foreign, incomplete or unreadable
+    missing: list[tuple[int, int]]  # roll ranges [start, stop) with no shard file
+    missing_shards: int
+
+    @property
+    def missing_rolls(self) -> int:
+        return sum(e - s for s, e in self.missing)
+
+
+def verify_shard(path: Path, digest: str, start: int, stop: int) -> str | None:
+    """Why the shard file at ``path`` is not rolls ``start``..``stop``-1 of dataset ``digest``
+    (None: it is, complete)."""
+    try:
+        with h5py.File(path, "r") as g:
+            if g.attrs.get("format") != SHARD_FORMAT:
+                return "is not an E-TRoll shard"
+            if g.attrs.get("digest") != digest:
+                return (f"belongs to another dataset (digest {g.attrs.get('digest')}, this one "
+                        f"is {digest}); not read")
+            if (int(g.attrs.get("start", -1)), int(g.attrs.get("stop", -1))) != (start, stop):
+                return (f"holds rolls {g.attrs.get('start')}-{g.attrs.get('stop')}, not "
+                        f"{start}-{stop}; not read")
+            if not g.attrs.get("complete"):
+                return "is incomplete"
+    except OSError as err:
+        return f"is unreadable ({type(err).__name__}: {err})"
+    return None
+
+
+def _scan(f: h5py.File, path: str | os.PathLike[str]) -> _Shards:
+    """The shards of the master ``f`` at ``path``, looked for in the master's own directory only
+    (never relative to the current directory, nor HDF5_VDS_PREFIX), each one's identity checked."""
+    n, size, digest = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"]), str(f.attrs["digest"])
+    sdir = Path(path).parent / str(f.attrs["shards"])
+    files = shard_files(sdir, digest, n, size)
+    good, bad = [], []
+    for k in sorted(files):
+        s, e = shard_span(k, n, size)
+        why = verify_shard(files[k], digest, s, e)
+        if why is None:
+            good.append((s, e, files[k]))
+        else:
+            bad.append(f"shard {files[k].name} (rolls {s}-{e - 1}) {why}")
+    missing, at = [], 0
+    for k in sorted(files):
+        s, e = shard_span(k, n, size)
+        if s > at:
+            missing.append((at, s))
+        at = e
+    if at < n:
+        missing.append((at, n))
+    return _Shards(good, bad, missing, n_shards(n, size) - len(files))
+
+
+def _ranges(spans: list[tuple[int, int]], most: int = 6) -> str:
+    text = ", ".join(f"{s}-{e - 1}" if e - s > 1 else f"{s}" for s, e in spans[:most])
+    if len(spans) > most:
+        text += f", ... ({len(spans) - most} more ranges)"
+    return text
+
+
+def _missing_line(sh: _Shards) -> str:
+    return (f"{sh.missing_rolls} rolls missing in {sh.missing_shards} shards "
+            f"(rolls {_ranges(sh.missing)})")
+
+
+def _refuse_bad(path: str | os.PathLike[str], sh: _Shards) -> None:
+    if sh.bad:
+        more = f"; and {len(sh.bad) - 1} more (etroll dataset check)" if len(sh.bad) > 1 else ""
+        raise DatasetError(f"{path}: {sh.bad[0]}{more}")
+
+
+def _read_shard(path: str | os.PathLike[str], shard: Path, names: list[str]) -> dict:
+    try:
+        with h5py.File(shard, "r") as g:
+            return {name: g[name][...] for name in names}
+    except (OSError, KeyError) as err:
+        raise DatasetError(f"{path}: shard {shard.name} is unreadable "
+                           f"({type(err).__name__}: {err})") from None
+
+
 def info(path: str | os.PathLike[str]) -> dict:
-    """A summary of a dataset: size, classes, completeness, lengths, parameters."""
+    """A summary of a dataset: size, classes, completeness (which rolls are missing), lengths,
+    parameters. Raises :class:`DatasetError` (one line, naming the shard) for a foreign,
+    incomplete or unreadable shard."""
     with _open(path) as f:
         cfg = json.loads(f.attrs["config"])
-        status = f["status"][:]
-        length = f["length"][:]
-        label = f["label"][:]
+        sh = _scan(f, path)
+        _refuse_bad(path, sh)
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["label_names"][:]]
-        ok = status == 0
+        rate = float(f.attrs["rate_hz"])
+        scalars = [fld.name for fld in ROLL_FIELDS if fld.group == "params" and fld.shape == ()]
+        counts = {"done": 0, "failed": 0, "truncated": 0}
+        per_class = np.zeros(len(names), dtype=np.int64)
+        lengths = [np.iinfo(np.int64).max, -1]
+        lo = dict.fromkeys(scalars, np.inf)
+        hi = dict.fromkeys(scalars, -np.inf)
+        for _s, _e, shard in sh.good:
+            d = _read_shard(path, shard, ["status", "length", "label", *scalars])
+            status, ok = d["status"], d["status"] == 0
+            counts["done"] += int((status >= 0).sum())
+            counts["failed"] += int((status == 1).sum())
+            counts["truncated"] += int((status == 2).sum())
+            per_class += np.bincount(d["label"][ok].astype(np.int64), minlength=len(names))[
+                : len(names)]
+            if ok.any():
+                lengths = [min(lengths[0], int(d["length"][ok].min())),
+                           max(lengths[1], int(d["length"][ok].max()))]
+            for name in scalars:
+                v = d[name][ok]
+                if v.size and not np.isnan(v).all():
+                    lo[name], hi[name] = min(lo[name], np.nanmin(v)), max(hi[name], np.nanmax(v))
+        n = int(f.attrs["n_rolls"])
+        complete = bool(f.attrs["complete"]) and not sh.missing and counts["done"] == n
         out = {
-            "file": str(path), "rolls": int(f.attrs["n_rolls"]),
-            "complete": bool(f.attrs["complete"]) and bool((status >= 0).all()),
-            "done": int((status >= 0).sum()), "failed": int((status == 1).sum()),
-            "truncated": int((status == 2).sum()),
-            "classes": {n: int((label[ok] == i).sum()) for i, n in enumerate(names)},
-            "samples_padded": int(f.attrs["samples"]), "rate_hz": float(f.attrs["rate_hz"]),
+            "file": str(path), "rolls": n, "complete": complete, **counts,
+            "classes": {name: int(c) for name, c in zip(names, per_class, strict=True)},
+            "samples_padded": int(f.attrs["samples"]), "rate_hz": rate,
             "shards": int(f.attrs["n_shards"]), "seed": cfg["seed"],
             "package_version": str(f.attrs["package_version"]), "digest": str(f.attrs["digest"]),
         }
-        if ok.any():
-            d = length[ok] / float(f.attrs["rate_hz"])
-            out["length_samples"] = [int(length[ok].min()), int(length[ok].max())]
-            out["duration_s"] = [round(float(d.min()), 2), round(float(d.max()), 2)]
-        varied = {}
-        for fld in ROLL_FIELDS:
-            if fld.group == "params" and fld.shape == ():
-                v = f[_path(fld)][:][ok]
-                if v.size and np.nanmax(v) > np.nanmin(v):
-                    varied[fld.name] = [float(np.nanmin(v)), float(np.nanmax(v))]
-        out["varied"] = varied
+        if sh.missing:
+            out["missing"] = _missing_line(sh) + "; rerun the same etroll augment command to " \
+                "resume"
+        elif not complete:
+            out["missing"] = "the generator did not finish: rerun the same command to resume"
+        if lengths[1] >= 0:
+            out["length_samples"] = lengths
+            out["duration_s"] = [round(lengths[0] / rate, 2), round(lengths[1] / rate, 2)]
+        out["varied"] = {name: [float(lo[name]), float(hi[name])] for name in scalars
+                         if hi[name] > lo[name]}
     return out
 
 
@@ -223,53 +396,65 @@ def check(path: str | os.PathLike[str]) -> list[str]:
     except DatasetError as e:
         return [str(e)]
     with f:
-        n = int(f.attrs["n_rolls"])
-        size = int(f.attrs["shard_size"])
-        sdir = shard_dir(Path(path))
-        for k, (s, e) in enumerate(shard_bounds(n, size)):
-            sp = sdir / shard_name(k)
-            if not sp.exists():
-                problems.append(f"shard {sp.name} (rolls {s}-{e - 1}) is missing")
-                continue
+        sh = _scan(f, path)
+        problems += sh.bad
+        if sh.missing:
+            n, size = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"])
+            digest = str(f.attrs["digest"])
+            listed = 0
+            for s0, e0 in sh.missing:
+                for k in range(s0 // size, n_shards(e0, size)):
+                    if listed == 8:
+                        break
+                    s, e = shard_span(k, n, size)
+                    problems.append(f"shard {shard_name(digest, s, e)} (rolls {s}-{e - 1}) is "
+                                    "missing")
+                    listed += 1
+            problems.append(_missing_line(sh))
+        for _s, _e, shard in sh.good:
             try:
-                with h5py.File(sp, "r") as g:
-                    if g.attrs.get("digest") != f.attrs["digest"] or not g.attrs.get("complete"):
-                        problems.append(f"shard {sp.name} belongs to another dataset or is "
-                                        "incomplete")
-                        continue
+                with h5py.File(shard, "r") as g:
                     for fld in ROLL_FIELDS:
                         g[fld.name][...]  # reads every chunk: catches truncation/corruption
+                    status, length, raw = g["status"][:], g["length"][:], g["raw"]
+                    for i in np.flatnonzero(status == 0)[:4]:  # spot check rows
+                        row = raw[i, : length[i] + 1]
+                        if np.isnan(row[: length[i]]).any() or (
+                                length[i] < row.shape[0] and not np.isnan(row[length[i]]).all()):
+                            problems.append(f"shard {shard.name}: roll {_s + i}: raw trace does "
+                                            "not match its length")
+                            break
             except (OSError, KeyError) as err:
-                problems.append(f"shard {sp.name} is unreadable ({type(err).__name__}: {err})")
-        if not problems:
-            status = f["status"][:]
-            length = f["length"][:]
-            if not f.attrs["complete"]:
-                problems.append("the generator did not finish: rerun the same command to resume")
-            if (status < 0).any():
-                problems.append(f"{int((status < 0).sum())} rolls missing")
-            ok = status == 0
-            raw = f["raw"]
-            for i in np.flatnonzero(ok)[:: max(1, int(ok.sum()) // 64)]:  # spot check rows
-                row = raw[i, : length[i] + 1]
-                if np.isnan(row[: length[i]]).any() or (length[i] < row.shape[0]
-                                                        and not np.isnan(row[length[i]]).all()):
-                    problems.append(f"roll {i}: raw trace does not match its length")
-                    break
+                problems.append(f"shard {shard.name} is unreadable ({type(err).__name__}: {err})")
+        if not problems and not f.attrs["complete"]:
+            problems.append("the generator did not finish: rerun the same command to resume")
     return problems
 
 
 def load(path: str | os.PathLike[str], fields: tuple[str, ...] = ("calibrated", "length",
                                                                   "label", "status")) -> dict:
-    """Arrays of a dataset as numpy, plus label names and the config."""
+    """Arrays of a dataset as numpy (rows of missing shards: fill values, status -1), plus label
+    names, the config, ``complete`` and ``missing_rolls``. Reads the verified shards directly;
+    raises :class:`DatasetError` for a foreign, incomplete or unreadable shard."""
+    by_name = {fl.name: fl for fl in ROLL_FIELDS}
+    unknown = [name for name in fields if name not in by_name]
+    if unknown:
+        raise DatasetError(f"unknown fields {unknown}; choose from {', '.join(by_name)}")
     with _open(path) as f:
+        sh = _scan(f, path)
+        _refuse_bad(path, sh)
         out: dict[str, Any] = {}
-        by_name = {fl.name: fl for fl in ROLL_FIELDS}
         for name in fields:
-            out[name] = f[_path(by_name[name])][:]
+            ds = f[_path(by_name[name])]
+            out[name] = np.full(ds.shape, by_name[name].fill, dtype=ds.dtype)
+        for s, e, shard in sh.good:
+            for name, v in _read_shard(path, shard, list(fields)).items():
+                out[name][s:e] = v
         out["label_names"] = [n.decode() if isinstance(n, bytes) else str(n)
                               for n in f["label_names"][:]]
         out["config"] = json.loads(f.attrs["config"])
         out["rate_hz"] = float(f.attrs["rate_hz"])
         out["used_channels"] = np.asarray(f.attrs["used_channels"])
+        out["missing_rolls"] = sh.missing_rolls
+        out["complete"] = bool(f.attrs["complete"]) and not sh.missing
     return out

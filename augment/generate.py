@@ -1,25 +1,40 @@
 """The augmentation generator: rolls from (seed, index), written as shards, joined as one file.
 
 Local workers (a process pool) simulate a shard of consecutive roll indices and write it roll by
-roll; Ray tasks return their shard's arrays and the driver writes them (a cluster's workers need
-not share the driver's disk). Either way a shard is written under a temporary name in
-``<out>.shards/``, fsynced and renamed into place, so a crash (SIGKILL included) never leaves a
-half-written shard. ``<out>`` itself is a small HDF5 file of virtual datasets over all shards,
-written before the first shard and again at the end; rerunning the same command skips the
-finished shards. At most two shards per worker are in flight, so memory stays flat in the
-number of rolls.
+roll, reporting each finished roll to the driver through a queue (the progress bar moves per
+roll, with rate and ETA); Ray tasks return their shard's arrays and the driver writes them (a
+cluster's workers need not share the driver's disk; progress moves per shard). Either way a
+shard is written under a temporary name in ``<out>.shards/``, fsynced and renamed into place, so
+a crash (SIGKILL included) never leaves a half-written shard. ``<out>`` itself is a small HDF5
+file of virtual datasets over the finished shards only, written at the start, rewritten as
+shards finish (at most every few seconds, and never more than ~5 % of the time) and at the end;
+rerunning the same command skips the finished shards. Nothing is materialised per requested
+shard (the to-do list is lazy, the master maps only finished shards) and at most two shards per
+worker are in flight, so start-up time and memory do not grow with the number of rolls.
+
+SIGTERM is handled like Ctrl-C: the workers finish their current roll and stop (no temporary
+file, semaphore or process is left behind), the master is rewritten over the finished shards
+and :class:`Interrupted` is raised; rerun the same command to resume. The Ray backend is
+checked and connected before any output file is created; a cluster address on this machine and
+a local Ray instance are kept on the loopback interface.
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import math
 import os
+import queue
+import signal
+import socket
+import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
@@ -33,17 +48,49 @@ from augment.dataset import (
     SHARD_FORMAT,
     field_shape,
     max_samples,
-    shard_bounds,
+    n_shards,
     shard_dir,
+    shard_files,
     shard_name,
+    shard_span,
+    verify_shard,
     write_master,
 )
 
 STATUS_OK, STATUS_FAILED, STATUS_TRUNCATED = 0, 1, 2
+#: The shortest time between two rewrites of the master file during a run, in seconds.
+MASTER_INTERVAL_S = 5.0
+#: How long a Ray cluster address may take to accept a TCP connection, in seconds.
+RAY_CONNECT_TIMEOUT_S = 3.0
 
 
 class GeneratorError(RuntimeError):
     """A refusal the user must act on (another generator, another dataset at that path)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """The run was stopped by SIGINT (Ctrl-C) or SIGTERM; the finished shards are kept."""
+
+    def __init__(self, signum: int, kept: int, total: int, out: Path) -> None:
+        super().__init__(signum, kept, total, out)
+        self.signum, self.kept, self.total, self.out = signum, kept, total, out
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+    def __str__(self) -> str:
+        name = "terminated (SIGTERM)" if self.signum == signal.SIGTERM else "interrupted"
+        return (f"{name}: {self.kept} of {self.total} rolls kept in finished shards of "
+                f"{self.out}; rerun the same command to resume")
+
+
+class _SigTerm(KeyboardInterrupt):
+    """Raised in the driver by its SIGTERM handler."""
+
+
+class ShardAborted(Exception):
+    """A worker stopped its shard (SIGTERM); the shard's temporary file is removed."""
 
 
 # ------------------------------------------------------------------ one roll, one shard
@@ -150,33 +197,75 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: i
                   lambda: ({k: v[j] for k, v in arrays.items()} for j in range(stop - start)))
 
 
+# A pool worker's state: the queue it reports finished rolls to, and whether it was told to stop.
+_WORKER: dict = {"queue": None, "stop": False}
+
+
+def _worker_init(progress_queue, driver_pid: int) -> None:
+    """Pool worker start-up: SIGINT is the driver's to handle (it stops the pool); SIGTERM makes
+    the worker stop after its current roll and refuse any further shard. A worker whose driver
+    died (SIGKILL) exits within a second instead of waiting for work for ever."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _worker_sigterm)
+    _WORKER["queue"] = progress_queue
+    threading.Thread(target=_watch_driver, args=(driver_pid,), daemon=True,
+                     name="driver-watch").start()
+
+
+def _watch_driver(pid: int) -> None:
+    while True:
+        time.sleep(0.5)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            os._exit(1)  # a temporary shard file may stay: the next run removes it
+        except PermissionError:
+            pass
+
+
+def _worker_sigterm(signum, frame) -> None:
+    _WORKER["stop"] = True
+
+
+def _report_to_queue(start: int) -> None:
+    q = _WORKER["queue"]
+    if q is not None:
+        q.put(start)
+
+
 def simulate_shard_to_file(cfg_dict: dict, path: str, digest: str, start: int, stop: int,
-                           samples: int) -> int:
+                           samples: int, report: Callable[[int], None] | None = None) -> int:
     """Simulate rolls ``start``..``stop``-1 and write their shard directly (local workers:
-    nothing but the shard index travels back to the driver). Returns the roll count."""
+    nothing but one message per finished roll travels back to the driver, through ``report``
+    or, in a pool worker, its progress queue). Returns the roll count."""
+    report = report or _report_to_queue
+    if _WORKER["stop"]:
+        raise ShardAborted(f"rolls {start}-{stop - 1} not started")
     cfg = AugmentConfig.from_dict(cfg_dict)
-    _shard_writer(Path(path), digest, start, stop, samples,
-                  lambda: (simulate_roll(cfg, i, samples) for i in range(start, stop)))
+
+    def rows() -> Iterator[dict[str, np.ndarray]]:
+        for i in range(start, stop):
+            if _WORKER["stop"]:
+                raise ShardAborted(f"rolls {start}-{stop - 1} stopped at roll {i}")
+            yield simulate_roll(cfg, i, samples)
+            report(start)  # roll i is written
+
+    _shard_writer(Path(path), digest, start, stop, samples, rows)
     return stop - start
 
 
 def shard_is_complete(path: Path, digest: str, start: int, stop: int) -> bool:
-    try:
-        with h5py.File(path, "r") as f:
-            return (f.attrs.get("format") == SHARD_FORMAT and f.attrs.get("digest") == digest
-                    and bool(f.attrs.get("complete")) and int(f.attrs["start"]) == start
-                    and int(f.attrs["stop"]) == stop)
-    except (OSError, KeyError):
-        return False
+    return verify_shard(path, digest, start, stop) is None
 
 
 # ------------------------------------------------------------------ locking
 @contextmanager
 def exclusive(out: Path) -> Iterator[None]:
     """Refuse a second generator on the same output. flock is released by the kernel when the
-    holder dies, SIGKILL included, so a killed run never blocks its own resume."""
+    holder dies, SIGKILL included, so a killed run never blocks its own resume. The lock file
+    gets the umask's permissions, like every other file the generator writes."""
     lock_path = out.with_name(out.name + ".lock")
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -200,20 +289,43 @@ class Plan:
     cfg: AugmentConfig
     out: Path
     samples: int
-    bounds: list[tuple[int, int]]
-    todo: list[int]
+    size: int  # rolls per shard
+    todo: Iterable[int]  # shard indices, lazily
+
+    def span(self, k: int) -> tuple[int, int]:
+        return shard_span(k, self.cfg.n_rolls, self.size)
+
+    def path(self, k: int) -> Path:
+        return shard_dir(self.out) / shard_name(self.cfg.digest(), *self.span(k))
 
 
-def _run_local(plan: Plan, workers: int, on_done: Callable[[int], None]) -> None:
+def _ignore_signals() -> None:
+    """While stopping: a second Ctrl-C or SIGTERM must not interrupt the clean-up."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _drain(q, on_roll: Callable[[int], None]) -> None:
+    while True:
+        try:
+            start = q.get_nowait()
+        except (queue.Empty, OSError, ValueError):
+            return
+        on_roll(start)
+
+
+def _run_local(plan: Plan, workers: int, on_done: Callable[[int], None],
+               on_roll: Callable[[int], None]) -> None:
     cfg_dict = plan.cfg.to_dict()
-    sdir, digest = shard_dir(plan.out), plan.cfg.digest()
+    digest = plan.cfg.digest()
 
     def args(k: int) -> tuple:
-        return (cfg_dict, str(sdir / shard_name(k)), digest, *plan.bounds[k], plan.samples)
+        return (cfg_dict, str(plan.path(k)), digest, *plan.span(k), plan.samples)
 
     if workers == 1:
         for k in plan.todo:
-            simulate_shard_to_file(*args(k))
+            simulate_shard_to_file(*args(k), report=on_roll)
             on_done(k)
         return
     import multiprocessing as mp
@@ -225,110 +337,318 @@ def _run_local(plan: Plan, workers: int, on_done: Callable[[int], None]) -> None
         ctx.set_forkserver_preload(["augment.generate", "twin.roll", "twin.taxels"])
     else:
         ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with _Deferred() as signals:  # no signal lands inside the pool's own bookkeeping
+        _run_pool(plan, workers, ctx, args, on_done, on_roll, signals)
+
+
+def _run_pool(plan: Plan, workers: int, ctx, args, on_done, on_roll, signals: _Deferred) -> None:
+    progress_q = ctx.Queue()
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
+                               initargs=(progress_q, os.getpid()))
+
+    def wait_some(pending: list) -> set:
+        done = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)[0]
+        _drain(progress_q, on_roll)
+        signals.check()
+        return done
+
+    def result(fut):
+        try:
+            return fut.result()
+        except BrokenProcessPool:
+            raise GeneratorError("a worker process died; the finished shards are kept: rerun "
+                                 "the same command to resume") from None
+
+    try:
         _bounded(plan.todo, 2 * workers, lambda k: pool.submit(simulate_shard_to_file, *args(k)),
-                 lambda fut: fut.result(),
-                 lambda pending: wait(pending, return_when=FIRST_COMPLETED)[0],
-                 lambda k, _count: on_done(k))
+                 result, wait_some, lambda k, _count: on_done(k))
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        _drain(progress_q, on_roll)
+        progress_q.close()
+        progress_q.join_thread()
 
 
-def _bounded(todo: list[int], in_flight: int, submit, result, wait_some,
+class _Deferred:
+    """While the pool runs, SIGINT and SIGTERM are only noted, and raised (KeyboardInterrupt,
+    _SigTerm) where the driver checks: never half-way through starting a worker process, which
+    would leave an unknown worker behind."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._saved: dict = {}
+
+    def __enter__(self) -> _Deferred:
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._saved[s] = signal.signal(s, self._note)
+        return self
+
+    def _note(self, signum, frame) -> None:
+        self.signum = self.signum or signum
+
+    def check(self) -> None:
+        if self.signum == signal.SIGTERM:
+            raise _SigTerm()
+        if self.signum is not None:
+            raise KeyboardInterrupt()
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._saved.items():
+            signal.signal(s, h)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool cleanly: every worker finishes its current roll, drops its shard (no
+    temporary file left) and refuses the queued ones; then the pool shuts down (its queues and
+    semaphores released)."""
+    for proc in list((pool._processes or {}).values()):
+        with contextlib.suppress(ProcessLookupError, OSError):
+            os.kill(proc.pid, signal.SIGTERM)
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _bounded(todo: Iterable[int], in_flight: int, submit, result, wait_some,
              on_done: Callable[[int, object], None]) -> None:
     """Keep at most ``in_flight`` shards submitted; hand each finished one to ``on_done`` and
-    drop every reference to it, so the driver's memory does not grow with the dataset."""
-    queue = list(reversed(todo))
+    drop every reference to it, so the driver's memory does not grow with the dataset. ``todo``
+    is consumed lazily."""
+    it = iter(todo)
     pending: dict = {}
-    while queue or pending:
-        while queue and len(pending) < in_flight:
-            k = queue.pop()
-            pending[submit(k)] = k
+    exhausted = False
+    while True:
+        while not exhausted and len(pending) < in_flight:
+            k = next(it, None)
+            if k is None:
+                exhausted = True
+            else:
+                pending[submit(k)] = k
+        if not pending:
+            return
         for handle in wait_some(list(pending)):
             k = pending.pop(handle)
             on_done(k, result(handle))
 
 
-def _run_ray(plan: Plan, address: str | None, workers: int | None,
-             on_done: Callable[[int], None]) -> None:
+def _ray_host_port(address: str) -> tuple[str, int]:
+    host, sep, port = address.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise GeneratorError(f"--ray-address {address!r}: expected HOST:PORT of a Ray cluster's "
+                             "head node (e.g. 127.0.0.1:6379)")
+    return host, int(port)
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@contextmanager
+def _ray_session(address: str | None, workers: int) -> Iterator[object]:
+    """Ray, connected to the cluster at ``address`` (or to a new local instance of ``workers``
+    CPUs), before any output file exists; shut down on exit if started here. Raises
+    :class:`GeneratorError` (one line) for a malformed, unreachable or refusing address."""
+    if address is not None:
+        host, port = _ray_host_port(address)
+        try:  # fail in seconds, not after Ray's minutes of retries
+            socket.create_connection((host, port), timeout=RAY_CONNECT_TIMEOUT_S).close()
+        except OSError as e:
+            reason = "timed out" if isinstance(e, TimeoutError) else (e.strerror or str(e))
+            raise GeneratorError(f"cannot reach the Ray cluster at {address}: {reason}"
+                                 ) from None
+    loopback = address is None or _is_loopback(host)
+    saved_env = os.environ.get("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")
+    if loopback:
+        # Ray replaces a loopback address by the host's network address, and binds a local
+        # instance's servers to it; with this setting it stays on 127.0.0.1.
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
     try:
         import ray
     except ImportError:
         raise GeneratorError("the ray backend needs the cluster extra: "
                              "pip install 'etroll-twin[cluster]'") from None
+    import logging
+
+    from ray._private import ray_constants
+
+    saved_flag = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    if loopback and saved_flag is not None:
+        ray_constants.ENABLE_RAY_CLUSTER = False  # ray imported before: read at import
     started = False
-    if not ray.is_initialized():
-        kw: dict = {"address": address} if address else {"num_cpus": workers}
-        ray.init(include_dashboard=False, log_to_driver=False, **kw)
-        started = True
     try:
-        task = ray.remote(num_cpus=1)(compute_shard)
-        cfg_dict = ray.put(plan.cfg.to_dict())
-        in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", workers or 1)))
-        sdir, digest = shard_dir(plan.out), plan.cfg.digest()
-
-        def write(k: int, arrays: dict) -> None:
-            write_shard(sdir / shard_name(k), arrays, digest, *plan.bounds[k])
-            on_done(k)
-
-        _bounded(plan.todo, in_flight,
-                 lambda k: task.remote(cfg_dict, *plan.bounds[k], plan.samples), ray.get,
-                 lambda pending: ray.wait(pending, num_returns=1)[0], write)
+        if not ray.is_initialized():
+            kw: dict = {"address": address} if address else {"num_cpus": workers}
+            try:
+                ray.init(include_dashboard=False, log_to_driver=False,
+                         logging_level=logging.WARNING, **kw)
+            except (Exception, SystemExit) as e:
+                line = (str(e).strip().splitlines() or [type(e).__name__])[0]
+                raise GeneratorError(f"cannot connect to the Ray cluster at "
+                                     f"{address or 'a new local instance'}: {line}") from None
+            started = True
+        yield ray
     finally:
         if started:
             ray.shutdown()
+        if loopback:
+            if saved_flag is not None:
+                ray_constants.ENABLE_RAY_CLUSTER = saved_flag
+            if saved_env is None:
+                os.environ.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
+            else:
+                os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = saved_env
+
+
+def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> None:
+    task = ray.remote(num_cpus=1)(compute_shard)
+    cfg_dict = ray.put(plan.cfg.to_dict())
+    in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", workers or 1)))
+    digest = plan.cfg.digest()
+
+    def write(k: int, arrays: dict) -> None:
+        write_shard(plan.path(k), arrays, digest, *plan.span(k))
+        on_done(k)
+
+    _bounded(plan.todo, in_flight, lambda k: task.remote(cfg_dict, *plan.span(k), plan.samples),
+             ray.get, lambda pending: ray.wait(pending, num_returns=1)[0], write)
 
 
 # ------------------------------------------------------------------ the generator
+@dataclass
+class _Master:
+    """The master file, rewritten over the finished shards at most every MASTER_INTERVAL_S and
+    never more than ~5 % of the run (a rewrite costs ~1.3 ms per finished shard)."""
+
+    out: Path
+    cfg: AugmentConfig
+    size: int
+    samples: int
+    finished: set[int] = field(default_factory=set)
+    next_at: float = 0.0
+
+    def write(self, complete: bool = False) -> None:
+        t0 = time.monotonic()
+        write_master(self.out, self.cfg, self.size, self.samples, complete,
+                     sorted(self.finished))
+        cost = time.monotonic() - t0
+        self.next_at = time.monotonic() + max(MASTER_INTERVAL_S, 20 * cost)
+
+    def maybe_write(self) -> None:
+        if time.monotonic() >= self.next_at:
+            self.write()
+
+
 def generate(cfg: AugmentConfig, out: str | Path, workers: int | None = None,
              backend: str = "local", ray_address: str | None = None, progress: bool = True,
              shard_size: int | None = None) -> dict:
-    """Generate (or resume) the dataset of ``cfg`` at ``out``. Returns a summary dict."""
+    """Generate (or resume) the dataset of ``cfg`` at ``out``. Returns a summary dict. Raises
+    :class:`GeneratorError` for a refusal (nothing written) and :class:`Interrupted` after
+    SIGINT or SIGTERM (the finished shards kept)."""
+    from common.files import OutputError, check_output
+
     out = Path(out)
-    if out.is_dir():
-        raise GeneratorError(f"--out {out} is a directory")
-    if not out.parent.is_dir():
-        raise GeneratorError(f"directory {out.parent} does not exist")
-    if not os.access(out.parent, os.W_OK):
-        raise GeneratorError(f"directory {out.parent} is not writable")
     if backend not in ("local", "ray"):
         raise GeneratorError(f"unknown backend {backend!r}")
+    if ray_address is not None and backend != "ray":
+        raise GeneratorError("a Ray address needs the ray backend")
+    try:
+        check_output(out)
+    except OutputError as e:
+        raise GeneratorError(f"--out {e}" if str(e).startswith(str(out)) else str(e)) from None
     workers = workers or os.cpu_count() or 1
     samples = max_samples()
     digest = cfg.digest()
-    with exclusive(out):
-        existing = _existing_digest(out)
-        if existing is not None and existing[0] != digest:
-            raise GeneratorError(f"{out} holds another dataset (config {existing[0]}); "
-                                 "delete it or choose another --out")
-        size = existing[1] if existing is not None else (shard_size or _auto_shard(cfg.n_rolls))
-        bounds = shard_bounds(cfg.n_rolls, size)
-        sdir = shard_dir(out)
-        sdir.mkdir(exist_ok=True)
-        for stale in sdir.glob(".*.tmp"):
-            stale.unlink(missing_ok=True)
-        write_master(out, cfg, size, samples, complete=False)
-        todo = [k for k, (s, e) in enumerate(bounds)
-                if not shard_is_complete(sdir / shard_name(k), digest, s, e)]
-        plan = Plan(cfg, out, samples, bounds, todo)
-        done_before = cfg.n_rolls - sum(bounds[k][1] - bounds[k][0] for k in todo)
-        bar = _progress(cfg.n_rolls, done_before, progress)
-        t0 = time.perf_counter()
+    n = cfg.n_rolls
+    main = threading.current_thread() is threading.main_thread()
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        with contextlib.ExitStack() as stack:
+            ray = (stack.enter_context(_ray_session(ray_address, workers)) if backend == "ray"
+                   else None)
+            if main:  # after ray.init, which installs its own SIGTERM handler
+                signal.signal(signal.SIGTERM, _raise_sigterm)
+            stack.enter_context(exclusive(out))
+            return _generate_locked(cfg, out, workers, backend, ray, progress, shard_size,
+                                    samples, digest, n)
+    finally:
+        for s, h in saved.items():
+            signal.signal(s, h)
 
-        def on_done(k: int) -> None:
-            s, e = bounds[k]
-            bar.update(e - s)
 
-        try:
-            if backend == "ray":
-                _run_ray(plan, ray_address, workers, on_done)
-            else:
-                _run_local(plan, workers, on_done)
-        finally:
-            bar.close()
-        elapsed = time.perf_counter() - t0
-        write_master(out, cfg, size, samples, complete=True)
-    made = cfg.n_rolls - done_before
-    return {"out": str(out), "rolls": cfg.n_rolls, "generated": made, "resumed": done_before,
-            "shards": len(bounds), "workers": workers, "backend": backend,
+def _raise_sigterm(signum, frame) -> None:
+    raise _SigTerm()
+
+
+def _generate_locked(cfg, out, workers, backend, ray, progress, shard_size, samples, digest,
+                     n) -> dict:
+    existing = _existing_digest(out)
+    if existing is not None and existing[0] != digest:
+        raise GeneratorError(f"{out} holds another dataset (config {existing[0]}); "
+                             "delete it or choose another --out")
+    size = existing[1] if existing is not None else (shard_size or _auto_shard(n))
+    sdir = shard_dir(out)
+    sdir.mkdir(exist_ok=True)
+    for stale in sdir.glob(".*.tmp"):
+        stale.unlink(missing_ok=True)
+    master = _Master(out, cfg, size, samples)
+    for k, path in shard_files(sdir, digest, n, size).items():
+        if shard_is_complete(path, digest, *shard_span(k, n, size)):
+            master.finished.add(k)
+    master.write()
+    finished = master.finished
+    todo = (k for k in range(n_shards(n, size)) if k not in finished)
+    plan = Plan(cfg, out, samples, size, todo)
+    done_before = sum(e - s for s, e in (shard_span(k, n, size) for k in finished))
+    bar = _progress(n, done_before, progress)
+    reported: dict[int, int] = {}
+    t0 = time.perf_counter()
+
+    def on_roll(start: int) -> None:
+        k = start // size
+        if k not in finished:
+            reported[k] = reported.get(k, 0) + 1
+            bar.update(1)
+
+    def on_done(k: int) -> None:
+        s, e = shard_span(k, n, size)
+        bar.update(e - s - reported.pop(k, 0))
+        finished.add(k)
+        master.maybe_write()
+
+    try:
+        if backend == "ray":
+            _run_ray(ray, plan, workers, on_done)
+        else:
+            _run_local(plan, workers, on_done, on_roll)
+    except BaseException as e:
+        _ignore_signals()
+        bar.close()
+        # shards finished while the pool stopped are on disk but were never reported
+        for k, path in shard_files(sdir, digest, n, size).items():
+            if k not in finished and shard_is_complete(path, digest, *shard_span(k, n, size)):
+                finished.add(k)
+        master.write(complete=False)
+        if isinstance(e, KeyboardInterrupt):
+            signum = signal.SIGTERM if isinstance(e, _SigTerm) else signal.SIGINT
+            kept = sum(b - a for a, b in (shard_span(k, n, size) for k in finished))
+            raise Interrupted(signum, kept, n, out) from None
+        raise
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    master.write(complete=True)
+    made = n - done_before
+    return {"out": str(out), "rolls": n, "generated": made, "resumed": done_before,
+            "shards": n_shards(n, size), "workers": workers, "backend": backend,
             "seconds": round(elapsed, 2),
             "rolls_per_hour": round(made / elapsed * 3600, 1) if made and elapsed > 0 else None}
 
@@ -368,4 +688,3 @@ def _progress(total: int, initial: int, enabled: bool):
 
     return tqdm(total=total, initial=initial, unit="roll", desc="augment", smoothing=0.1,
                 dynamic_ncols=True)
-

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -15,7 +17,7 @@ import numpy as np
 import pytest
 
 from augment.config import ConfigError, Range, build_config, sample_roll
-from augment.dataset import check, info, load, shard_dir
+from augment.dataset import DatasetError, check, info, load, shard_dir
 from augment.generate import GeneratorError, exclusive, generate, simulate_roll
 
 FIELDS = ("raw", "calibrated", "length", "label", "status", "theta", "palm_width",
@@ -68,10 +70,14 @@ def test_dataset_is_self_describing_and_plain_h5py_readable(one_worker):
     assert info(one_worker)["classes"] == {"cylinder": 2, "hexagon": 2, "square": 2}
 
 
-def test_same_arrays_whatever_the_worker_count(one_worker, tmp_path):
+def test_same_arrays_whatever_the_worker_count(one_worker, tmp_path, capsys):
     out = tmp_path / "d.h5"
-    generate(build_config(**SMALL), out, workers=2, progress=False, shard_size=3)
+    generate(build_config(**SMALL), out, workers=2, progress=True, shard_size=3)
     assert_same(arrays(one_worker), arrays(out))
+    bar = capsys.readouterr().err
+    # the bar moves per roll (not per shard of 3), with a rate and an ETA
+    assert re.search(r"\b[1245]/6\b", bar), bar
+    assert "roll/s" in bar and "<" in bar
 
 
 def test_one_index_alone_reproduces_its_row(one_worker):
@@ -82,19 +88,26 @@ def test_one_index_alone_reproduces_its_row(one_worker):
         assert row["label"] == f["label"][4]
 
 
-def test_resume_after_sigkill_equals_uninterrupted(one_worker, tmp_path):
+@pytest.mark.parametrize("sig, workers", [(signal.SIGKILL, "1"), (signal.SIGTERM, "2")])
+def test_resume_after_sigkill_or_sigterm_equals_uninterrupted(one_worker, tmp_path, sig,
+                                                              workers):
     out = tmp_path / "d.h5"
     cmd = [sys.executable, "-m", "etroll", "augment", "--per-class", "2", "--seed", "11",
-           "--workers", "1", "--shard-size", "2", "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+           "--workers", workers, "--shard-size", "2", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     sdir = shard_dir(out)
     deadline = time.time() + 120
     while time.time() < deadline and not list(sdir.glob("shard-*.h5")):
         time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(sig)
+    err = proc.communicate(timeout=60)[1]
     finished = list(sdir.glob("shard-*.h5"))
     assert 1 <= len(finished) < 3, "kill should land mid-run"
+    if sig == signal.SIGTERM:  # like Ctrl-C: one line, a clean pool, nothing half-written
+        assert proc.returncode == 143, err
+        assert len(err.strip().splitlines()) == 1 and "terminated" in err, err
+        assert "leaked" not in err
+        assert not list(sdir.glob(".*")) and not out.with_name(out.name + ".lock").exists()
     assert check(out) != []  # the interrupted dataset says it is incomplete
     res = subprocess.run(cmd + ["--json"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
@@ -146,6 +159,84 @@ def test_corrupted_and_foreign_files_are_reported(one_worker, tmp_path):
     assert res.returncode == 1 and "not an HDF5 file" in res.stderr
 
 
+def test_info_on_a_corrupt_shard_is_one_line_naming_it(one_worker, tmp_path):
+    out = tmp_path / one_worker.name
+    shutil.copy(one_worker, out)
+    shutil.copytree(shard_dir(one_worker), shard_dir(out))
+    shard = sorted(shard_dir(out).glob("shard-*.h5"))[1]
+    shard.write_bytes(shard.read_bytes()[:4000])
+    etroll = [sys.executable, "-m", "etroll", "dataset"]
+    res = subprocess.run([*etroll, "info", str(out)], capture_output=True, text=True)
+    assert res.returncode == 2 and res.stdout == "", res.stdout
+    assert len(res.stderr.strip().splitlines()) == 1 and shard.name in res.stderr, res.stderr
+    res = subprocess.run([*etroll, "check", str(out)], capture_output=True, text=True)
+    assert res.returncode == 1 and shard.name in res.stderr and "Traceback" not in res.stderr
+    with pytest.raises(DatasetError, match=shard.name):
+        load(out)
+
+
+def _plain_h5py(path: Path, cwd: Path, **env: str) -> list:
+    """/params/x0_m of ``path`` read by plain h5py, from the working directory ``cwd``."""
+    code = ("import h5py, sys, json; f = h5py.File(sys.argv[1]); "
+            "print(json.dumps([None if x != x else x for x in f['params/x0_m'][:].tolist()]))")
+    res = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True,
+                         text=True, cwd=cwd, env={**os.environ, **env}, check=True)
+    return json.loads(res.stdout)
+
+
+def test_a_copied_master_reads_only_its_own_shards(tmp_path, monkeypatch):
+    one = {"objects": ("cylinder",), "per_class": 1}
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir(), (tmp_path / "c").mkdir()
+    mask = os.umask(0o002)
+    try:
+        generate(build_config(seed=1, **one), tmp_path / "a" / "d.h5", workers=1,
+                 progress=False)
+    finally:
+        os.umask(mask)
+    generate(build_config(seed=2, **one), tmp_path / "b" / "d.h5", workers=1, progress=False)
+    a, b, c = (tmp_path / d / "d.h5" for d in "abc")
+    for p in (a, *shard_dir(a).iterdir()):  # the umask's permissions, like any new file
+        assert p.stat().st_mode & 0o777 == 0o664, p
+    x_a, x_b = _plain_h5py(a, tmp_path), _plain_h5py(b, tmp_path)
+    assert x_a != x_b
+    shutil.copy(a, c)  # the master alone, run from b/, beside another d.h5.shards
+    etroll = [sys.executable, "-m", "etroll", "dataset"]
+    res = subprocess.run([*etroll, "info", "--json", str(c)], capture_output=True, text=True,
+                         cwd=tmp_path / "b")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["complete"] is False and summary["done"] == 0
+    assert "rolls 0" in summary["missing"] and "1 rolls missing" in summary["missing"]
+    assert _plain_h5py(c, tmp_path / "b") == [None]  # fill values, never b's rows
+    assert _plain_h5py(c, tmp_path, HDF5_VDS_PREFIX=str(tmp_path / "b")) == [None]
+    monkeypatch.chdir(tmp_path / "b")
+    assert load(c, fields=("status",))["status"].tolist() == [-1]
+    assert any("missing" in p for p in check(c))
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(shard_dir(a), shard_dir(c))  # with its shards: readable from anywhere
+    assert _plain_h5py(c, tmp_path / "b") == x_a == _plain_h5py(c, Path("/"))
+    assert info(c)["complete"] and check(c) == []
+    (foreign,) = shard_dir(b).iterdir()  # another dataset's shard under this one's name
+    (own,) = shard_dir(c).iterdir()
+    shutil.copy(foreign, own)
+    res = subprocess.run([*etroll, "info", str(c)], capture_output=True, text=True)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert own.name in res.stderr and "another dataset" in res.stderr
+    assert any("another dataset" in p for p in check(c))
+    with pytest.raises(DatasetError, match="another dataset"):
+        load(c)
+
+
+def test_lock_file_gets_the_umasks_permissions(tmp_path):
+    out = tmp_path / "d.h5"
+    mask = os.umask(0o002)
+    try:
+        with exclusive(out):
+            assert out.with_name("d.h5.lock").stat().st_mode & 0o777 == 0o664
+    finally:
+        os.umask(mask)
+
+
 def test_varied_parameters_are_recorded_within_their_ranges(tmp_path):
     cfg = build_config(per_class=1, object_friction=Range(0.8, 1.2), noise_pa=Range(2, 9),
                        taxel_gain_spread=0.1, hole_offset_tolerance_m=1e-4)
@@ -186,6 +277,53 @@ def test_custom_prism_rolls_into_the_dataset(tmp_path):
     generate(build_config(str(cfgfile)), out, workers=1, progress=False)
     d = load(out)
     assert d["label_names"] == ["cylinder", "wedge"] and np.all(d["status"] == 0)
+
+
+@pytest.mark.parametrize("address", ["bogus", "127.0.0.1:1", "127.0.0.1:99999"])
+def test_bad_ray_address_is_one_line_and_leaves_nothing(tmp_path, address):
+    t0 = time.time()
+    res = subprocess.run([sys.executable, "-m", "etroll", "augment", "--per-class", "1",
+                          "--backend", "ray", "--ray-address", address, "--out", "d.h5",
+                          "--no-progress"], capture_output=True, text=True, timeout=90,
+                         cwd=tmp_path)
+    assert res.returncode == 2, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and address in res.stderr, res.stderr
+    assert time.time() - t0 < 30
+    assert os.listdir(tmp_path) == []
+
+
+def test_huge_request_starts_at_once_in_flat_memory_and_stops_cleanly(tmp_path):
+    out = tmp_path / "d.h5"
+    t0 = time.time()
+    proc = subprocess.Popen([sys.executable, "-m", "etroll", "augment", "--per-class",
+                             "100000000", "--shard-size", "1", "--workers", "2", "--out",
+                             str(out), "--no-progress"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        sdir = shard_dir(out)
+        while time.time() - t0 < 40 and len(list(sdir.glob("shard-*.h5"))) < 2:
+            time.sleep(0.05)
+        first = time.time() - t0
+        status = Path(f"/proc/{proc.pid}/status").read_text()
+        peak_kb = int(re.search(r"VmHWM:\s+(\d+)", status).group(1))
+        assert first < 40, "no roll finished in 40 s"
+        assert peak_kb < 1_000_000, f"driver peak memory {peak_kb} kB"
+        proc.send_signal(signal.SIGTERM)
+        err = proc.communicate(timeout=60)[1]
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 143, err
+    assert len(err.strip().splitlines()) == 1 and "leaked" not in err, err
+    shards = sorted(sdir.glob("shard-*.h5"))
+    assert len(shards) >= 2 and not list(sdir.glob(".*"))
+    assert out.stat().st_size < 1_000_000  # the master maps the finished shards only
+    summary = info(out)
+    assert summary["rolls"] == 300_000_000 and summary["done"] == len(shards)
+    assert not summary["complete"] and "rolls missing" in summary["missing"]
+    with h5py.File(out, "r") as f:
+        assert f.attrs["finished_shards"] == len(shards)
+        assert (f["status"][:2] >= 0).all()
 
 
 def test_ray_backend_matches_local(tmp_path, one_worker):
