@@ -22,9 +22,11 @@ default: when that request fails on a real USB adapter, a warning says to raise
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 import os
+import select
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -173,6 +175,29 @@ class Goal:
                              f"{self.profile_velocity_rad_s}")
 
 
+class _WaitingPortHandler(sdk.PortHandler):
+    """The SDK's PortHandler, except that ``readPort`` waits in ``select`` (at most
+    ``WAIT_S``) when no byte is waiting instead of returning at once.
+
+    The SDK's receive loops call ``readPort`` until their timeout, and pyserial is opened with
+    ``timeout=0``: unchanged, the host's thread spins a core and holds the GIL, which delays an
+    emulator thread of the same process by up to the interpreter's switch interval (5 ms by
+    default, longer than the reply window at LATENCY_TIMER = 1). Waiting in ``select`` returns
+    as soon as a byte arrives, so it adds no latency, and it releases the core and the GIL."""
+
+    #: Longest wait per readPort call, s (the SDK's timeouts may overshoot by this much).
+    WAIT_S = 5e-4
+
+    def readPort(self, length):  # noqa: N802 - the SDK's name
+        ser = self.ser
+        if not ser.in_waiting:
+            try:
+                select.select([ser.fileno()], [], [], self.WAIT_S)
+            except (AttributeError, ValueError, io.UnsupportedOperation):
+                pass  # no file descriptor (not POSIX): the SDK's own polling
+        return ser.read(length)
+
+
 _F = ct.BY_NAME
 _STATE_ADDR = ct.STATE_BLOCK_ADDRESS
 _STATE_LEN = ct.STATE_BLOCK_SIZE
@@ -220,7 +245,7 @@ class ServoBus:
             if self._port is not None:
                 return self
             sdk_port_handler.LATENCY_TIMER = self.config.latency_timer_ms
-            port = sdk.PortHandler(self.config.port)
+            port = _WaitingPortHandler(self.config.port)
             try:
                 ok = port.setBaudRate(self.config.baud)
             except _PORT_ERRORS as exc:
@@ -377,6 +402,12 @@ class ServoBus:
             lo, hi = f.raw_range
             raise ValueError(f"{name}: {raw} outside {lo}..{hi}")
         self._write(dxl_id, name, int(raw))
+
+    def hardware_error(self, dxl_id: int) -> tuple[str, ...]:
+        """Names of the bits set in Hardware Error Status (70) of one servo (empty: none)."""
+        f = _F["hardware_error_status"]
+        return ct.decode_hardware_error(f.decode(self._read_bytes(dxl_id, f.address, f.size,
+                                                                  alert_ok=True)))
 
     def ping(self, dxl_id: int) -> int:
         """Model number of servo ``dxl_id`` (NoReplyError if it does not answer)."""

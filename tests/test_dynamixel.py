@@ -409,6 +409,10 @@ def test_sdk_group_instructions_and_stuffing_both_ways():
                 fsr.addParam(i)
             assert fsr.fastSyncRead() == 0
             assert [fsr.getData(i, 132, 4) for i in (1, 2, 3)] == [2048, 2048, 2048]
+            fbr = sdk.GroupBulkRead(port, PH)
+            assert fbr.addParam(2, 65, 1) and fbr.addParam(3, 132, 4)
+            assert fbr.fastBulkRead() == 0
+            assert (fbr.getData(2, 65, 1), fbr.getData(3, 132, 4)) == (1, 2048)
             assert PH.regWriteTxRx(port, 2, 65, 1, [0]) == (0, 0)
             assert bus.servo(2).get("led") == 1
             assert PH.action(port, sdk.BROADCAST_ID) == 0
@@ -496,6 +500,7 @@ def test_hardware_error_is_decoded_and_reboot_clears_it():
         e = info.value
         assert e.overload and not e.overheating and e.status == 0x20 and e.dxl_id == 2
         assert bus.servo(2).get("torque_enable") == 0  # overload is in the Shutdown mask
+        assert sb.hardware_error(2) == ("overload",) and sb.hardware_error(1) == ()
         with pytest.raises(HardwareFaultError, match="overload"):
             sb.set_torque(2, True)
         sb.reboot(2)
