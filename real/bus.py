@@ -276,28 +276,30 @@ class ServoBus:
                 return {}
             failures: dict[int, str] = {}
             lost = False
-            for dxl_id in self.ids:
-                for _attempt in range(2):
-                    try:
-                        self._write(dxl_id, "torque_enable", 0, alert_ok=True)
-                        failures.pop(dxl_id, None)
-                        break
-                    except DynamixelError as exc:
-                        failures[dxl_id] = str(exc)
-                        if isinstance(exc, PortLostError):
-                            lost = True
-                            break
-            if failures and not lost:
-                try:  # last resort: every servo on the bus executes a broadcast write
-                    self._sdk(lambda: self._ph.write1ByteTxOnly(
-                        self._port, BROADCAST_ID, _F["torque_enable"].address, 0), None, 64)
-                except DynamixelError:
-                    pass
             try:
-                self._port.closePort()
-            except _PORT_ERRORS:
-                pass
-            self._port = None
+                for dxl_id in self.ids:
+                    for _attempt in range(2):
+                        try:
+                            self._write(dxl_id, "torque_enable", 0, alert_ok=True)
+                            failures.pop(dxl_id, None)
+                            break
+                        except Exception as exc:  # noqa: BLE001 - every servo gets its try
+                            failures[dxl_id] = str(exc)
+                            if isinstance(exc, PortLostError):
+                                lost = True
+                                break
+                if failures and not lost:
+                    try:  # last resort: every servo on the bus executes a broadcast write
+                        self._sdk(lambda: self._ph.write1ByteTxOnly(
+                            self._port, BROADCAST_ID, _F["torque_enable"].address, 0), None, 64)
+                    except Exception:  # noqa: BLE001
+                        pass
+            finally:
+                try:
+                    self._port.closePort()
+                except Exception:  # noqa: BLE001 - the port may already be gone
+                    pass
+                self._port = None
             for dxl_id, msg in failures.items():
                 log.warning("torque off not confirmed on ID %d: %s", dxl_id, msg)
             return failures

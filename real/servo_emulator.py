@@ -519,7 +519,8 @@ class EmulatedBus:
         self.switch_interval_s = switch_interval_s
         self._saved_interval: float | None = None
         self._rng = rng
-        self.default_plant = default_plant
+        self._plant_lock = threading.Lock()
+        self._default_plant = bool(default_plant)
         self.return_delay = return_delay
         self.period_s = period_s
         self._lock = threading.Lock()
@@ -538,6 +539,17 @@ class EmulatedBus:
         self.history: collections.deque[bytes] = collections.deque(maxlen=256)
 
     # public --------------------------------------------------------------------------------------
+
+    @property
+    def default_plant(self) -> bool:
+        """Whether the bus steps the trivial plant. Setting it False waits for a step in
+        progress, so that a following ``set_present`` is not overwritten."""
+        return self._default_plant
+
+    @default_plant.setter
+    def default_plant(self, on: bool) -> None:
+        with self._plant_lock:
+            self._default_plant = bool(on)
 
     @property
     def servos(self) -> dict[int, EmulatedServo]:
@@ -673,10 +685,10 @@ class EmulatedBus:
                     return
                 for pkt in parser.feed(data, now):
                     self._handle(pkt)
-                if self.default_plant:
-                    dt = now - last
-                    for s in self._servos:
-                        s.step_default_plant(dt)
+                with self._plant_lock:
+                    if self._default_plant:
+                        for s in self._servos:
+                            s.step_default_plant(now - last)
                 last = now
         except BaseException as exc:  # kept for the test to see; the host sees no reply
             self.error = exc

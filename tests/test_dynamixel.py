@@ -249,6 +249,10 @@ def test_constructor_never_talks_and_config_is_validated():
                {"calibration": {9: JointCalibration()}}, {"latency_timer_ms": 0}):
         with pytest.raises(ValueError):
             ServoBusConfig("/dev/ttyUSB0", **kw)
+    cfg = ServoBusConfig("/dev/ttyUSB0", baud=1_000_000, ids=[3, 1],
+                         calibration={1: JointCalibration(-1, 0.5)})
+    sb = ServoBus.from_config(cfg)
+    assert sb.config == cfg and sb.ids == (3, 1) and not sb.is_open
     with pytest.raises(ValueError, match="sign"):
         JointCalibration(sign=2)
     with pytest.raises(ValueError, match="profile"):
@@ -329,8 +333,8 @@ def test_mode_switch_resets_and_servo_bus_restores():
         sb.write_goals({2: Goal(current_a=0.1, profile_velocity_rad_s=2.0)})
         wait_for(lambda: s2.get("goal_current") == cur)
         sb.set_torque(2, True)
-        s2.set_present(2100, 0, 0)
         bus.default_plant = False
+        s2.set_present(2100, 0, 0)
         sb.set_operating_mode(2, ct.POSITION_MODE)
         g = s2.goals()
         assert (g.mode, g.goal_current, g.profile_velocity, g.torque_enabled) == \
@@ -373,6 +377,7 @@ def test_sync_read_and_write_of_three_servos_in_si():
         assert bus.counts["sync_read"] == n  # one Sync Read per call
         assert bus.writes_received == 3
         cur = ct.current_to_a(200)
+        bus.default_plant = False
         bus.servo(2).set_present(bus.servo(2).get("present_position"), 10, 200)
         st = sb.read_states([2])[2]
         assert st.current_a == pytest.approx(-cur) and st.velocity_rad_s < 0  # sign -1
