@@ -584,3 +584,23 @@ def test_default_latency_timer_is_one_millisecond():
             with pytest.raises(NoReplyError):
                 sb.ping(9)
             assert time.perf_counter() - t0 < 4 * 0.05  # 4 tries of a ~4 ms window
+
+
+def test_hardware_error_on_every_servo_without_shutdown_and_factory_reset():
+    with hand(faults="hw_error=0@0") as (bus, sb):  # input voltage: not in the Shutdown mask
+        wait_for(lambda: bus.injected.get("hw_error") == 1)
+        sb.set_torque(1, False)  # torque off is accepted whatever the alert
+        with pytest.raises(HardwareFaultError, match=r"ID 1.*input voltage") as info:
+            sb.set_torque(1, True)
+        assert info.value.input_voltage and bus.servo(1).get("torque_enable") == 1
+        assert [sb.hardware_error(i) for i in (1, 2, 3)] == [("input voltage",)] * 3
+        with pytest.raises(HardwareFaultError):  # a write that went through still reports it
+            sb.write_raw(3, "led", 1)
+        sb.reboot(3)
+        assert sb.hardware_error(3) == () and bus.servo(3).get("led") == 0
+        sb.write_raw(3, "led", 1)
+        sb.write_raw(3, "max_position_limit", 3000)
+        result, error = PH.factoryReset(sb._port, 3, 0x02)  # keep ID and baud rate
+        assert (result, error) == (0, 0)
+        s3 = bus.servo(3)
+        assert (s3.dxl_id, s3.get("max_position_limit"), s3.get("led")) == (3, 4095, 0)
