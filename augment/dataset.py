@@ -55,6 +55,7 @@ See docs/dataset.md for every dataset and attribute.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -401,17 +402,13 @@ def check(path: str | os.PathLike[str]) -> list[str]:
         if sh.missing:
             n, size = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"])
             digest = str(f.attrs["digest"])
-            listed = 0
-            for s0, e0 in sh.missing:
-                for k in range(s0 // size, n_shards(e0, size)):
-                    if listed == 8:
-                        break
-                    s, e = shard_span(k, n, size)
-                    problems.append(f"shard {shard_name(digest, s, e)} (rolls {s}-{e - 1}) is "
-                                    "missing")
-                    listed += 1
+            first = (k for s0, e0 in sh.missing for k in range(s0 // size, n_shards(e0, size)))
+            for k in itertools.islice(first, 8):  # the first few by name, then the count
+                s, e = shard_span(k, n, size)
+                problems.append(f"shard {shard_name(digest, s, e)} (rolls {s}-{e - 1}) is "
+                                "missing")
             problems.append(_missing_line(sh))
-        for _s, _e, shard in sh.good:
+        for start, _stop, shard in sh.good:
             try:
                 with h5py.File(shard, "r") as g:
                     for fld in ROLL_FIELDS:
@@ -421,7 +418,7 @@ def check(path: str | os.PathLike[str]) -> list[str]:
                         row = raw[i, : length[i] + 1]
                         if np.isnan(row[: length[i]]).any() or (
                                 length[i] < row.shape[0] and not np.isnan(row[length[i]]).all()):
-                            problems.append(f"shard {shard.name}: roll {_s + i}: raw trace does "
+                            problems.append(f"shard {shard.name}: roll {start + i}: raw trace does "
                                             "not match its length")
                             break
             except (OSError, KeyError) as err:

@@ -485,13 +485,21 @@ def _ray_session(address: str | None, workers: int) -> Iterator[object]:
     if loopback and saved_flag is not None:
         ray_constants.ENABLE_RAY_CLUSTER = False  # ray imported before: read at import
     started = False
+    # one connection attempt (~40 s against a port that is not a Ray head), not Ray's ~20;
+    # the caller's own setting wins
+    saved_wait = os.environ.get("RAY_gcs_server_port_wait_time_s")
+    if address is not None and saved_wait is None:
+        os.environ["RAY_gcs_server_port_wait_time_s"] = "1"
     try:
         if not ray.is_initialized():
             kw: dict = {"address": address} if address else {"num_cpus": workers}
             try:
                 ray.init(include_dashboard=False, log_to_driver=False,
                          logging_level=logging.WARNING, **kw)
-            except (Exception, SystemExit) as e:
+            except SystemExit as e:  # Ray's own SIGTERM handler, during the connection
+                raise GeneratorError(f"stopped (exit {e.code}) while connecting to Ray; nothing "
+                                     "written") from None
+            except Exception as e:
                 line = (str(e).strip().splitlines() or [type(e).__name__])[0]
                 raise GeneratorError(f"cannot connect to the Ray cluster at "
                                      f"{address or 'a new local instance'}: {line}") from None
@@ -500,6 +508,8 @@ def _ray_session(address: str | None, workers: int) -> Iterator[object]:
     finally:
         if started:
             ray.shutdown()
+        if address is not None and saved_wait is None:
+            os.environ.pop("RAY_gcs_server_port_wait_time_s", None)
         if loopback:
             if saved_flag is not None:
                 ray_constants.ENABLE_RAY_CLUSTER = saved_flag
