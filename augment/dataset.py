@@ -70,7 +70,6 @@ import numpy as np
 DATASET_FORMAT = "etroll-dataset"
 SHARD_FORMAT = "etroll-dataset-shard"
 DATASET_VERSION = 2
-RATE_HZ = 45.0
 
 
 @dataclass(frozen=True)
@@ -111,7 +110,14 @@ ROLL_FIELDS: tuple[Field, ...] = (
     Field("max_slip_mm", (), np.float64, np.nan, "mm", "params"),
     Field("object_mass_kg", (), np.float64, np.nan, "kg", "params"),
 )
-N_TAXELS = 12
+
+
+def taxel_params():
+    """The sensor every dataset roll is sensed with (the project's unit, twin.taxels.unit): the
+    one source of the taxel count, the used channels and the sampling rate."""
+    from twin.taxels import unit
+
+    return unit()[0].params
 
 
 class DatasetError(ValueError):
@@ -122,7 +128,7 @@ def max_samples() -> int:
     """Padded length S: the Table I procedure's nominal duration plus 10 s of margin."""
     from twin.procedure import TABLE_I
 
-    return int(math.ceil((TABLE_I.nominal_duration_s() + 10.0) * RATE_HZ))
+    return int(math.ceil((TABLE_I.nominal_duration_s() + 10.0) * TABLE_I.rate_hz))
 
 
 def shard_dir(out: Path) -> Path:
@@ -166,8 +172,10 @@ def shard_files(sdir: Path, digest: str, n: int, size: int) -> dict[int, Path]:
     return found
 
 
-def field_shape(f: Field, n: int, samples: int, n_taxels: int = N_TAXELS) -> tuple[int, ...]:
-    """Shape of field ``f`` for ``n`` rolls padded to ``samples``."""
+def field_shape(f: Field, n: int, samples: int, n_taxels: int | None = None) -> tuple[int, ...]:
+    """Shape of field ``f`` for ``n`` rolls padded to ``samples`` (``n_taxels`` default: the
+    dataset sensor's, :func:`taxel_params`)."""
+    n_taxels = n_taxels or taxel_params().n_taxels
     return (n, *(samples if d == "S" else n_taxels if d == "C" else d for d in f.shape))
 
 
@@ -181,6 +189,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
     (its size grows with them, not with the number of rolls requested)."""
     from common import __version__
     from common.files import write_hdf5_atomically
+    from twin.io import OBJECT_POSE_FRAME
     from twin.procedure import TABLE_I
     from twin.taxels import unit
 
@@ -198,13 +207,14 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
         f.attrs["config"] = json.dumps(cfg.to_dict(), sort_keys=True)
         f.attrs["n_rolls"] = n
         f.attrs["samples"] = samples
-        f.attrs["rate_hz"] = RATE_HZ
+        f.attrs["rate_hz"] = TABLE_I.rate_hz
         f.attrs["shard_size"] = shard_size
         f.attrs["n_shards"] = n_shards(n, shard_size)
         f.attrs["shards"] = rel
         f.attrs["finished_shards"] = len(spans)
         f.attrs["complete"] = complete
-        f.attrs["used_channels"] = np.arange(1, 11)
+        f.attrs["used_channels"] = np.asarray(taxel_params().used_channels)
+        f.attrs["object_pose_frame"] = OBJECT_POSE_FRAME
         f.attrs["phase_names"] = json.dumps([p.name for p in TABLE_I.phases])
         f.attrs["doc"] = __doc__
         for fld in ROLL_FIELDS:

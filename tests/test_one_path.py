@@ -24,6 +24,12 @@ def test_etroll_roll_equals_the_same_index_of_etroll_augment(tmp_path, capsys):
                  str(roll_file)]) == 0
     capsys.readouterr()
     d = load(ds, fields=("raw", "length", "label"))
+    import h5py
+
+    from twin.io import OBJECT_POSE_FRAME
+
+    with h5py.File(ds) as f, h5py.File(roll_file) as g:
+        assert f.attrs["object_pose_frame"] == g.attrs["object_pose_frame"] == OBJECT_POSE_FRAME
     assert d["label_names"][int(d["label"][4])] == "hexagon"
     n = int(d["length"][4])
     r = read_roll_file(roll_file)
@@ -59,3 +65,17 @@ def test_frames_do_not_change_the_roll():
     np.testing.assert_allclose(plain.palm_width_m, 0.07, atol=2e-4)
     frames = roll_frames(cfg, [0.0, 100.0], width=64, height=48)
     assert [round(t) for t, _ in frames][0] == 0 and frames[1][0] > 20
+
+
+def test_dataset_layout_follows_the_sensor_not_a_constant():
+    """The taxel count, used channels and rate of a dataset come from the sensor it is sensed
+    with (urdf.spec through twin.taxels.unit), and the pose frame is said."""
+    from augment.dataset import ROLL_FIELDS, field_shape, taxel_params
+
+    p = taxel_params()
+    raw = next(f for f in ROLL_FIELDS if f.name == "raw")
+    assert field_shape(raw, 2, 100) == (2, 100, p.n_taxels)
+    assert field_shape(raw, 2, 100, n_taxels=16) == (2, 100, 16)
+    from twin.sensor import BarometerParams
+
+    assert BarometerParams.strip(16, 6e-3).used_channels == tuple(range(1, 15))
