@@ -1,0 +1,907 @@
+"""The taxel stream: the sensing finger's barometers over a serial line, read in the background.
+
+Line format (also in docs/taxel_stream.md)
+------------------------------------------
+One ASCII line per sample, terminated by ``\\n`` (``\\r\\n`` accepted), comma-separated, no
+spaces::
+
+    <device_time_us>,<p_0>,<p_1>,...,<p_{N-1}>
+    123456789,103325.12,103330.40,...
+
+* ``device_time_us``: the device's clock when it sampled, in microseconds, a non-negative
+  decimal integer below 2**32. It is monotonic and wraps at 2**32 us (4294.967296 s, ~71.6
+  min: a 32-bit microsecond counter such as Arduino's ``micros()``); the reader unwraps it.
+* ``p_i``: the raw absolute pressure of taxel i in Pa (what the chip reports, baseline
+  included), a non-negative finite decimal number (``103325.12``, ``103325``, ``1.0e5``). N is
+  fixed for a stream (12 by default: the E-TRoll finger, ``urdf.spec`` ``TaxelLayout``).
+* A line starting with ``#`` is a comment (a device may print a banner); an empty line is
+  ignored too. Neither is a sample nor an error.
+* Anything else is *malformed*: counted by kind and skipped, never an exception. Kinds:
+  ``fields`` (wrong field count), ``time`` (time not a non-negative integer below 2**32),
+  ``number`` (a pressure that is not a decimal number), ``nonfinite`` (NaN, inf, overflow),
+  ``negative`` (a pressure below 0), ``encoding`` (not ASCII), ``too_long`` (more than
+  :data:`MAX_LINE_BYTES` bytes before the newline: discarded up to the next newline), ``parse``
+  (a custom parse hook's ``ValueError``), ``shape`` (a hook's sample of the wrong size).
+
+The writer side is :func:`format_sample` (two decimals: the BMP280's quantum is 0.16 Pa, so
+rounding to 0.01 Pa moves a reading by at most 0.005 Pa, 3 % of a quantum and 0.1 % of the
+~5 Pa noise: lossless enough). Other formats plug in through ``parse``, a callable
+``bytes -> TaxelSample | None`` (``None``: not a sample, e.g. a comment; ``ValueError``:
+malformed) that returns the device's time as on the wire (the reader unwraps it, see
+``wrap_s``) and any ``arrival_time_s`` (the reader stamps it).
+
+Parts
+-----
+* :class:`TaxelSample`: one sample, SI (s, Pa).
+* :class:`TaxelStreamReader`: opens the port with pyserial, splits, stamps (``time.monotonic()``
+  when the line was complete), parses and validates in a thread that waits in ``select`` (no
+  busy loop); keeps the latest sample, a bounded queue since the last :meth:`drain
+  <TaxelStreamReader.drain>` (drop-oldest, counted) and counters (:meth:`stats
+  <TaxelStreamReader.stats>`). A lost port (unplugged: the read fails, or EOF/EIO on a pty)
+  stops the thread and makes the next ``latest``/``drain``/``wait_for_first`` raise
+  :class:`TaxelStreamLost` naming the port.
+* :class:`EmulatedTaxelPort`: a device on a pseudo-terminal for tests and the emulated E-TRoll.
+* :class:`StreamRecorder` and :func:`replay_stream`: a recorded stream is the same format with
+  the arrival time first (``arrival_s,device_us,p_0,...``).
+"""
+
+from __future__ import annotations
+
+import collections
+import errno
+import math
+import os
+import re
+import select
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import serial
+
+from common.files import check_output
+from urdf.spec import DEFAULT_GRIPPER
+
+try:
+    import termios
+
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (OSError, serial.SerialException,
+                                                     termios.error, ValueError, TypeError)
+except ImportError:  # pragma: no cover - Windows
+    _PORT_ERRORS = (OSError, serial.SerialException, ValueError, TypeError)
+
+# --- constants -----------------------------------------------------------------------------------
+
+#: Taxels per sample by default (urdf.spec TaxelLayout: paper II-A, two strips of six).
+DEFAULT_N_TAXELS: int = DEFAULT_GRIPPER.taxels.n_taxels
+#: The device's nominal sample rate, Hz (paper III-C, urdf.spec). Only documentation and the
+#: emulator's default: the reader estimates the period from the stream itself.
+NOMINAL_RATE_HZ: float = DEFAULT_GRIPPER.taxels.sample_rate_hz
+#: Default baud rate, bit/s (assumption: the usual Arduino-class USB serial setting; 12 taxels
+#: at 45 Hz are ~150 B x 45 = 6.8 kB/s, well inside 115200 baud = 11.5 kB/s).
+DEFAULT_BAUD: int = 115200
+#: The device clock wraps at 2**32 us (a 32-bit microsecond counter), as a count of us.
+DEVICE_TIME_WRAP_US: int = 2**32
+#: The same wrap in seconds (4294.967296 s).
+DEVICE_TIME_WRAP_S: float = DEVICE_TIME_WRAP_US / 1_000_000
+#: Longest line accepted, bytes, newline excluded (assumption: a 12-taxel line is ~140 bytes;
+#: 4 KiB leaves room for ~300 taxels and bounds the memory a newline-less flood can take).
+MAX_LINE_BYTES: int = 4096
+#: Decimals of a pressure written by :func:`format_sample`, Pa (0.01 Pa against the BMP280's
+#: 0.16 Pa quantum, twin.sensor BarometerParams.quantum_pa, datasheet).
+PRESSURE_DECIMALS: int = 2
+#: Default capacity of the queue of undrained samples (assumption: one minute at 45 Hz).
+DEFAULT_QUEUE_SAMPLES: int = 2700
+#: A device-time step larger than this many estimated periods is a gap (the brief's 1.5: one
+#: missing sample at a steady rate makes a 2-period step; jitter of half a period is not a gap).
+GAP_FACTOR: float = 1.5
+#: Device-time steps kept for the period estimate (their median), count (~1.4 s at 45 Hz).
+PERIOD_WINDOW: int = 64
+#: Steps needed before the period is estimated and gaps are detected, count (assumption).
+MIN_STEPS_FOR_PERIOD: int = 8
+#: Samples kept for the arrival-jitter figure, count (~5.7 s at 45 Hz).
+JITTER_WINDOW: int = 256
+#: Longest wait of the reader thread in one select call, s (it is woken at once by data or by
+#: stop(); this only bounds how long a missed wake-up could go unnoticed).
+SELECT_TIMEOUT_S: float = 0.5
+#: Bytes asked of pyserial per read (one read takes everything waiting, up to this).
+READ_CHUNK_BYTES: int = 65536
+#: How long stop() waits for the reader thread, s.
+JOIN_TIMEOUT_S: float = 5.0
+
+_TIME_RE = re.compile(rb"[0-9]{1,10}")
+_NUMBER_RE = re.compile(rb"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_NONFINITE = {b"nan", b"+nan", b"-nan", b"inf", b"+inf", b"-inf", b"infinity", b"+infinity",
+              b"-infinity"}
+#: Recording header (first line of a file written by StreamRecorder).
+RECORDING_MAGIC = "# etroll taxel stream recording v1"
+
+
+# --- errors --------------------------------------------------------------------------------------
+
+
+class TaxelStreamError(RuntimeError):
+    """Base of the taxel stream's errors (port cannot be opened, nothing valid in time, ...)."""
+
+
+class TaxelStreamLost(TaxelStreamError):
+    """The port went away (device unplugged, pty closed). ``port`` names it, ``cause`` says
+    what the read reported, ``pending`` holds the samples that had not been drained yet."""
+
+    def __init__(self, port: str, cause: str, pending: list[TaxelSample] | None = None) -> None:
+        self.port = port
+        self.cause = cause
+        self.pending = list(pending or [])
+        super().__init__(f"taxel stream on {port} lost: {cause}")
+
+
+class MalformedLine(ValueError):
+    """A line that is not a sample; ``kind`` is one of the kinds in the module docstring."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        self.kind = kind
+        super().__init__(message)
+
+
+# --- the sample ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class TaxelSample:
+    """One sample. ``device_time_s``: the device's clock, unwrapped, s. ``arrival_time_s``:
+    ``time.monotonic()`` when the line was complete on the host, s (``nan`` from a parser,
+    before the reader stamps it). ``pressures_pa``: raw absolute pressures (n,), Pa, a
+    read-only float64 copy."""
+
+    device_time_s: float
+    arrival_time_s: float
+    pressures_pa: np.ndarray
+
+    def __post_init__(self) -> None:
+        p = np.array(self.pressures_pa, dtype=np.float64)
+        if p.ndim != 1:
+            raise ValueError(f"TaxelSample.pressures_pa must be 1-D (n,), got shape {p.shape}")
+        p.setflags(write=False)
+        object.__setattr__(self, "pressures_pa", p)
+        object.__setattr__(self, "device_time_s", float(self.device_time_s))
+        object.__setattr__(self, "arrival_time_s", float(self.arrival_time_s))
+
+    @property
+    def n_taxels(self) -> int:
+        return int(self.pressures_pa.shape[0])
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, TaxelSample):
+            return NotImplemented
+        return (self.device_time_s == other.device_time_s
+                and (self.arrival_time_s == other.arrival_time_s
+                     or (math.isnan(self.arrival_time_s) and math.isnan(other.arrival_time_s)))
+                and np.array_equal(self.pressures_pa, other.pressures_pa))
+
+    __hash__ = None  # type: ignore[assignment]  # holds an array
+
+
+def _stamped(s: TaxelSample, device_time_s: float, arrival_time_s: float) -> TaxelSample:
+    """``s`` with new times, without copying the (read-only) array again."""
+    out = object.__new__(TaxelSample)
+    object.__setattr__(out, "device_time_s", float(device_time_s))
+    object.__setattr__(out, "arrival_time_s", float(arrival_time_s))
+    object.__setattr__(out, "pressures_pa", s.pressures_pa)
+    return out
+
+
+# --- the line format -----------------------------------------------------------------------------
+
+
+def _parse_pressures(fields: list[bytes], first: int = 0) -> np.ndarray:
+    """Pressures (n,) Pa from decimal fields; ``first`` is the 0-based field number of
+    ``fields[0]`` in the line, for the message. Raises :class:`MalformedLine`."""
+    out = np.empty(len(fields))
+    for i, f in enumerate(fields):
+        if not _NUMBER_RE.fullmatch(f):
+            kind = "nonfinite" if f.lower() in _NONFINITE else "number"
+            raise MalformedLine(kind, f"field {first + i}: {f[:20]!r} is not a finite decimal "
+                                      "number")
+        v = float(f)
+        if not math.isfinite(v):
+            raise MalformedLine("nonfinite", f"field {first + i}: {f[:20]!r} overflows")
+        if v < 0:
+            raise MalformedLine("negative", f"field {first + i}: pressure {v} Pa is negative")
+        out[i] = v
+    return out
+
+
+def _split(line: bytes, n_fields: int, what: str) -> list[bytes]:
+    if not line.isascii():
+        raise MalformedLine("encoding", "line is not ASCII")
+    fields = line.split(b",")
+    if len(fields) != n_fields:
+        raise MalformedLine("fields", f"{len(fields)} fields, expected {n_fields} ({what})")
+    return fields
+
+
+def parse_line(line: bytes, n_taxels: int = DEFAULT_N_TAXELS) -> TaxelSample | None:
+    """The default parser: one line of the documented format (without its ``\\n``; a trailing
+    ``\\r`` is allowed) to a sample whose ``device_time_s`` is the wire's time (wrapped) and
+    ``arrival_time_s`` nan. ``None`` for a comment (``#``) or an empty line.
+    Raises :class:`MalformedLine` (a ``ValueError``) for anything else."""
+    if line.endswith(b"\r"):
+        line = line[:-1]
+    if not line or line.startswith(b"#"):
+        return None
+    fields = _split(line, n_taxels + 1, f"device time and {n_taxels} pressures")
+    t = fields[0]
+    if not _TIME_RE.fullmatch(t) or int(t) >= DEVICE_TIME_WRAP_US:
+        raise MalformedLine("time", f"device time {t[:20]!r} is not an integer in "
+                                    f"[0, 2**32) us")
+    return TaxelSample(int(t) / 1_000_000, math.nan, _parse_pressures(fields[1:], 1))
+
+
+def format_sample(device_time_us: int, pressures_pa: Iterable[float] | np.ndarray) -> bytes:
+    """One line of the documented format, ``\\n`` included: the writer side (an emulated or real
+    E-TRoll). ``device_time_us`` is the device's microsecond clock, a non-negative integer,
+    written modulo 2**32 (the 32-bit counter wraps). Pressures in Pa, finite and >= 0, written
+    with :data:`PRESSURE_DECIMALS` decimals (0.01 Pa against the chip's 0.16 Pa quantum: the
+    rounding moves a reading by at most 0.005 Pa). Raises ValueError."""
+    if isinstance(device_time_us, bool) or not isinstance(device_time_us, int | np.integer):
+        raise ValueError(f"device_time_us must be an integer, got {device_time_us!r}")
+    if device_time_us < 0:
+        raise ValueError(f"device_time_us must be >= 0, got {device_time_us}")
+    p = np.asarray(pressures_pa, dtype=float)
+    if p.ndim != 1 or p.size == 0:
+        raise ValueError(f"pressures_pa must be a non-empty 1-D array, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("pressures_pa must be finite")
+    if np.any(p < 0):
+        raise ValueError(f"pressures_pa must be >= 0 Pa, got min {p.min()}")
+    t = int(device_time_us) % DEVICE_TIME_WRAP_US
+    body = ",".join(f"{v:.{PRESSURE_DECIMALS}f}" for v in p.tolist())
+    return f"{t},{body}\n".encode("ascii")
+
+
+# --- the reader ----------------------------------------------------------------------------------
+
+Parser = Callable[[bytes], "TaxelSample | None"]
+
+
+def _open_serial(port: str, baud: int) -> Any:
+    """pyserial on ``port``, non-blocking reads. pyserial already ignores the EINVAL/ENOTTY of the
+    modem-line ioctls (DTR/RTS) on a pseudo-terminal; if another errno of those ioctls still
+    fails the open, it is retried once without touching the modem lines."""
+    try:
+        return serial.Serial(port, baud, timeout=0)
+    except serial.SerialException as exc:
+        first = exc
+        if not os.path.exists(port) or getattr(exc, "errno", None) == errno.ENOENT:
+            raise TaxelStreamError(f"cannot open taxel stream port {port}: {exc}") from exc
+    except (OSError, ValueError) as exc:
+        raise TaxelStreamError(f"cannot open taxel stream port {port}: {exc}") from exc
+    try:  # no DTR/RTS ioctl: dsrdtr/rtscts mark the lines as driven by the hardware
+        ser = serial.Serial(None, baud, timeout=0, dsrdtr=True)
+        ser.port = port
+        ser.open()
+        return ser
+    except (OSError, serial.SerialException, ValueError):
+        raise TaxelStreamError(f"cannot open taxel stream port {port}: {first}") from first
+
+
+class TaxelStreamReader:
+    """Reads a taxel stream in a background thread. Thread-safe.
+
+    ``port``: serial device (``/dev/ttyACM0``, a pty's ``/dev/pts/N``). ``baud``: bit/s.
+    ``n_taxels``: pressures per sample, fixed for the stream. ``parse``: the line parser
+    (default :func:`parse_line` for ``n_taxels``). ``queue_size``: undrained samples kept
+    (drop-oldest beyond, counted as ``dropped``). ``wrap_s``: the device clock's wrap, s
+    (2**32 us; ``None``: a clock that does not wrap).
+
+    The device time is unwrapped by the shortest way round: a step back of less than half the
+    wrap (~35.8 min) is counted as ``backwards`` (a device reset) and kept; so a silence longer
+    than half the wrap is ambiguous. The period is the median of the last :data:`PERIOD_WINDOW`
+    device-time steps; a step above :data:`GAP_FACTOR` periods is a gap (``gaps``, and
+    ``missed``, the samples it is estimated to have lost), detected once
+    :data:`MIN_STEPS_FOR_PERIOD` steps are known.
+    """
+
+    def __init__(self, port: str, baud: int = DEFAULT_BAUD, n_taxels: int = DEFAULT_N_TAXELS,
+                 parse: Parser | None = None, *, queue_size: int = DEFAULT_QUEUE_SAMPLES,
+                 wrap_s: float | None = DEVICE_TIME_WRAP_S) -> None:
+        if isinstance(n_taxels, bool) or not isinstance(n_taxels, int) or n_taxels < 1:
+            raise ValueError(f"n_taxels must be an integer >= 1, got {n_taxels!r}")
+        if isinstance(queue_size, bool) or not isinstance(queue_size, int) or queue_size < 1:
+            raise ValueError(f"queue_size must be an integer >= 1, got {queue_size!r}")
+        if not isinstance(baud, int) or baud <= 0:
+            raise ValueError(f"baud must be a positive integer, got {baud!r}")
+        if wrap_s is not None and not (math.isfinite(wrap_s) and wrap_s > 0):
+            raise ValueError(f"wrap_s must be a positive finite number of seconds or None, "
+                             f"got {wrap_s!r}")
+        if parse is not None and not callable(parse):
+            raise ValueError(f"parse must be callable bytes -> TaxelSample | None, got {parse!r}")
+        self.port = str(port)
+        self.baud = baud
+        self.n_taxels = n_taxels
+        self.queue_size = queue_size
+        self.wrap_s = wrap_s
+        self._parse: Parser = parse if parse is not None else (
+            lambda line: parse_line(line, n_taxels))
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._serial: Any = None
+        self._port_lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._wake_r: int | None = None
+        self._wake_w: int | None = None
+        self._started = False
+        # state, under the lock
+        self._latest: TaxelSample | None = None
+        self._queue: collections.deque[TaxelSample] = collections.deque()
+        self._counts = dict.fromkeys(("bytes", "lines", "samples", "ignored", "malformed",
+                                      "dropped", "gaps", "missed", "backwards"), 0)
+        self._malformed_kinds: collections.Counter[str] = collections.Counter()
+        self._last_error: str | None = None
+        self._lost: str | None = None
+        self._failure: BaseException | None = None
+        # owned by the thread (read under the lock by stats)
+        self._last_raw: float | None = None
+        self._last_dev: float | None = None
+        self._wraps = 0
+        self._steps: collections.deque[float] = collections.deque(maxlen=PERIOD_WINDOW)
+        self._jitter: collections.deque[tuple[float, float]] = collections.deque(
+            maxlen=JITTER_WINDOW)
+
+    # --- life cycle -------------------------------------------------------------------------------
+
+    def start(self) -> TaxelStreamReader:
+        """Open the port (input flushed by pyserial) and start the thread. A reader runs once:
+        after ``stop()`` or a loss, make a new one. Raises TaxelStreamError."""
+        if self._started:
+            raise TaxelStreamError(f"taxel stream reader on {self.port} already started "
+                                   "(a reader runs once: make a new one)")
+        self._started = True
+        self._serial = _open_serial(self.port, self.baud)
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._thread = threading.Thread(target=self._run, name=f"TaxelStreamReader({self.port})",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread and close the port (idempotent). Samples already received stay
+        available to ``latest()`` and ``drain()``."""
+        self._stop.set()
+        if self._wake_w is not None:
+            try:
+                os.write(self._wake_w, b"x")
+            except OSError:
+                pass
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=JOIN_TIMEOUT_S)
+            if self._thread.is_alive():  # pragma: no cover - a hung parse hook
+                raise TaxelStreamError(f"taxel stream reader on {self.port} did not stop "
+                                       f"within {JOIN_TIMEOUT_S} s")
+        self._close_port()
+        for name in ("_wake_r", "_wake_w"):
+            fd = getattr(self, name)
+            if fd is not None:
+                setattr(self, name, None)
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        with self._cond:
+            self._cond.notify_all()
+
+    def __enter__(self) -> TaxelStreamReader:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def lost(self) -> bool:
+        """Whether the port went away (the thread has stopped)."""
+        with self._lock:
+            return self._lost is not None
+
+    # --- consumer API -----------------------------------------------------------------------------
+
+    def latest(self) -> TaxelSample | None:
+        """The newest valid sample, or None before the first. Raises TaxelStreamLost."""
+        with self._lock:
+            self._raise_if_dead()
+            return self._latest
+
+    def drain(self) -> list[TaxelSample]:
+        """Every sample since the last drain, oldest first (at most ``queue_size``: the oldest
+        are dropped beyond, see ``stats()['dropped']``). Raises TaxelStreamLost, whose
+        ``pending`` holds the undrained samples."""
+        with self._lock:
+            self._raise_if_dead()
+            out = list(self._queue)
+            self._queue.clear()
+            return out
+
+    def wait_for_first(self, timeout_s: float) -> TaxelSample:
+        """Wait until a valid sample has arrived (at once if one already has) and return the
+        newest. Raises TaxelStreamError if none arrives within ``timeout_s`` s (the message says
+        what did arrive), TaxelStreamLost if the port goes away."""
+        if not (isinstance(timeout_s, int | float) and timeout_s >= 0):
+            raise ValueError(f"timeout_s must be a number >= 0, got {timeout_s!r}")
+        if not self._started:
+            raise TaxelStreamError(f"taxel stream reader on {self.port} not started")
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                self._raise_if_dead()
+                if self._latest is not None:
+                    return self._latest
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    break
+                self._cond.wait(left)
+            c = self._counts
+            why = f"; last malformed line: {self._last_error}" if self._last_error else ""
+            state = "the reader was stopped" if self._stop.is_set() else f"within {timeout_s} s"
+            raise TaxelStreamError(
+                f"no valid taxel sample on {self.port} {state} ({c['bytes']} bytes, "
+                f"{c['lines']} lines: {c['malformed']} malformed, {c['ignored']} comments or "
+                f"empty; expected 'device_us,p0..p{self.n_taxels - 1}' at {self.baud} "
+                f"baud){why}")
+
+    def stats(self) -> dict[str, Any]:
+        """Counters and timing, a snapshot (never raises):
+
+        ``bytes``, ``lines`` (complete or discarded lines: ``samples + ignored + malformed``),
+        ``samples``, ``ignored`` (comments, empty lines), ``malformed`` and ``malformed_kinds``
+        (by kind), ``dropped`` (queue overflow), ``gaps``, ``missed`` (samples estimated lost in
+        the gaps), ``backwards`` (device time stepped back), ``queued``, ``lost`` (bool),
+        ``lost_cause``, ``last_error`` (the last malformed line's reason), ``period_s`` and
+        ``rate_hz`` (from the device time, None before enough samples), ``arrival_jitter_s``
+        (sd of the arrival time about a straight-line fit on the device time over the last
+        :data:`JITTER_WINDOW` samples: host latency variation with any clock-rate mismatch
+        removed), ``arrival_spread_s`` (max - min of those residuals), ``jitter_samples``."""
+        with self._lock:
+            out: dict[str, Any] = dict(self._counts)
+            out["malformed_kinds"] = dict(self._malformed_kinds)
+            out["queued"] = len(self._queue)
+            out["lost"] = self._lost is not None
+            out["lost_cause"] = self._lost
+            out["last_error"] = self._last_error
+            out["port"] = self.port
+            period = self._period()
+            pairs = np.array(self._jitter, dtype=float).reshape(-1, 2)
+        out["period_s"] = period
+        out["rate_hz"] = 1.0 / period if period else None
+        out["jitter_samples"] = int(pairs.shape[0])
+        out["arrival_jitter_s"] = None
+        out["arrival_spread_s"] = None
+        if pairs.shape[0] >= 3 and np.ptp(pairs[:, 0]) > 0:
+            dev = pairs[:, 0] - pairs[0, 0]
+            arr = pairs[:, 1] - pairs[0, 1]
+            coef = np.polyfit(dev, arr, 1)
+            resid = arr - np.polyval(coef, dev)
+            out["arrival_jitter_s"] = float(np.std(resid))
+            out["arrival_spread_s"] = float(np.ptp(resid))
+        return out
+
+    # --- internals --------------------------------------------------------------------------------
+
+    def _raise_if_dead(self) -> None:
+        """Under the lock."""
+        if self._failure is not None:
+            raise TaxelStreamError(f"taxel stream reader on {self.port} stopped: the parse hook "
+                                   f"raised {type(self._failure).__name__}: {self._failure}"
+                                   ) from self._failure
+        if self._lost is not None:
+            pending = list(self._queue)
+            self._queue.clear()
+            raise TaxelStreamLost(self.port, self._lost, pending)
+
+    def _period(self) -> float | None:
+        """Under the lock."""
+        if len(self._steps) < MIN_STEPS_FOR_PERIOD:
+            return None
+        p = float(np.median(np.fromiter(self._steps, dtype=float)))
+        return p if p > 0 else None
+
+    def _close_port(self) -> None:
+        with self._port_lock:
+            ser, self._serial = self._serial, None
+        if ser is not None:
+            try:
+                ser.close()
+            except _PORT_ERRORS:
+                pass
+
+    def _run(self) -> None:
+        ser = self._serial
+        buf = bytearray()
+        discarding = False
+        try:
+            fd = ser.fileno()
+            while not self._stop.is_set():
+                try:
+                    ready, _, _ = select.select([fd, self._wake_r], [], [], SELECT_TIMEOUT_S)
+                    if self._stop.is_set():
+                        return
+                    if fd not in ready:
+                        continue
+                    chunk = ser.read(READ_CHUNK_BYTES)
+                except _PORT_ERRORS as exc:
+                    if not self._stop.is_set():
+                        self._set_lost(f"{type(exc).__name__}: {exc}")
+                    return
+                now = time.monotonic()
+                if not chunk:  # pyserial raises on EOF already; kept for other ports
+                    self._set_lost("end of file (device disconnected)")
+                    return
+                with self._lock:
+                    self._counts["bytes"] += len(chunk)
+                buf += chunk
+                start = 0
+                while True:
+                    i = buf.find(b"\n", start)
+                    if i < 0:
+                        break
+                    line = bytes(buf[start:i])
+                    start = i + 1
+                    if discarding:  # the end of an over-long line: already counted
+                        discarding = False
+                        continue
+                    self._handle(line, now)
+                del buf[:start]
+                if len(buf) > MAX_LINE_BYTES and not discarding:
+                    self._malformed("too_long", f"line longer than {MAX_LINE_BYTES} bytes "
+                                                "without a newline (discarded)")
+                    discarding = True
+                if discarding:
+                    buf.clear()
+        except BaseException as exc:  # a parse hook's bug: surfaced by the next call
+            with self._cond:
+                self._failure = exc
+                self._cond.notify_all()
+        finally:
+            self._close_port()
+
+    def _set_lost(self, cause: str) -> None:
+        with self._cond:
+            self._lost = cause
+            self._cond.notify_all()
+
+    def _malformed(self, kind: str, message: str) -> None:
+        with self._lock:
+            self._counts["lines"] += 1
+            self._counts["malformed"] += 1
+            self._malformed_kinds[kind] += 1
+            self._last_error = f"{kind}: {message}"
+
+    def _handle(self, line: bytes, now: float) -> None:
+        if len(line) > MAX_LINE_BYTES:
+            self._malformed("too_long", f"line of {len(line)} bytes, longer than "
+                                        f"{MAX_LINE_BYTES}")
+            return
+        try:
+            s = self._parse(line)
+        except MalformedLine as exc:
+            self._malformed(exc.kind, str(exc))
+            return
+        except ValueError as exc:  # UnicodeDecodeError included
+            self._malformed("parse", f"{type(exc).__name__}: {exc}")
+            return
+        if s is None:
+            with self._lock:
+                self._counts["lines"] += 1
+                self._counts["ignored"] += 1
+            return
+        if not isinstance(s, TaxelSample):
+            raise TypeError(f"parse hook returned {type(s).__name__}, expected TaxelSample "
+                            "or None")
+        p = s.pressures_pa
+        if p.shape != (self.n_taxels,):
+            self._malformed("shape", f"{p.shape[0]} pressures, expected {self.n_taxels}")
+            return
+        if not np.all(np.isfinite(p)):
+            self._malformed("nonfinite", "a pressure is not finite")
+            return
+        if np.any(p < 0):
+            self._malformed("negative", "a pressure is negative")
+            return
+        raw = s.device_time_s
+        if not (math.isfinite(raw) and raw >= 0):
+            self._malformed("time", f"device time {raw} s is not finite and >= 0")
+            return
+        dev, step, backwards = self._unwrap(raw)
+        sample = _stamped(s, dev, now)
+        with self._cond:
+            c = self._counts
+            c["lines"] += 1
+            c["samples"] += 1
+            if backwards:
+                c["backwards"] += 1
+                self._jitter.clear()
+            elif step is not None:
+                period = self._period()
+                if period is not None and step > GAP_FACTOR * period:
+                    c["gaps"] += 1
+                    c["missed"] += max(1, round(step / period) - 1)
+                self._steps.append(step)
+            self._jitter.append((dev, now))
+            if len(self._queue) >= self.queue_size:
+                self._queue.popleft()
+                c["dropped"] += 1
+            self._queue.append(sample)
+            first = self._latest is None
+            self._latest = sample
+            if first:
+                self._cond.notify_all()
+
+    def _unwrap(self, raw: float) -> tuple[float, float | None, bool]:
+        """(unwrapped device time s, forward step s or None, stepped back?). The unwrapped time
+        is ``raw + k * wrap_s`` with an integer wrap count k (no accumulated rounding)."""
+        last_raw, last_dev = self._last_raw, self._last_dev
+        self._last_raw = raw
+        w = self.wrap_s
+        if w is not None and last_raw is not None:
+            if raw < last_raw - w / 2:
+                self._wraps += 1
+            elif raw > last_raw + w / 2:
+                self._wraps -= 1
+        dev = raw + self._wraps * w if w is not None and self._wraps else raw
+        self._last_dev = dev
+        if last_dev is None:
+            return dev, None, False
+        d = dev - last_dev
+        if d < 0:
+            return dev, None, True
+        return dev, d, False
+
+
+# --- the emulated device -------------------------------------------------------------------------
+
+
+class EmulatedTaxelPort:
+    """A taxel device on a pseudo-terminal: give :attr:`port` (``/dev/pts/N``) to a reader.
+
+    The emulator keeps its own slave descriptor open, so writing to the master never fails with
+    EIO while no client has the port open (lines then wait in the pty buffer, ~18 KiB on Linux,
+    and are flushed by the client's open). Writes never block: a line that does not fit is
+    dropped (``dropped``); a line cut short by a full buffer is counted (``truncated``) and the
+    next line starts with a newline so that the client resyncs. Thread-safe. Context manager.
+    """
+
+    def __init__(self) -> None:
+        master, slave = os.openpty()
+        try:
+            tty.setraw(slave)
+            os.set_blocking(master, False)
+            self.port: str = os.ttyname(slave)
+        except BaseException:
+            os.close(master)
+            os.close(slave)
+            raise
+        self._master: int | None = master
+        self._slave: int | None = slave
+        self._lock = threading.Lock()
+        self._cut = False
+        self.vanished = False
+        self.written = 0
+        self.dropped = 0
+        self.truncated = 0
+        self.garbage_bytes = 0
+
+    @property
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return {"written": self.written, "dropped": self.dropped,
+                    "truncated": self.truncated, "garbage_bytes": self.garbage_bytes}
+
+    def write_sample(self, device_time_us: int, pressures_pa: Iterable[float] | np.ndarray
+                     ) -> bool:
+        """Write one sample line (:func:`format_sample`; the time wraps at 2**32 us). False if it
+        was dropped (buffer full, or the port vanished). Raises ValueError for a bad sample."""
+        return self.write_line(format_sample(device_time_us, pressures_pa))
+
+    def write_line(self, line: bytes | str) -> bool:
+        """Write one line as given, a ``\\n`` added if it lacks one (fault injection: malformed
+        lines). False if dropped."""
+        data = line.encode("ascii") if isinstance(line, str) else bytes(line)
+        if not data.endswith(b"\n"):
+            data += b"\n"
+        with self._lock:
+            if self._cut:
+                data = b"\n" + data
+            n = self._write(data)
+            if n == len(data):
+                self._cut = False
+                self.written += 1
+                return True
+            if n == 0:
+                self.dropped += 1
+            else:
+                self.truncated += 1
+                self._cut = True
+            return False
+
+    def write_raw(self, data: bytes) -> int:
+        """Write bytes as they are (no newline added); the number written (a full buffer cuts)."""
+        with self._lock:
+            return self._write(bytes(data))
+
+    def write_garbage(self, rng: np.random.Generator, n_bytes: int = 64,
+                      n_taxels: int = DEFAULT_N_TAXELS) -> bytes:
+        """Fault injection: ``n_bytes`` random bytes from ``rng`` (any value, newlines included),
+        then a valid line cut after its first comma and before its end, without a newline.
+        The device's next line completes that truncated one into a malformed line (too many
+        fields), so a reader loses that one line and resyncs at its newline. Returns the bytes
+        as written (a full buffer may cut them)."""
+        if n_bytes < 0:
+            raise ValueError(f"n_bytes must be >= 0, got {n_bytes}")
+        noise = rng.integers(0, 256, int(n_bytes), dtype=np.uint8).tobytes()
+        line = format_sample(int(rng.integers(0, DEVICE_TIME_WRAP_US)),
+                             rng.uniform(9.0e4, 1.1e5, n_taxels))
+        comma = line.index(b",")
+        cut = int(rng.integers(comma + 1, len(line) - 1))
+        data = noise + line[:cut]
+        with self._lock:
+            n = self._write(data)
+            self.garbage_bytes += n
+            return data[:n]
+
+    def vanish(self) -> None:
+        """The device goes away: close the master (and the emulator's slave descriptor); a
+        client's next read sees the end of the port."""
+        with self._lock:
+            self.vanished = True
+            self._close_fds()
+
+    def close(self) -> None:
+        """Close the pty (idempotent)."""
+        with self._lock:
+            self._close_fds()
+
+    def __enter__(self) -> EmulatedTaxelPort:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _close_fds(self) -> None:
+        for name in ("_master", "_slave"):
+            fd = getattr(self, name)
+            if fd is not None:
+                setattr(self, name, None)
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+
+    def _write(self, data: bytes) -> int:
+        """Under the lock: write what fits now, never wait; bytes written."""
+        if self._master is None:
+            return 0
+        view = memoryview(data)
+        done = 0
+        while done < len(data):
+            try:
+                n = os.write(self._master, view[done:])
+            except BlockingIOError:
+                break
+            except OSError:  # the pty is gone
+                break
+            if n <= 0:
+                break
+            done += n
+        return done
+
+
+# --- record and replay ---------------------------------------------------------------------------
+
+
+class StreamRecorder:
+    """Writes samples to a recording as they are drained: ``rec.write(reader.drain())``.
+
+    A recording is a text file: a header comment, then one line per sample,
+    ``arrival_s,device_us,p_0,...,p_{n-1}``: the arrival time (``time.monotonic()``, s, shortest
+    round-trip repr), the *unwrapped* device time in integer us (may exceed 2**32), the
+    pressures in Pa (shortest round-trip repr: exact). Written incrementally and flushed at each
+    ``write`` (not atomically: a crash keeps what was recorded). The path is checked first
+    (common.files: a regular file or new, never a device). Context manager."""
+
+    def __init__(self, path: str | os.PathLike[str], n_taxels: int | None = None) -> None:
+        self.path = check_output(path)
+        self.n_taxels = n_taxels
+        self.count = 0
+        self._lock = threading.Lock()
+        self._f: IO[str] | None = open(self.path, "w", encoding="ascii", newline="\n")
+        self._header = False
+
+    def write(self, samples: Iterable[TaxelSample]) -> int:
+        """Append ``samples``; the number written. ValueError for a sample of another size than
+        the recording's first."""
+        lines = []
+        with self._lock:
+            if self._f is None:
+                raise ValueError(f"recording {self.path} is closed")
+            for s in samples:
+                if self.n_taxels is None:
+                    self.n_taxels = s.n_taxels
+                if s.n_taxels != self.n_taxels:
+                    raise ValueError(f"sample of {s.n_taxels} taxels in a recording of "
+                                     f"{self.n_taxels}")
+                body = ",".join(repr(v) for v in s.pressures_pa.tolist())
+                lines.append(f"{s.arrival_time_s!r},{round(s.device_time_s * 1e6)},{body}\n")
+            if not self._header:
+                n = "?" if self.n_taxels is None else self.n_taxels
+                self._f.write(f"{RECORDING_MAGIC}: arrival_s,device_us,p_0..p_(n-1) Pa; "
+                              f"n_taxels={n}\n")
+                self._header = True
+            self._f.writelines(lines)
+            self._f.flush()
+            self.count += len(lines)
+        return len(lines)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._f is not None:
+                if not self._header:
+                    self._f.write(f"{RECORDING_MAGIC}: arrival_s,device_us,p_0..p_(n-1) Pa\n")
+                self._f.close()
+                self._f = None
+
+    def __enter__(self) -> StreamRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def replay_stream(path: str | os.PathLike[str], realtime: bool = False) -> Iterator[TaxelSample]:
+    """The samples of a recording (:class:`StreamRecorder`), in order, with their recorded
+    arrival and device times. ``realtime``: sleep so that samples are yielded with the recorded
+    arrival spacing. Raises ValueError (``path:line: reason``) for a malformed line."""
+    p = Path(path)
+    n: int | None = None
+    t0_host: float | None = None
+    t0_rec = 0.0
+    with open(p, "rb") as f:
+        for lineno, raw in enumerate(f, 1):
+            line = raw.rstrip(b"\n").rstrip(b"\r")
+            if not line or line.startswith(b"#"):
+                continue
+            try:
+                if n is None:
+                    n = line.count(b",") - 1
+                    if n < 1:
+                        raise MalformedLine("fields", "expected arrival_s,device_us,p_0,...")
+                fields = _split(line, n + 2, f"arrival time, device time and {n} pressures")
+                if not _NUMBER_RE.fullmatch(fields[0]):
+                    raise MalformedLine("time", f"arrival time {fields[0][:20]!r} is not a "
+                                                "number")
+                arrival = float(fields[0])
+                if not re.fullmatch(rb"[0-9]+", fields[1]):
+                    raise MalformedLine("time", f"device time {fields[1][:20]!r} is not a "
+                                                "non-negative integer (us)")
+                sample = TaxelSample(int(fields[1]) / 1_000_000, arrival,
+                                     _parse_pressures(fields[2:], 2))
+            except MalformedLine as exc:
+                raise ValueError(f"{p}:{lineno}: {exc}") from None
+            if realtime:
+                now = time.monotonic()
+                if t0_host is None:
+                    t0_host, t0_rec = now, arrival
+                else:
+                    wait = t0_host + (arrival - t0_rec) - now
+                    if wait > 0:
+                        time.sleep(wait)
+            yield sample
