@@ -226,6 +226,29 @@ class SimWorld:
             pb.stepSimulation(physicsClientId=self._cid)
         self.steps += max(n, 0)
 
+    # ------------------------------------------------------------------ an operator's hand
+    def hold_object(self) -> None:
+        """Hold the object where it is (a fixed constraint to the world), as the operator holds
+        it between the open fingers before the grasp closes (Table I step 1); an emulated robot
+        waits for its host this way instead of letting the object fall."""
+        if getattr(self, "_hold", None) is not None:
+            return
+        c = self._cid
+        pos, orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        self._hold = pb.createConstraint(self.body, -1, -1, -1, pb.JOINT_FIXED, (0, 0, 0),
+                                         (0, 0, 0), pos, childFrameOrientation=orn,
+                                         physicsClientId=c)
+
+    def release_object(self) -> None:
+        """Let go of a held object (the grasp has closed on it)."""
+        if getattr(self, "_hold", None) is not None:
+            pb.removeConstraint(self._hold, physicsClientId=self._cid)
+            self._hold = None
+
+    @property
+    def object_held(self) -> bool:
+        return getattr(self, "_hold", None) is not None
+
     # ------------------------------------------------------------------ observations
     def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Pose of the object's link (mesh) frame in the base frame: position (m) and

@@ -1,0 +1,250 @@
+"""The hardware commands: ``etroll hw ping``, ``etroll hw run`` and ``etroll emulate``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+
+from common.cli import CliError, Parser, nonneg_int, output_path, print_summary, wrote
+
+PROCEDURES = ("table1", "palm-study")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    _add_hw(sub)
+    _add_emulate(sub)
+
+
+def _port_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--port", required=True, help="servo bus port, e.g. /dev/ttyUSB0")
+    p.add_argument("--baud", type=int, default=57600, help="servo bus baud rate")
+    p.add_argument("--ids", type=int, nargs=3, default=[1, 2, 3],
+                   metavar=("SENSING", "RUBBER", "PALM"), help="servo IDs")
+    p.add_argument("--latency-timer-ms", type=int, default=1,
+                   help="the SDK's LATENCY_TIMER (16 for an FTDI adapter left at its default)")
+
+
+def _hardware_config(args: argparse.Namespace):
+    from real.hardware import HardwareConfig
+
+    try:
+        return HardwareConfig(port=args.port, baud=args.baud, sensing_id=args.ids[0],
+                              rubber_id=args.ids[1], palm_id=args.ids[2],
+                              latency_timer_ms=args.latency_timer_ms)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
+def _add_hw(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("hw", help="the E-TRoll hardware (ping, run)",
+                       description="Talk to the E-TRoll's three XM430-W350-R servos (Protocol "
+                       "2.0, dynamixel-sdk) and its taxel stream.")
+    hsub = p.add_subparsers(dest="action", metavar="ACTION", parser_class=Parser)
+    hsub.required = True
+    pp = hsub.add_parser("ping", help="list the servos that answer")
+    _port_args(pp)
+    pp.add_argument("--json", action="store_true")
+    pp.set_defaults(func=cmd_hw_ping)
+    pr = hsub.add_parser("run", help="run a procedure on the hardware and record it",
+                         description="Run the Table I procedure (or the palm study) on the "
+                         "hardware with the eq. (5) palm controller, recording joint states "
+                         "and the taxel stream in the layout of `etroll roll --out`. Torque is "
+                         "off at the end, on a fault, on Ctrl-C and on SIGTERM; the file holds "
+                         "every tick up to that moment.")
+    _port_args(pr)
+    pr.add_argument("--taxel-port", required=True, help="the taxel stream's serial port")
+    pr.add_argument("--taxel-baud", type=int, default=115200)
+    from urdf.spec import ALL_OBJECTS
+
+    pr.add_argument("--object", required=True, choices=list(ALL_OBJECTS),
+                    help="the object in the hand (the recording's label)")
+    pr.add_argument("--procedure", choices=PROCEDURES, default="table1")
+    from twin.controllers import PALM_CONTROLLERS
+
+    pr.add_argument("--palm", choices=list(PALM_CONTROLLERS), default="dynamic")
+    pr.add_argument("--out", required=True, help="roll file to write (HDF5)")
+    pr.add_argument("--force", action="store_true", help="replace an existing --out")
+    pr.add_argument("--no-progress", action="store_true")
+    pr.add_argument("--json", action="store_true")
+    pr.set_defaults(func=cmd_hw_run)
+
+
+def cmd_hw_ping(args: argparse.Namespace) -> int:
+    from real import control_table as ct
+    from real.bus import ServoBus
+    from real.errors import DynamixelError
+
+    config = _hardware_config(args)
+    names = {config.sensing_id: "sensing finger", config.rubber_id: "rubber finger",
+             config.palm_id: "palm pinion"}
+    modes = {ct.CURRENT_MODE: "current", ct.VELOCITY_MODE: "velocity",
+             ct.POSITION_MODE: "position", ct.EXTENDED_POSITION_MODE: "extended position",
+             ct.CURRENT_BASED_POSITION_MODE: "current-based position", ct.PWM_MODE: "PWM"}
+    rows = []
+    try:
+        bus = ServoBus.from_config(config.bus_config())
+        bus.open()
+    except DynamixelError as e:
+        raise CliError(str(e)) from None
+    try:
+        found = bus.scan(config.ids)
+        if not found:
+            raise CliError(f"no servo answers on {args.port} at {args.baud} baud "
+                           f"(IDs {', '.join(map(str, config.ids))}); check power, cable, "
+                           "baud and IDs")
+        for dxl_id, info in sorted(found.items()):
+            mode = bus.read_raw(dxl_id, "operating_mode")
+            torque = bus.read_raw(dxl_id, "torque_enable")
+            pos = bus.read_raw(dxl_id, "present_position")
+            rows.append({"id": dxl_id, "role": names.get(dxl_id, "?"),
+                         "model": "XM430-W350-R" if info.model_number == ct.MODEL_NUMBER
+                         else f"model {info.model_number}",
+                         "model_number": info.model_number, "firmware": info.firmware_version,
+                         "mode": modes.get(mode, str(mode)), "torque": bool(torque),
+                         "position_deg": round(math.degrees(ct.position_to_rad(pos)), 2)})
+    except DynamixelError as e:
+        raise CliError(str(e)) from None
+    finally:
+        bus.close()  # torque off, whatever happened
+    missing = [i for i in config.ids if i not in found]
+    if args.json:
+        print(json.dumps({"port": args.port, "baud": args.baud, "servos": rows,
+                          "missing": missing}, indent=2))
+        return 0
+    for r in rows:
+        print(f"ID {r['id']:>3}  {r['role']:<15} {r['model']:<13} firmware {r['firmware']:<3} "
+              f"{r['mode']:<9} torque {'on ' if r['torque'] else 'off'}  "
+              f"position {r['position_deg']:8.2f} deg")
+    if missing:
+        sys.stderr.write(f"etroll hw ping: missing IDs: {', '.join(map(str, missing))}\n")
+    return 0
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C so that every ``finally`` runs (torque off, file)."""
+
+
+def _on_sigterm(signum, frame) -> None:  # noqa: ARG001
+    raise _Terminated()
+
+
+def cmd_hw_run(args: argparse.Namespace) -> int:
+    from real.errors import DynamixelError
+    from real.record import config_dict, hardware_summary, run_hardware, save_hardware_record
+    from real.tactile import TaxelStreamError
+    from twin.controllers import make_palm_controller
+    from twin.procedure import PALM_STUDY, TABLE_I
+
+    config = _hardware_config(args)
+    output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
+    procedure = TABLE_I if args.procedure == "table1" else PALM_STUDY
+    palm = make_palm_controller(args.palm)
+    bar = None
+    if not args.no_progress and not args.json:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(procedure.nominal_duration_s() * procedure.rate_hz), unit="tick",
+                   desc=f"hw run {args.object}", dynamic_ncols=True)
+
+    def on_tick(k: int, phase: int) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(procedure.phases[phase].name, refresh=False)
+
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        rec, error = run_hardware(config, args.taxel_port, args.object, procedure, palm,
+                                  procedure_name=args.procedure, taxel_baud=args.taxel_baud,
+                                  on_tick=on_tick)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if bar is not None:
+            bar.close()
+    summary = None
+    if rec.ticks:
+        save_hardware_record(rec, args.out, config_dict(config, args.procedure, args.palm,
+                                                        args.taxel_port), force=args.force)
+        summary = hardware_summary(rec)
+    if error is not None:
+        where = f"; {rec.ticks} ticks written to {args.out}" if rec.ticks else "; nothing recorded"
+        if isinstance(error, KeyboardInterrupt):
+            sys.stderr.write(f"etroll hw run: interrupted{where}; torque off\n")
+            return 143 if isinstance(error, _Terminated) else 130
+        if isinstance(error, DynamixelError | TaxelStreamError | OSError | ValueError):
+            sys.stderr.write(f"etroll hw run: error: {error}{where}; torque off\n")
+            return 1
+        raise error
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print_summary(summary, False)
+        wrote(args.out)
+    return 0
+
+
+# ---------------------------------------------------------------------------- emulate
+def _add_emulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("emulate", help="an emulated E-TRoll on two pseudo-terminals",
+                       description="Open a pseudo-terminal answering as the E-TRoll's three "
+                       "XM430-W350-R servos (Protocol 2.0) and one streaming its taxels, with "
+                       "the project's simulation behind them as the plant, in real time. The "
+                       "first two lines printed are the servo port and the taxel port. Runs "
+                       "until Ctrl-C or SIGTERM.")
+    p.add_argument("--plant", default=None, help="plant file (TOML, see real/plant.py)")
+    p.add_argument("--faults", default=None,
+                   help="faults to inject, e.g. 'drop=0.01,crc=0.005,hw_error=3:5@8,"
+                   "taxel_garbage=0.02,vanish@20' (docs/dynamixel.md)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the injected faults")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="stop by itself after this many seconds")
+    p.set_defaults(func=cmd_emulate)
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    from real.plant import EmulatedETroll, PlantError, load_plant_file, parse_faults
+
+    try:
+        params, hardware = load_plant_file(args.plant)
+        parse_faults(args.faults)
+    except (PlantError, ValueError) as e:
+        raise CliError(str(e)) from None
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and
+                                            args.duration_s > 0):
+        raise CliError("--duration-s must be > 0")
+    emu = EmulatedETroll(params, hardware, faults=args.faults, seed=args.seed,
+                         switch_interval_s=None)
+    stop = {"now": False}
+
+    def on_signal(signum, frame) -> None:  # noqa: ARG001
+        stop["now"] = True
+
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    try:
+        servo_port, taxel_port = emu.start()
+        print(servo_port, flush=True)
+        print(taxel_port, flush=True)
+        sys.stderr.write(f"etroll emulate: servos on {servo_port} (IDs "
+                         f"{', '.join(map(str, hardware.ids))}, {hardware.baud} baud), taxels "
+                         f"on {taxel_port}; plant: {params.object}; Ctrl-C stops\n")
+        t0 = time.monotonic()
+        while not stop["now"]:
+            time.sleep(0.05)
+            if emu.error is not None:
+                sys.stderr.write(f"etroll emulate: plant stopped: {emu.error}\n")
+                return 1
+            if args.duration_s is not None and time.monotonic() - t0 >= args.duration_s:
+                break
+    finally:
+        emu.stop()
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+    s = emu.stats
+    sys.stderr.write(f"etroll emulate: stopped after {s.steps} physics steps "
+                     f"({s.late_steps} late, max lag {s.max_lag_s * 1e3:.1f} ms), "
+                     f"{s.taxel_samples} taxel samples\n")
+    return 0

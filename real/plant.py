@@ -1,0 +1,415 @@
+"""The emulated E-TRoll: three XM430s on a pseudo-terminal and a taxel stream on another, with
+the project's own simulation behind them as the plant, driven in real time by the commands the
+servos receive.
+
+The plant stands in for the real robot: its parameters (:class:`PlantParams`, a TOML file) differ
+from the twin's defaults (friction, the strip's per-taxel gains and hole offset, noise, the
+servos' command dead time), so that a twin with default parameters sees a gap to close.
+
+Plant file (every key optional; units in the names)::
+
+    [plant]
+    object = "cylinder"          # any built-in object (urdf.spec.ALL_OBJECTS)
+    x0_mm = 2.0                  # initial object centre along the strip from the array midpoint
+    angle0_deg = 0.0
+    seed = 7                     # the plant's own random streams (strip, noise)
+    object_friction = 1.0
+    strip_friction = 1.1         # the twin's default: 1.2
+    rubber_friction = 1.4        # the twin's default: 1.5
+    taxel_gain_spread = 0.10     # the strip's per-taxel gains vary by this relative sd ...
+    # taxel_gains = [1.0, ...]   # ... or are given, one per taxel (relative to the twin's unit)
+    hole_offset_mm = 0.9         # the twin's default: 0.6 (urdf.spec.TaxelLayout)
+    noise_pa = 6.0               # the twin's default: 5.0
+    dead_time_ms = 3.0           # from a command reaching a servo to the joint acting on it
+    physics_hz = 240.0
+    [hardware]                   # the servo mapping, as real.hardware.HardwareConfig
+    sensing_id = 1
+    rubber_id = 2
+    palm_id = 3
+    baud = 57600
+    palm_zero_width_mm = 100.0
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from real import control_table as ct
+from real.hardware import HALF_PI, HardwareConfig
+from real.servo_emulator import EmulatedBus, EmulatedServo, FaultSpec
+from twin.gripper import Finger
+from urdf.spec import ALL_OBJECTS
+
+
+class PlantError(ValueError):
+    """A bad plant file or value, said in one line."""
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """The emulated robot's own parameters (see the module docstring)."""
+
+    object: str = "cylinder"
+    x0_m: float = 0.002
+    angle0_rad: float = 0.0
+    seed: int = 7
+    object_friction: float = 1.0
+    strip_friction: float = 1.1
+    rubber_friction: float = 1.4
+    taxel_gain_spread: float = 0.10
+    taxel_gains: tuple[float, ...] | None = None
+    hole_offset_m: float = 0.9e-3
+    noise_pa: float = 6.0
+    dead_time_s: float = 0.003
+    physics_hz: float = 240.0
+
+    def __post_init__(self) -> None:
+        if self.object not in ALL_OBJECTS:
+            raise PlantError(f"plant object {self.object!r}: choose from {', '.join(ALL_OBJECTS)}")
+        for name in ("object_friction", "strip_friction", "rubber_friction", "physics_hz"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise PlantError(f"plant {name} must be > 0, got {v!r}")
+        for name in ("taxel_gain_spread", "noise_pa", "dead_time_s", "hole_offset_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise PlantError(f"plant {name} must be >= 0, got {v!r}")
+        if self.dead_time_s > 0.1:
+            raise PlantError("plant dead_time_ms must be at most 100 ms")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise PlantError(f"plant seed must be a whole number >= 0, got {self.seed!r}")
+        if self.taxel_gains is not None and not all(
+                isinstance(g, int | float) and math.isfinite(g) and g > 0
+                for g in self.taxel_gains):
+            raise PlantError("plant taxel_gains must be positive numbers")
+
+    def strip(self):
+        """The emulated robot's taxel strip (a BarometerArray) and its calibration: the twin's
+        unit with this plant's gains, hole offset and noise; calibrated like the paper."""
+        from twin.sensor import BarometerArray, calibrate
+        from twin.taxels import unit
+
+        base, _ = unit()
+        p = base.params
+        n = p.n_taxels
+        rng = np.random.default_rng([self.seed, 1])
+        if self.taxel_gains is not None:
+            if len(self.taxel_gains) != n:
+                raise PlantError(f"plant taxel_gains needs {n} values, got "
+                                 f"{len(self.taxel_gains)}")
+            rel = np.asarray(self.taxel_gains, dtype=float)
+        else:
+            rel = np.clip(1.0 + self.taxel_gain_spread * rng.standard_normal(n), 0.3, 3.0)
+        layout = replace(p.layout, hole_offset_m=self.hole_offset_m)
+        params = replace(p, layout=layout, noise_pa=self.noise_pa)
+        array = BarometerArray(params, base.gains * rel, base.baselines_pa,
+                               layout.holes_along_strip())
+        return array, calibrate(array, np.random.default_rng([self.seed, 2]))
+
+
+_PLANT_KEYS = {"object", "x0_mm", "angle0_deg", "seed", "object_friction", "strip_friction",
+               "rubber_friction", "taxel_gain_spread", "taxel_gains", "hole_offset_mm",
+               "noise_pa", "dead_time_ms", "physics_hz"}
+_HARDWARE_KEYS = {"sensing_id", "rubber_id", "palm_id", "baud", "palm_zero_width_mm"}
+
+
+def load_plant_file(path: str | Path | None) -> tuple[PlantParams, HardwareConfig]:
+    """Plant parameters and the servo mapping from a TOML file (None: the defaults)."""
+    if path is None:
+        return PlantParams(), HardwareConfig()
+    p = Path(path)
+    if p.is_dir():
+        raise PlantError(f"plant file {path} is a directory")
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise PlantError(f"plant file {path} not found") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise PlantError(f"plant file {path}: {e}") from None
+    extra = set(data) - {"plant", "hardware"}
+    if extra:
+        raise PlantError(f"plant file {path}: unknown tables {sorted(extra)}")
+    plant = dict(data.get("plant", {}))
+    hw = dict(data.get("hardware", {}))
+    for table, keys, name in ((plant, _PLANT_KEYS, "plant"), (hw, _HARDWARE_KEYS, "hardware")):
+        bad = set(table) - keys
+        if bad:
+            raise PlantError(f"plant file {path}: unknown [{name}] keys {sorted(bad)}")
+    kw: dict[str, Any] = {}
+    scale = {"x0_mm": ("x0_m", 1e-3), "hole_offset_mm": ("hole_offset_m", 1e-3),
+             "dead_time_ms": ("dead_time_s", 1e-3), "angle0_deg": ("angle0_rad", math.pi / 180)}
+    try:
+        for k, v in plant.items():
+            if k in scale:
+                name, s = scale[k]
+                kw[name] = float(v) * s
+            elif k == "taxel_gains":
+                kw[k] = tuple(float(x) for x in v)
+            else:
+                kw[k] = v
+        params = PlantParams(**kw)
+        hkw: dict[str, Any] = {}
+        for k, v in hw.items():
+            if k == "palm_zero_width_mm":
+                hkw["palm_zero_width_m"] = float(v) * 1e-3
+            else:
+                hkw[k] = int(v)
+        hardware = HardwareConfig(**hkw)
+    except PlantError as e:
+        raise PlantError(f"plant file {path}: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise PlantError(f"plant file {path}: {e}") from None
+    return params, hardware
+
+
+@dataclass(frozen=True)
+class TaxelFaults:
+    """Faults of the emulated taxel stream: ``garbage`` = probability per sample of a burst of
+    random bytes (and a truncated line) instead of the sample."""
+
+    garbage: float = 0.0
+
+
+def parse_faults(text: str | None) -> tuple[FaultSpec, TaxelFaults]:
+    """The ``--faults`` grammar: real.servo_emulator.FaultSpec's items for the servo bus, plus
+    ``taxel_garbage=P`` for the taxel stream; ``vanish@T`` takes both ports away at T s."""
+    if not text:
+        return FaultSpec(), TaxelFaults()
+    servo_items, garbage = [], 0.0
+    for item in (x.strip() for x in text.split(",")):
+        if item.startswith("taxel_garbage="):
+            try:
+                garbage = float(item.split("=", 1)[1])
+            except ValueError:
+                raise ValueError(f"fault spec item {item!r}: P must be a number") from None
+            if not 0.0 <= garbage <= 1.0:
+                raise ValueError(f"fault spec item {item!r}: a probability must be in [0, 1]")
+        elif item:
+            servo_items.append(item)
+    return FaultSpec.parse(",".join(servo_items)), TaxelFaults(garbage)
+
+
+@dataclass
+class PlantStats:
+    """What the plant loop measured (real-time behaviour of the emulator)."""
+
+    steps: int = 0
+    late_steps: int = 0  # physics steps that started more than one step late
+    taxel_samples: int = 0
+    taxel_dropped: int = 0
+    max_lag_s: float = 0.0
+    errors: list[str] = field(default_factory=list)
+
+
+class EmulatedETroll:
+    """Three emulated XM430s and the emulated taxel stream, with a simulated plant behind them.
+
+    ``start()`` opens both pseudo-terminals and returns (servo port, taxel port); the plant runs
+    in a background thread in real time until ``stop()``. Everything is stopped by its handle."""
+
+    def __init__(self, params: PlantParams | None = None, hardware: HardwareConfig | None = None,
+                 faults: str | None = None, seed: int = 0, taxel_rate_hz: float | None = None,
+                 switch_interval_s: float | None = 5e-5) -> None:
+        self.params = params or PlantParams()
+        self.hardware = hardware or HardwareConfig()
+        self.servo_faults, self.taxel_faults = parse_faults(faults)
+        self.rng = np.random.default_rng([seed, 99])
+        self._switch = switch_interval_s
+        self.stats = PlantStats()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.bus: EmulatedBus | None = None
+        self.taxels = None
+        self.world = None
+        self._taxel_rate = taxel_rate_hz
+        self.error: BaseException | None = None
+
+    # --- lifetime -------------------------------------------------------------------------------
+    def start(self) -> tuple[str, str]:
+        from real.tactile import EmulatedTaxelPort
+        from twin.taxels import StreamingSensor
+        from twin.world import PhysicsParams, SimWorld
+
+        p, hw = self.params, self.hardware
+        self.world = SimWorld(p.object, x0_m=p.x0_m, angle0_rad=p.angle0_rad,
+                              params=PhysicsParams(physics_hz=p.physics_hz,
+                                                   object_friction=p.object_friction,
+                                                   strip_friction=p.strip_friction,
+                                                   rubber_friction=p.rubber_friction))
+        # the operator holds the object between the open fingers until the grasp closes on it
+        self.world.hold_object()
+        array, calibration = p.strip()
+        self.strip_calibration = calibration
+        self.sensor = StreamingSensor(p.object, array, calibration,
+                                      np.random.default_rng([p.seed, 3]),
+                                      rate_hz=self._taxel_rate)
+        servos = {i: EmulatedServo(i) for i in hw.ids}
+        self.bus = EmulatedBus(servos, faults=self.servo_faults, rng=self.rng,
+                               default_plant=False, switch_interval_s=self._switch)
+        self._publish()  # the servos report where the simulated joints are before the host asks
+        servo_port = self.bus.start()
+        self.taxels = EmulatedTaxelPort()
+        self._thread = threading.Thread(target=self._run, name="etroll-plant", daemon=True)
+        self._thread.start()
+        return servo_port, self.taxels.port
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self.bus is not None:
+            self.bus.stop()
+        if self.taxels is not None:
+            self.taxels.close()
+        if self.world is not None:
+            self.world.close()
+            self.world = None
+
+    def __enter__(self) -> EmulatedETroll:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def servo(self, finger_or_palm: Finger | str) -> EmulatedServo:
+        hw = self.hardware
+        dxl_id = hw.palm_id if finger_or_palm == "palm" else hw.finger_id(finger_or_palm)
+        assert self.bus is not None
+        return self.bus.servo(dxl_id)
+
+    # --- the plant loop -------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            self._loop()
+        except BaseException as exc:  # reported by the command; the thread must not vanish
+            self.error = exc
+            self.stats.errors.append(f"{type(exc).__name__}: {exc}")
+
+    def _loop(self) -> None:
+        assert self.world is not None and self.bus is not None
+        p = self.params
+        dt = 1.0 / p.physics_hz
+        taxel_dt = 1.0 / self.sensor.rate_hz
+        queue: collections.deque = collections.deque()  # (apply_at_s, goals) for the dead time
+        applied = None
+        t0 = time.monotonic()
+        next_taxel = 0.0
+        vanish_at = self.servo_faults.vanish_at_s
+        k = 0
+        while not self._stop.is_set():
+            target = t0 + k * dt
+            now = time.monotonic()
+            if target > now:
+                time.sleep(target - now)
+            else:
+                lag = now - target
+                self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
+                if lag > dt:
+                    self.stats.late_steps += 1
+            sim_t = k * dt
+            goals = {i: self.bus.servo(i).goals() for i in self.hardware.ids}
+            queue.append((sim_t + p.dead_time_s, goals))
+            while queue and queue[0][0] <= sim_t + 1e-12:
+                applied = queue.popleft()[1]
+            if applied is not None:
+                self._apply(applied)
+                if self.world.object_held:
+                    self._maybe_release(applied)
+            self.world.advance((k + 1) * dt)
+            k += 1
+            self.stats.steps = k
+            self._publish()
+            if vanish_at is not None and sim_t >= vanish_at:
+                self.taxels.vanish()
+                vanish_at = None
+            if sim_t + 1e-12 >= next_taxel:
+                self._taxel_sample(sim_t)
+                next_taxel += taxel_dt
+
+    def _apply(self, goals) -> None:
+        """The servos' goals, applied to the simulated joints (XM430 semantics)."""
+        w, hw = self.world, self.hardware
+        st = w.state()
+        for finger in Finger:
+            g = goals[hw.finger_id(finger)]
+            cal = hw.sensing if finger == Finger.SENSING else hw.rubber
+            if not g.torque_enabled:
+                # torque off: the 353.5:1 gearbox holds the joint (assumption)
+                w.command_finger_position(finger, float(st.theta_rad[finger]),
+                                          w.spec.servo.no_load_speed_rad_s)
+            elif g.mode == ct.CURRENT_MODE:
+                amps = cal.sign * ct.current_to_a(g.goal_current)
+                w.command_finger_torque(finger, ct.current_to_torque_nm(amps))
+            elif g.mode in (ct.POSITION_MODE, ct.EXTENDED_POSITION_MODE,
+                            ct.CURRENT_BASED_POSITION_MODE):
+                q = cal.sign * (ct.position_to_rad(g.goal_position) - cal.zero_rad)
+                speed = ct.BY_NAME["profile_velocity"].to_si(g.profile_velocity)
+                speed = speed if speed > 0 else w.spec.servo.no_load_speed_rad_s
+                w.command_finger_position(finger, HALF_PI + q, speed)
+        g = goals[hw.palm_id]
+        if g.torque_enabled and g.mode in (ct.POSITION_MODE, ct.EXTENDED_POSITION_MODE,
+                                           ct.CURRENT_BASED_POSITION_MODE):
+            q = hw.palm.sign * (ct.position_to_rad(g.goal_position) - hw.palm.zero_rad)
+            w.command_palm_width(hw.width_from_pinion(q))
+        else:
+            w.command_palm_width(st.palm_width_m)
+
+    def _maybe_release(self, goals) -> None:
+        """The operator lets go once both fingers press on the object (each surface carries
+        more than 0.05 N, a twentieth of the paper's ~1 N grip: assumption)."""
+        w = self.world
+        if not any(g.torque_enabled and g.mode == ct.CURRENT_MODE for g in goals.values()):
+            return
+        if min(w.surface_contacts(f).total_n for f in Finger) > 0.05:
+            w.release_object()
+
+    def _publish(self) -> None:
+        """The simulated joints' state into the servos' Present registers."""
+        w, hw = self.world, self.hardware
+        st = w.state()
+        for finger in Finger:
+            cal = hw.sensing if finger == Finger.SENSING else hw.rubber
+            q = float(st.theta_rad[finger]) - HALF_PI
+            amps = ct.torque_to_current_a(float(st.torque_nm[finger]))
+            self._set(hw.finger_id(finger), cal, q, float(st.theta_dot_rad_s[finger]), amps)
+        q_palm = hw.pinion_from_width(st.palm_width_m)
+        v_palm = st.palm_width_rate_m_s / (2.0 * hw.pinion_radius_m)
+        self._set(hw.palm_id, hw.palm, q_palm, v_palm, 0.0)
+
+    def _set(self, dxl_id: int, cal, q: float, v: float, amps: float) -> None:
+        pos = ct.BY_NAME["present_position"]
+        vel = ct.BY_NAME["present_velocity"]
+        cur = ct.BY_NAME["present_current"]
+        raw_p = int(round((cal.zero_rad + cal.sign * q) / pos.scale))
+        raw_v = int(round(cal.sign * v / vel.scale))
+        lo, hi = cur.raw_range
+        raw_c = int(min(max(round(cal.sign * amps / cur.scale), lo), hi))
+        self.bus.servo(dxl_id).set_present(raw_p, raw_v, raw_c)
+
+    def _taxel_sample(self, sim_t: float) -> None:
+        w = self.world
+        st = w.state()
+        pos, quat = w.object_pose()
+        force = w.surface_contacts(Finger.SENSING).total_n
+        raw = self.sensor.step(float(st.theta_rad[Finger.SENSING]), st.palm_width_m, pos, quat,
+                               force)
+        if self.taxel_faults.garbage and self.rng.random() < self.taxel_faults.garbage:
+            self.taxels.write_garbage(self.rng, int(self.rng.integers(1, 40)))
+        if not self.taxels.write_sample(int(round(sim_t * 1e6)), raw):
+            self.stats.taxel_dropped += 1
+        self.stats.taxel_samples += 1
+
+
+def plant_fields() -> list[str]:
+    return [f.name for f in fields(PlantParams)]
