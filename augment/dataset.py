@@ -400,7 +400,16 @@ def info(path: str | os.PathLike[str]) -> dict:
 
 
 def check(path: str | os.PathLike[str]) -> list[str]:
-    """Everything wrong with a dataset, one line each (empty: it is complete and intact)."""
+    """Everything wrong with a dataset, one line each (empty: it is complete and intact). A
+    roll file (``etroll roll --out``, ``etroll hw run``) is checked as a roll file."""
+    from twin.io import ROLL_FORMAT, check_roll_file
+
+    try:
+        with h5py.File(path, "r") as peek:
+            if peek.attrs.get("format") == ROLL_FORMAT:
+                return check_roll_file(path)
+    except OSError:
+        pass  # _open says what is wrong
     problems: list[str] = []
     try:
         f = _open(path)

@@ -33,7 +33,9 @@ def _add_classify(sub: argparse._SubParsersAction) -> None:
                        description="Extract the Table II peak features from a dataset's rolls "
                        "and cross-validate the six Table III models (features -> PCA 95 % -> "
                        "model), beside the paper's accuracies.")
-    p.add_argument("dataset", help="an etroll augment dataset")
+    p.add_argument("dataset", nargs="+", metavar="DATA",
+                   help="an etroll augment dataset, or roll files (etroll roll --out, etroll hw "
+                   "run), each labelled by its object")
     p.add_argument("--cv", type=whole_number(2), default=3, help="folds (>= 2)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="random seed (>= 0)")
     p.add_argument("--method", choices=["paper", "improved"], default="paper",
@@ -66,7 +68,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from augment.dataset import DatasetError
-    from learn.data import load_traces
+    from learn.data import load_any
     from learn.features import PeakFeatures, detector_stats
     from learn.models import PAPER_PCA_COMPONENTS, PAPER_TABLE_III, check_folds, evaluate
 
@@ -74,7 +76,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
     output_dir(args.out, CLASSIFY_OUTPUTS, force=args.force)
     output_path(args.save_model, force=args.force, suffixes=(".skops",))
     try:
-        data = load_traces(args.dataset, "single" if args.single_roll else "full")
+        data = load_any(args.dataset, "single" if args.single_roll else "full")
     except (DatasetError, ValueError, OSError) as e:
         raise CliError(str(e)) from None
     X, y, names = data["X"], data["y"], data["label_names"]
@@ -85,7 +87,8 @@ def cmd_classify(args: argparse.Namespace) -> int:
         raise CliError(f"--cv {args.cv}: {e} (usable rolls: "
                        f"{', '.join(f'{c} {n}' for n, c in zip(names, counts, strict=True))})"
                        ) from None
-    _dataset_status(args.dataset, len(y), "etroll classify")
+    if data["source"] == "dataset":
+        _dataset_status(args.dataset[0], len(y), "etroll classify")
     feats = PeakFeatures(fs=data["rate_hz"], channels=data["used_channels"], method=args.method,
                          n_peaks=1 if args.single_roll else 2)
     res = evaluate(X, y, cv=args.cv, seed=args.seed, features=feats)

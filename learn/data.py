@@ -44,7 +44,7 @@ def load_traces(path: str | os.PathLike[str], window: str = "full") -> dict:
         X[~keep] = np.nan
     return {"X": X, "y": d["label"][ok].astype(int), "label_names": d["label_names"],
             "index": ok, "rate_hz": d["rate_hz"],
-            "used_channels": tuple(int(c) for c in d["used_channels"])}
+            "used_channels": tuple(int(c) for c in d["used_channels"]), "source": "dataset"}
 
 
 def load_roll_trace(path: str | os.PathLike[str]) -> np.ndarray:
@@ -56,3 +56,60 @@ def load_roll_trace(path: str | os.PathLike[str]) -> np.ndarray:
         raise ValueError(f"{path}: roll file has no taxel traces")
     cal = np.asarray(r["taxels"]["calibrated"], dtype=float)
     return _filtered(cal, cal.shape[0])[None]
+
+
+def load_roll_files(paths, window: str = "full") -> dict:
+    """:func:`load_traces` for roll files (``etroll roll --out``, ``etroll hw run``): each file
+    one roll, labelled by the object named in its configuration; NaN-padded to the longest."""
+    import json
+
+    import h5py
+
+    if window not in WINDOWS:
+        raise ValueError(f"window must be one of {WINDOWS}")
+    traces, objects, rates, used = [], [], set(), set()
+    for path in paths:
+        trace = load_roll_trace(path)[0]
+        with h5py.File(path, "r") as f:
+            cfg = json.loads(f.attrs["config"])
+            rates.add(float(f.attrs["rate_hz"]))
+            used.add(tuple(int(c) for c in f["taxels/used_channels"][()]))
+            if window == "single":
+                names = json.loads(f.attrs["phase_names"])
+                if SINGLE_ROLL_PHASE not in names:
+                    raise ValueError(f"{path}: no {SINGLE_ROLL_PHASE!r} phase for --single-roll")
+                trace[f["phase"][()] != names.index(SINGLE_ROLL_PHASE)] = np.nan
+        name = cfg.get("object_name")
+        if not name:
+            raise ValueError(f"{path}: its configuration names no object (no label)")
+        traces.append(trace)
+        objects.append(str(name))
+    if len(rates) > 1 or len(used) > 1:
+        raise ValueError("the roll files were sampled at different rates or with other taxels")
+    n = max(t.shape[0] for t in traces)
+    X = np.full((len(traces), n, traces[0].shape[1]), np.nan)
+    for i, t in enumerate(traces):
+        X[i, : t.shape[0]] = t
+    names = sorted(set(objects), key=objects.index)
+    return {"X": X, "y": np.array([names.index(o) for o in objects]), "label_names": names,
+            "index": np.arange(len(traces)), "rate_hz": rates.pop(),
+            "used_channels": used.pop(), "source": "rolls"}
+
+
+def load_any(paths, window: str = "full") -> dict:
+    """One dataset (``etroll augment``) or any number of roll files."""
+    import h5py
+
+    paths = [str(p) for p in paths]
+    kinds = []
+    for path in paths:
+        try:
+            with h5py.File(path, "r") as f:
+                kinds.append(f.attrs.get("format"))
+        except OSError:
+            raise ValueError(f"{path}: not an HDF5 file") from None
+    if all(k == "etroll-roll" for k in kinds):
+        return load_roll_files(paths, window)
+    if len(paths) == 1:
+        return load_traces(paths[0], window)
+    raise ValueError("give one dataset, or roll files only")

@@ -84,7 +84,8 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
     modes = {ct.CURRENT_MODE: "current", ct.VELOCITY_MODE: "velocity",
              ct.POSITION_MODE: "position", ct.EXTENDED_POSITION_MODE: "extended position",
              ct.CURRENT_BASED_POSITION_MODE: "current-based position", ct.PWM_MODE: "PWM"}
-    rows = []
+    rows: list[dict] = []
+    found: dict = {}
     try:
         bus = ServoBus.from_config(config.bus_config())
         bus.open()
@@ -109,7 +110,17 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
     except DynamixelError as e:
         raise CliError(str(e)) from None
     finally:
-        bus.close()  # torque off, whatever happened
+        # torque off, whatever happened; the servos that never answered cannot confirm it,
+        # and the missing IDs are reported below, so the bus's own warnings stay quiet here
+        import logging
+
+        quiet = logging.getLogger("real.bus")
+        level = quiet.level
+        quiet.setLevel(logging.ERROR)
+        try:
+            bus.close()
+        finally:
+            quiet.setLevel(level)
     missing = [i for i in config.ids if i not in found]
     if args.json:
         print(json.dumps({"port": args.port, "baud": args.baud, "servos": rows,

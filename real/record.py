@@ -17,7 +17,8 @@ Layout (a roll file, ``twin/io.py``; HDF5, SI units, ``unit`` attributes)::
     /hw/tick_lateness_s   (T,)  s   how late the tick's deadline was met (0 on time)
     /hw/taxel_arrival_s   (T,)  s   arrival time of the taxel sample used at the tick (NaN none)
     /hw/taxel_device_s    (T,)  s   its device timestamp
-    /hw/taxel_new         (T,)  1   new taxel samples since the previous tick (0: a dropped tick)
+    /hw/taxel_new         (T,)  1   new taxel samples since the previous tick (0: none arrived)
+    /taxel_stream/{arrival_s, device_s, raw}   every taxel sample received, at its own rate
     attrs of /hw: taxel stream counters (lines, malformed, dropped, gaps), missed deadlines
 """
 
@@ -48,6 +49,7 @@ class HardwareRecord:
     rows: list[tuple] = field(default_factory=list)
     taxels: list[np.ndarray] = field(default_factory=list)
     ended: str = "running"
+    stream: list = field(default_factory=list)  # every TaxelSample received, in order
     stream_stats: dict = field(default_factory=dict)
     missed_deadlines: int = 0
 
@@ -95,6 +97,7 @@ def run_hardware(config: HardwareConfig, taxel_port: str, object_name: str, proc
 
         def hook(k: int, state: GripperState, phase: int) -> None:
             fresh = reader.drain()
+            rec.stream.extend(fresh)
             sample = fresh[-1] if fresh else reader.latest()
             bus_s = timing.bus_s[-1] if timing.bus_s else 0.0
             late = timing.lateness_s[-1] if timing.lateness_s else 0.0
@@ -184,6 +187,14 @@ def save_hardware_record(rec: HardwareRecord, path: str | Path, config: dict,
             if isinstance(v, int | float | str | bool):
                 h.attrs[f"stream_{k}"] = v
         h.attrs["missed_deadlines"] = rec.missed_deadlines
+        st = f.create_group("taxel_stream")
+        n = len(rec.stream)
+        ds(st, "arrival_s", np.array([x.arrival_time_s for x in rec.stream]), "s",
+           "arrival (monotonic clock) of every sample received")
+        ds(st, "device_s", np.array([x.device_time_s for x in rec.stream]), "s",
+           "the device's timestamp, unwrapped")
+        ds(st, "raw", np.array([x.pressures_pa for x in rec.stream]).reshape(n, rec.n_taxels),
+           "Pa", "every sample as streamed")
 
     return write_hdf5_atomically(path, fill, force=force)
 

@@ -91,3 +91,57 @@ def read_roll_file(path: str | os.PathLike[str]) -> dict:
         out["config"] = json.loads(f.attrs["config"])
         out["summary"] = json.loads(f.attrs["summary"])
     return out
+
+
+#: Per-sample datasets every roll file has (simulated or recorded on the hardware).
+_ROLL_SERIES = ("t", "phase", "theta", "theta_dot", "torque", "palm_width")
+
+
+def check_roll_file(path: str | os.PathLike[str]) -> list[str]:
+    """Everything wrong with a roll file (simulated or recorded), one line each; empty: it is
+    intact and learn/ can use it."""
+    import numpy as np
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        return [f"{path}: not an HDF5 file ({e})"]
+    problems: list[str] = []
+    with f:
+        if f.attrs.get("format") != ROLL_FORMAT:
+            return [f"{path}: not an E-TRoll roll file"]
+        missing = [k for k in _ROLL_SERIES if k not in f]
+        if missing:
+            return [f"{path}: missing datasets {missing}"]
+        n = f["t"].shape[0]
+        if n == 0:
+            return [f"{path}: no samples"]
+        for k in _ROLL_SERIES:
+            if f[k].shape[0] != n:
+                problems.append(f"{path}: /{k} has {f[k].shape[0]} rows, /t has {n}")
+        t = f["t"][()]
+        if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+            problems.append(f"{path}: /t is not finite and increasing")
+        try:
+            phases = json.loads(f.attrs["phase_names"])
+            ph = f["phase"][()]
+            if ph.min() < 0 or ph.max() >= len(phases):
+                problems.append(f"{path}: /phase outside attrs['phase_names']")
+        except (KeyError, ValueError):
+            problems.append(f"{path}: attrs['phase_names'] missing or not JSON")
+        if "taxels" not in f or "calibrated" not in f["taxels"] or "raw" not in f["taxels"]:
+            problems.append(f"{path}: no taxel traces (/taxels/raw, /taxels/calibrated)")
+        else:
+            raw = f["taxels/raw"]
+            if raw.shape[0] != n or f["taxels/calibrated"].shape != raw.shape:
+                problems.append(f"{path}: taxel traces do not match /t ({raw.shape} vs {n})")
+        for key in ("config", "summary"):
+            try:
+                json.loads(f.attrs[key])
+            except (KeyError, ValueError):
+                problems.append(f"{path}: attrs['{key}'] missing or not JSON")
+        ended = f.attrs.get("ended")
+        if ended is not None and ended != "complete":
+            problems.append(f"{path}: the recording ended early ({ended}); its ticks up to then "
+                            "are intact")
+    return problems

@@ -1,0 +1,214 @@
+"""The hardware layer end to end, through the real dynamixel-sdk against the emulated E-TRoll
+(three XM430s and a taxel stream on pseudo-terminals, the simulation as the plant): no mocks of
+the SDK. Every emulator is stopped by its own handle (Popen or EmulatedETroll.stop)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from real.hardware import HardwareConfig
+from real.plant import EmulatedETroll, PlantParams, load_plant_file
+from twin.controllers import make_palm_controller
+from twin.procedure import PALM_STUDY
+
+ETROLL = [sys.executable, "-m", "etroll"]
+
+
+class Emulator:
+    """`etroll emulate` in its own process; the first two lines are the ports."""
+
+    def __init__(self, *args: str, duration_s: float = 120.0) -> None:
+        self.proc = subprocess.Popen([*ETROLL, "emulate", "--duration-s", str(duration_s),
+                                      *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+        self.servo_port = self.proc.stdout.readline().strip()
+        self.taxel_port = self.proc.stdout.readline().strip()
+        assert self.servo_port.startswith("/dev/") and self.taxel_port.startswith("/dev/"), \
+            self.proc.stderr.read()
+
+    def stop(self) -> str:
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            _, err = self.proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate()
+        return err
+
+
+@pytest.fixture
+def emulator():
+    emu = Emulator()
+    yield emu
+    emu.stop()
+
+
+def run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([*ETROLL, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def ping(port: str) -> dict:
+    res = run("hw", "ping", "--port", port, "--json")
+    assert res.returncode == 0, res.stderr
+    return json.loads(res.stdout)
+
+
+def test_ping_finds_three_xm430s_with_torque_off(emulator):
+    out = ping(emulator.servo_port)
+    assert [s["id"] for s in out["servos"]] == [1, 2, 3] and out["missing"] == []
+    assert {s["model"] for s in out["servos"]} == {"XM430-W350-R"}
+    assert all(s["model_number"] == 1020 and not s["torque"] for s in out["servos"])
+    # the fingers stand perpendicular: motor angle at the zero (pi rad = 180 deg)
+    assert out["servos"][0]["position_deg"] == pytest.approx(180.0, abs=0.2)
+
+
+def test_ping_with_nothing_on_the_port_is_one_line():
+    master, slave = os.openpty()
+    try:
+        res = run("hw", "ping", "--port", os.ttyname(slave))
+        assert res.returncode == 2 and "no servo answers" in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_hw_run_of_the_palm_study_gives_a_roll_file_learn_accepts(emulator, tmp_path):
+    out = tmp_path / "run.h5"
+    res = run("hw", "run", "--port", emulator.servo_port, "--taxel-port", emulator.taxel_port,
+              "--object", "cylinder", "--procedure", "palm-study", "--out", str(out),
+              "--no-progress", "--json")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert summary["ended"] == "complete" and summary["missed_deadlines"] == 0
+    # the same procedure and controller as the simulation: the pulling finger turns 44 deg and
+    # the eq. (5) palm widens as in the simulated palm study (68 -> 95 mm)
+    assert summary["theta_deg"]["rubber"][0] == pytest.approx(46.0, abs=1.0)
+    assert summary["palm_width_mm"][1] == pytest.approx(95.3, abs=3.0)
+    assert run("dataset", "check", str(out)).returncode == 0
+    from learn.data import load_any
+
+    d = load_any([out])
+    assert d["X"].shape[2] == 12 and d["label_names"] == ["cylinder"]
+    with h5py.File(out) as f:
+        assert f.attrs["source"] == "hardware" and f.attrs["ended"] == "complete"
+        n = f["t"].shape[0]
+        assert f["taxels/raw"].shape == (n, 12) and f["hw/tick_bus_s"].shape == (n,)
+        # the taxel stream at its own rate: about 45 samples a second, none lost
+        stream = f["taxel_stream/device_s"][()]
+        assert abs(len(stream) / (stream[-1] - stream[0]) - 45.0) < 2.0
+        assert f["hw"].attrs["stream_malformed"] == 0
+        # the cylinder rolled along the strip: some taxel felt it
+        assert np.nanmax(f["taxels/calibrated"][()]) > 0.05
+    # and torque is off when the command ends
+    assert not any(s["torque"] for s in ping(emulator.servo_port)["servos"])
+
+
+def _in_process_run(faults: str, tmp_path, seed: int = 0):
+    """A palm study against an in-process emulator with ``faults``; returns the record, the
+    error, and each emulated servo's Torque Enable after the run."""
+    from real.record import run_hardware, save_hardware_record
+
+    emu = EmulatedETroll(PlantParams(), HardwareConfig(), faults=faults, seed=seed)
+    try:
+        servo_port, taxel_port = emu.start()
+        rec, error = run_hardware(HardwareConfig(port=servo_port), taxel_port, "cylinder",
+                                  PALM_STUDY, make_palm_controller("dynamic"),
+                                  procedure_name="palm-study")
+        torque = {i: emu.bus.servo(i).get("torque_enable") for i in emu.hardware.ids}
+    finally:
+        emu.stop()
+    path = tmp_path / "faulty.h5"
+    if rec.ticks:
+        save_hardware_record(rec, path, {"faults": faults})
+    return rec, error, torque, path
+
+
+def test_hardware_error_mid_run_is_typed_leaves_torque_off_and_a_valid_file(tmp_path):
+    from real.errors import HardwareFaultError
+    from twin.io import check_roll_file
+
+    rec, error, torque, path = _in_process_run("hw_error=1:5@3.0", tmp_path)  # 5 = overload
+    assert isinstance(error, HardwareFaultError) and "overload" in str(error).lower()
+    assert rec.ended.startswith("fault: HardwareFaultError")
+    assert set(torque.values()) == {0}
+    problems = check_roll_file(path)
+    assert len(problems) == 1 and "ended early" in problems[0]  # intact up to the fault
+    with h5py.File(path) as f:
+        t = f["t"][()]
+        assert 1.5 < t[-1] < 4.0 and np.all(np.diff(t) > 0)
+
+
+def test_a_servo_that_stops_answering_is_named(tmp_path):
+    from real.errors import MissingServoError
+
+    rec, error, torque, path = _in_process_run("mute=2@3.0", tmp_path)
+    assert isinstance(error, MissingServoError) and "2" in str(error)
+    assert torque[1] == 0 and torque[3] == 0  # the muted servo cannot hear the torque-off
+    assert rec.ticks > 50 and path.exists()
+
+
+def test_the_port_vanishing_is_a_typed_error_and_the_file_stays_valid(tmp_path):
+    from real.errors import PortLostError
+    from real.tactile import TaxelStreamLost
+
+    rec, error, _, path = _in_process_run("vanish@3.0", tmp_path)
+    assert isinstance(error, PortLostError | TaxelStreamLost), error
+    assert "unconfirmed" in rec.ended  # nobody can hear a torque-off on a lost port: said
+    assert rec.ticks > 50 and path.exists()
+
+
+def test_garbage_on_the_taxel_stream_is_counted_not_fatal(tmp_path):
+    rec, error, torque, _ = _in_process_run("taxel_garbage=0.2", tmp_path, seed=3)
+    assert error is None and rec.ended == "complete"
+    assert rec.stream_stats["malformed"] > 0 and rec.stream_stats["samples"] > 300
+    assert set(torque.values()) == {0}
+
+
+def test_sigterm_stops_a_run_with_torque_off_and_the_ticks_written(emulator, tmp_path):
+    out = tmp_path / "run.h5"
+    proc = subprocess.Popen([*ETROLL, "hw", "run", "--port", emulator.servo_port,
+                             "--taxel-port", emulator.taxel_port, "--object", "cylinder",
+                             "--out", str(out), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 143, err
+    assert "interrupted" in err and len(err.strip().splitlines()) == 1
+    with h5py.File(out) as f:
+        assert f.attrs["ended"] == "interrupted" and f["t"].shape[0] > 45
+    assert not any(s["torque"] for s in ping(emulator.servo_port)["servos"])
+
+
+def test_plant_file_sets_parameters_that_differ_from_the_twin(tmp_path):
+    from twin.taxels import unit
+
+    plant = tmp_path / "plant.toml"
+    plant.write_text("[plant]\nobject = 'hexagon'\nhole_offset_mm = 1.1\ndead_time_ms = 5\n"
+                     "taxel_gains = [1.1, 0.9, 1.0, 1.2, 0.8, 1.0, 1.0, 1.05, 0.95, 1.0, 1.0, 1.0]"
+                     "\n[hardware]\npalm_zero_width_mm = 90\n")
+    params, hw = load_plant_file(plant)
+    assert params.object == "hexagon" and params.dead_time_s == pytest.approx(0.005)
+    assert hw.palm_zero_width_m == pytest.approx(0.090)
+    array, _ = params.strip()
+    base, _ = unit()
+    np.testing.assert_allclose(array.gains / base.gains, params.taxel_gains)
+    # the holes sit 1.1 mm off the package centres, against the twin's 0.6 mm
+    assert np.abs(array.holes_m - array.centers_m) == pytest.approx(np.full(12, 1.1e-3))
+    for bad in ("[plant]\nobject = 'sphere'\n", "[plant]\nwobble = 1\n", "[nonsense]\n",
+                "[plant]\nnoise_pa = -1\n"):
+        plant.write_text(bad)
+        res = run("emulate", "--plant", str(plant), "--duration-s", "1")
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert math.isfinite(params.noise_pa)
