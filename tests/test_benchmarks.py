@@ -35,6 +35,11 @@ SMOKE = {
                     "minimal_stepping_s", "roll_stepping_s", "python_start_s",
                     "import_numpy_pybullet_s", "import_project_s",
                     "import_scipy_at_run_time_s"}),
+    "control_tick.py": (["--quick"],
+                        {"ticks", "tick_p50_ms", "tick_p99_ms", "tick_max_ms",
+                         "tick_histogram_ms", "missed_deadlines", "taxel_received",
+                         "taxel_expected", "object_lost", "target_p99_ms",
+                         "target_missed_deadlines"}),
 }
 
 
