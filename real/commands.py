@@ -144,11 +144,19 @@ def _on_sigterm(signum, frame) -> None:  # noqa: ARG001
 
 
 def cmd_hw_run(args: argparse.Namespace) -> int:
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)  # first: before anything can start
+    try:
+        return _hw_run(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _hw_run(args: argparse.Namespace) -> int:
     from real.errors import DynamixelError
     from real.record import config_dict, hardware_summary, run_hardware, save_hardware_record
     from real.tactile import TaxelStreamError
     from twin.controllers import make_palm_controller
-    from twin.procedure import PALM_STUDY, TABLE_I
+    from twin.procedure import PALM_STUDY, TABLE_I, ProcedureError
 
     config = _hardware_config(args)
     output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
@@ -166,13 +174,11 @@ def cmd_hw_run(args: argparse.Namespace) -> int:
             bar.update(1)
             bar.set_postfix_str(procedure.phases[phase].name, refresh=False)
 
-    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         rec, error = run_hardware(config, args.taxel_port, args.object, procedure, palm,
                                   procedure_name=args.procedure, taxel_baud=args.taxel_baud,
                                   on_tick=on_tick)
     finally:
-        signal.signal(signal.SIGTERM, previous)
         if bar is not None:
             bar.close()
     summary = None
@@ -185,7 +191,8 @@ def cmd_hw_run(args: argparse.Namespace) -> int:
         if isinstance(error, KeyboardInterrupt):
             sys.stderr.write(f"etroll hw run: interrupted{where}; torque off\n")
             return 143 if isinstance(error, _Terminated) else 130
-        if isinstance(error, DynamixelError | TaxelStreamError | OSError | ValueError):
+        if isinstance(error, DynamixelError | TaxelStreamError | ProcedureError | OSError |
+                      ValueError):
             sys.stderr.write(f"etroll hw run: error: {error}{where}; torque off\n")
             return 1
         raise error

@@ -139,8 +139,8 @@ class HardwareGripper:
 
     # --- lifetime -------------------------------------------------------------------------------
     def start(self) -> HardwareGripper:
-        """Open the bus, check that three XM430-W350-R answer, put the fingers in position mode
-        holding where they are, the palm in position mode, torque on; the clock starts."""
+        """Open the bus, check that three XM430-W350-R answer, put all three in position mode
+        holding where they stand, torque on; the clock starts."""
         c = self.config
         self.bus.open()
         try:
@@ -149,6 +149,10 @@ class HardwareGripper:
             for dxl_id in c.ids:
                 self.bus.set_operating_mode(dxl_id, ct.POSITION_MODE, enable_torque=False)
                 self._modes[dxl_id] = ct.POSITION_MODE
+                # hold where it stands when the torque comes on (Goal Position keeps whatever
+                # it held before: a servo would jump to it at full speed)
+                self.bus.write_raw(dxl_id, "goal_position",
+                                   self.bus.read_raw(dxl_id, "present_position"))
             self.bus.set_torque(c.ids, True)
         except BaseException:
             self.close()

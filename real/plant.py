@@ -231,6 +231,7 @@ class EmulatedETroll:
         self.taxels = None
         self.world = None
         self._taxel_rate = taxel_rate_hz
+        self._grasp_began: float | None = None
         self.error: BaseException | None = None
 
     # --- lifetime -------------------------------------------------------------------------------
@@ -325,7 +326,7 @@ class EmulatedETroll:
             if applied is not None:
                 self._apply(applied)
                 if self.world.object_held:
-                    self._maybe_release(applied)
+                    self._maybe_release(applied, sim_t)
             self.world.advance((k + 1) * dt)
             k += 1
             self.stats.steps = k
@@ -365,13 +366,19 @@ class EmulatedETroll:
         else:
             w.command_palm_width(st.palm_width_m)
 
-    def _maybe_release(self, goals) -> None:
-        """The operator lets go once both fingers press on the object (each surface carries
-        more than 0.05 N, a twentieth of the paper's ~1 N grip: assumption)."""
-        w = self.world
-        if not any(g.torque_enabled and g.mode == ct.CURRENT_MODE for g in goals.values()):
+    def _maybe_release(self, goals, sim_t: float) -> None:
+        """The operator lets go once a finger in current mode presses on the object (its surface
+        carries more than 0.05 N, a twentieth of the paper's ~1 N grip: assumption), or at the
+        latest 0.5 s after the grasp began (a held object must not stay pinned in space)."""
+        w, hw = self.world, self.hardware
+        pushing = [f for f in Finger if goals[hw.finger_id(f)].torque_enabled
+                   and goals[hw.finger_id(f)].mode == ct.CURRENT_MODE]
+        if not pushing:
             return
-        if min(w.surface_contacts(f).total_n for f in Finger) > 0.05:
+        if self._grasp_began is None:
+            self._grasp_began = sim_t
+        if (sim_t - self._grasp_began >= 0.5
+                or max(w.surface_contacts(f).total_n for f in pushing) > 0.05):
             w.release_object()
 
     def _publish(self) -> None:

@@ -181,7 +181,7 @@ def test_sigterm_stops_a_run_with_torque_off_and_the_ticks_written(emulator, tmp
                              "--taxel-port", emulator.taxel_port, "--object", "cylinder",
                              "--out", str(out), "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
+    time.sleep(6.0)  # start-up (imports, the first taxel sample, torque on), then ticks
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 143, err

@@ -217,6 +217,8 @@ class StreamingSensor:
         # stage 3 as in twin.sensor.relax: the same first-order low-pass (scipy.signal.lfilter),
         # its state carried from tick to tick
         decay = math.exp(-1.0 / (self.rate_hz * tau)) if self._relax else 0.0
+        if self._relax:  # import it now: ~0.4 s, which a real-time loop cannot pay mid-run
+            from scipy import signal  # noqa: F401
         self._ba = ([1.0 - decay], [1.0, -decay])
         self._zi = np.zeros((1, p.n_taxels))  # filter state, Pa
         self._drift_rate = None
