@@ -277,7 +277,7 @@ class EmulatedETroll:
             self.world = None
 
     def __enter__(self) -> EmulatedETroll:
-        self.start()
+        self.servo_port, self.taxel_port = self.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
