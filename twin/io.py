@@ -90,6 +90,10 @@ def read_roll_file(path: str | os.PathLike[str]) -> dict:
             out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
         out["config"] = json.loads(f.attrs["config"])
         out["summary"] = json.loads(f.attrs["summary"])
+        for key in ("phase_names", "rate_hz", "source", "ended"):
+            if key in f.attrs:
+                v = f.attrs[key]
+                out[key] = v.item() if hasattr(v, "item") else v
     return out
 
 
@@ -145,3 +149,53 @@ def check_roll_file(path: str | os.PathLike[str]) -> list[str]:
             problems.append(f"{path}: the recording ended early ({ended}); its ticks up to then "
                             "are intact")
     return problems
+
+
+SESSION_FORMAT = "etroll-session"
+
+
+def save_session(path: str | os.PathLike[str], session: dict, config: dict,
+                 force: bool = True) -> Path:
+    """Write a twin session (twin.mirror.replay's dict) atomically. Layout (SI, ``unit``
+    attributes)::
+
+        attrs: format="etroll-session", rate_hz, config (JSON), object, x0_m, phase_names
+        /t                      (T,)    s
+        /phase                  (T,)    index into attrs["phase_names"]
+        /real/raw               (T, C)  Pa  as the real sensor streamed it (NaN: no sample)
+        /predicted/raw          (T, C)  Pa  the twin's causal prediction, tick by tick
+        /real/calibrated, /predicted/calibrated   (T, C)  N
+        /object_pos, /object_quat  (T, 3), (T, 4)  the simulated object (link frame)
+        /taxels/used_channels, calibration_slope, calibration_intercept
+    """
+    from common import __version__
+
+    cal = session["calibration"]
+
+    def fill(f: h5py.File) -> None:
+        f.attrs["format"] = SESSION_FORMAT
+        f.attrs["version"] = 1
+        f.attrs["package_version"] = __version__
+        f.attrs["rate_hz"] = session["rate_hz"]
+        f.attrs["config"] = json.dumps(config)
+        f.attrs["object"] = session["object"]
+        f.attrs["x0_m"] = session["x0_m"]
+        f.attrs["phase_names"] = json.dumps(list(session["phase_names"]))
+        f.attrs["object_pose_frame"] = OBJECT_POSE_FRAME
+        _ds(f, "t", session["t"], "s")
+        _ds(f, "phase", np.asarray(session["phase"], np.int8), "1")
+        for side in ("real", "predicted"):
+            raw = np.asarray(session[f"{side}_raw"], dtype=float)
+            g = f.create_group(side)
+            _ds(g, "raw", raw, "Pa")
+            _ds(g, "calibrated", cal.apply(raw).astype(np.float32), "N")
+        _ds(f, "object_pos", session["object_pos"], "m")
+        _ds(f, "object_quat", session["object_quat"], "1")
+        g = f.create_group("taxels")
+        _ds(g, "used_channels", np.asarray(session["used_channels"], np.int8), "1")
+        _ds(g, "calibration_slope", cal.slope_pa_per_n, "Pa/N")
+        _ds(g, "calibration_intercept", cal.intercept_pa, "Pa")
+
+    import numpy as np
+
+    return write_hdf5_atomically(path, fill, force=force)

@@ -220,6 +220,30 @@ class SimWorld:
                                  targetPosition=half, maxVelocity=g.palm_speed_limit_m_s,
                                  force=g.palm_force_limit_n / 2, physicsClientId=self._cid)
 
+    # ------------------------------------------------------------------ mirroring (twin mode)
+    def track_finger(self, finger: Finger, theta_rad: float, theta_dot_rad_s: float) -> None:
+        """Follow a measured finger angle: a position target with velocity feed-forward, held
+        by up to the stall torque (twin mode's pulling finger; see twin.mirror)."""
+        s = self.spec.servo
+        pb.setJointMotorControl2(self.hand, self.j_finger[finger], pb.POSITION_CONTROL,
+                                 targetPosition=math.pi / 2 - theta_rad,
+                                 targetVelocity=-theta_dot_rad_s, force=s.stall_torque_nm,
+                                 positionGain=0.3, velocityGain=1.0, physicsClientId=self._cid)
+
+    def track_palm(self, width_m: float, rate_m_s: float) -> None:
+        """Follow a measured palm width with velocity feed-forward (both racks, geared)."""
+        g = self.spec
+        half = min(max(width_m, g.palm_width_min_m), g.palm_width_max_m) / 2
+        pb.setJointMotorControl2(self.hand, self.j_palm[0], pb.POSITION_CONTROL,
+                                 targetPosition=half, targetVelocity=rate_m_s / 2,
+                                 force=g.palm_force_limit_n / 2, positionGain=0.3,
+                                 velocityGain=1.0, physicsClientId=self._cid)
+
+    def step(self) -> None:
+        """One physics step."""
+        pb.stepSimulation(physicsClientId=self._cid)
+        self.steps += 1
+
     def advance(self, until_s: float) -> None:
         n = int(round(until_s * self.params.physics_hz)) - self.steps
         for _ in range(n):

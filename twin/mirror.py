@@ -1,0 +1,156 @@
+"""Twin mode's simulation: a world that follows measured joint states instead of running its
+own procedure, and predicts, causally, what each taxel should read.
+
+Choice of drive (docs/architecture.md, "Twin mode"): driving both fingers to their measured
+angles over-constrains a rigid object (one encoder tick at the contact is ~0.13 mm, as large as
+the solver's penetrations), so the grip force would come from solver error. The mirror drives
+the pulling finger and the palm to their measured states (interpolated between samples at the
+physics rate, with velocity feed-forward) and the pushing finger with its measured torque (from
+its present current), as the real servo does in current mode; the object is simulated.
+
+Causality: the prediction for tick k uses only the states up to tick k. At tick k the mirror
+steps from t(k-1) to t(k), its targets moving linearly from state k-1 to state k, then senses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from twin.gripper import Finger, GripperState
+from twin.taxels import StreamingSensor
+from twin.world import PhysicsParams, SimWorld
+from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
+
+
+def estimate_initial_x0(first_raw_pa: np.ndarray | None, array) -> float:
+    """The object's initial position along the strip from its midpoint, m: eq. (4) with the
+    fingers perpendicular puts the contact at l_mid (x0 = 0); the first taxel contact refines it
+    to the centre of the taxel that reads most above its baseline, when one clearly does
+    (more than 50 Pa above baseline: ten times the noise, assumption)."""
+    if first_raw_pa is None:
+        return 0.0
+    excess = np.asarray(first_raw_pa, dtype=float) - array.baselines_pa
+    if not np.isfinite(excess).any() or np.nanmax(excess) < 50.0:
+        return 0.0
+    return float(array.centers_m[int(np.nanargmax(excess))])
+
+
+class Mirror:
+    """A simulated E-TRoll that mirrors measured joint states, with the object simulated.
+
+    ``first``: the first measured state (the world starts from it: palm width and finger
+    angles); ``x0_m``/``angle0_rad``: the object's initial pose (see
+    :func:`estimate_initial_x0`). ``sensor``: the taxel model whose readings are predicted."""
+
+    def __init__(self, obj: PrismSpec | str, first: GripperState, *, x0_m: float = 0.0,
+                 angle0_rad: float = 0.0, params: PhysicsParams | None = None,
+                 sensor: StreamingSensor | None = None) -> None:
+        self.obj = resolve_object(obj)
+        width = float(first.palm_width_m)
+        g = DEFAULT_GRIPPER
+        if not (math.isfinite(width) and g.palm_width_min_m <= width <= g.palm_width_max_m):
+            raise ValueError(f"measured palm width {width * 1e3:.1f} mm outside the hand's range")
+        self.world = SimWorld(self.obj, x0_m=x0_m, angle0_rad=angle0_rad, params=params)
+        self.sensor = sensor or StreamingSensor(self.obj)
+        self.last: GripperState = first
+        self.t0 = float(first.time_s)
+        self._sim_t = 0.0
+        self.ticks = 0
+
+    def close(self) -> None:
+        self.world.close()
+
+    def __enter__(self) -> Mirror:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def step(self, state: GripperState, pulling: Finger) -> np.ndarray:
+        """Advance to ``state`` (measured at tick k) and return the predicted raw readings (n,)
+        Pa at that instant."""
+        w = self.world
+        dt = w.dt
+        t_prev = self.last.time_s - self.t0
+        t_now = state.time_s - self.t0
+        span = max(t_now - t_prev, 1e-9)
+        pushing = Finger.SENSING if pulling == Finger.RUBBER else Finger.RUBBER
+        rate_theta = (state.theta_rad - self.last.theta_rad) / span
+        rate_width = (state.palm_width_m - self.last.palm_width_m) / span
+        n = max(0, int(round(t_now / dt)) - w.steps)
+        for i in range(1, n + 1):
+            a = min(1.0, (i * dt) / span) if n else 1.0
+            theta = self.last.theta_rad + a * (state.theta_rad - self.last.theta_rad)
+            width = self.last.palm_width_m + a * (state.palm_width_m - self.last.palm_width_m)
+            w.track_finger(pulling, float(theta[pulling]), float(rate_theta[pulling]))
+            w.command_finger_torque(pushing, float(state.torque_nm[pushing]))
+            w.track_palm(float(width), float(rate_width))
+            w.step()
+        self.last = state
+        self.ticks += 1
+        st = w.state()
+        pos, quat = w.object_pose()
+        return self.sensor.step(float(st.theta_rad[Finger.SENSING]), st.palm_width_m, pos, quat,
+                                w.surface_contacts(Finger.SENSING).total_n)
+
+    def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.world.object_pose()
+
+
+def pulling_by_phase(phase_names) -> list[Finger]:
+    """Which finger pulls in each named phase (the Table I procedures' phases)."""
+    from twin.procedure import PALM_STUDY, TABLE_I
+
+    known = {p.name: p.pulling for p in (*TABLE_I.phases, *PALM_STUDY.phases)}
+    missing = [n for n in phase_names if n not in known]
+    if missing:
+        raise ValueError(f"unknown phases {missing}: the mirror knows Table I's")
+    return [known[n] for n in phase_names]
+
+
+def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingSensor | None
+           = None, rng: np.random.Generator | None = None) -> dict:
+    """Mirror a recorded run (:func:`twin.io.read_roll_file` of an ``etroll hw run`` file):
+    the predicted raw taxel readings at every tick, the simulated object pose, and the
+    measured (real) readings beside them. Noise-free unless ``rng`` is given."""
+    import json
+
+    from twin.taxels import unit
+
+    cfg = record["config"]
+    obj = cfg["object_name"]
+    phase_names = json.loads(record["phase_names"]) if isinstance(record.get("phase_names"),
+                                                                   str) else None
+    if phase_names is None:
+        raise ValueError("the recording has no phase names")
+    pulling = pulling_by_phase(phase_names)
+    t, theta = record["t"], record["theta"]
+    states = [GripperState(time_s=float(t[k]), theta_rad=np.asarray(theta[k]),
+                           theta_dot_rad_s=np.asarray(record["theta_dot"][k]),
+                           torque_nm=np.asarray(record["torque"][k]),
+                           palm_width_m=float(record["palm_width"][k]),
+                           palm_width_rate_m_s=float(record.get("palm_width_rate",
+                                                                np.zeros(len(t)))[k]))
+              for k in range(len(t))]
+    array, calibration = unit()
+    if sensor is None:
+        sensor = StreamingSensor(obj, array, calibration, rng, with_drift=rng is not None)
+    real = np.asarray(record["taxels"]["raw"], dtype=float)
+    phase = np.asarray(record["phase"], dtype=int)
+    grasped = np.flatnonzero(phase > 0)
+    x0 = estimate_initial_x0(real[grasped[0]] if grasped.size else None, sensor.array)
+    predicted = np.zeros_like(real)
+    pos = np.zeros((len(t), 3))
+    quat = np.zeros((len(t), 4))
+    with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor) as m:
+        for k, st in enumerate(states):
+            predicted[k] = m.step(st, pulling[phase[k]])
+            p, q = m.object_pose()
+            pos[k], quat[k] = p, q
+    return {"t": np.asarray(t, dtype=float), "real_raw": real, "predicted_raw": predicted,
+            "object_pos": pos, "object_quat": quat, "x0_m": x0, "object": obj,
+            "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
+            "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
+            "phase_names": phase_names}
