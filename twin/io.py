@@ -166,6 +166,8 @@ def save_session(path: str | os.PathLike[str], session: dict, config: dict,
         /predicted/raw          (T, C)  Pa  the twin's causal prediction, tick by tick
         /real/calibrated, /predicted/calibrated   (T, C)  N
         /object_pos, /object_quat  (T, 3), (T, 4)  the simulated object (link frame)
+        /sensor_inputs/{theta_sensing, palm_width, object_pos, object_quat, strip_force}
+                                what the taxel model was given at each tick (for refitting)
         /taxels/used_channels, calibration_slope, calibration_intercept
     """
     from common import __version__
@@ -191,6 +193,12 @@ def save_session(path: str | os.PathLike[str], session: dict, config: dict,
             _ds(g, "calibrated", cal.apply(raw).astype(np.float32), "N")
         _ds(f, "object_pos", session["object_pos"], "m")
         _ds(f, "object_quat", session["object_quat"], "1")
+        if "inputs" in session:
+            g = f.create_group("sensor_inputs")
+            units = {"theta_sensing": "rad", "palm_width": "m", "object_pos": "m",
+                     "object_quat": "1", "strip_force": "N"}
+            for name, data in session["inputs"].as_dict().items():
+                _ds(g, name, data, units[name])
         g = f.create_group("taxels")
         _ds(g, "used_channels", np.asarray(session["used_channels"], np.int8), "1")
         _ds(g, "calibration_slope", cal.slope_pa_per_n, "Pa/N")

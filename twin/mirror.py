@@ -56,8 +56,10 @@ class Mirror:
         self.sensor = sensor or StreamingSensor(self.obj)
         self.last: GripperState = first
         self.t0 = float(first.time_s)
-        self._sim_t = 0.0
         self.ticks = 0
+        #: what the sensor model was given at the last tick: (theta_sensing, palm width,
+        #: object position (3,), quaternion (4,), strip normal force) in SI units
+        self.last_inputs: tuple = ()
 
     def close(self) -> None:
         self.world.close()
@@ -92,11 +94,43 @@ class Mirror:
         self.ticks += 1
         st = w.state()
         pos, quat = w.object_pose()
-        return self.sensor.step(float(st.theta_rad[Finger.SENSING]), st.palm_width_m, pos, quat,
-                                w.surface_contacts(Finger.SENSING).total_n)
+        force = w.surface_contacts(Finger.SENSING).total_n
+        self.last_inputs = (float(st.theta_rad[Finger.SENSING]), float(st.palm_width_m), pos,
+                            quat, float(force))
+        return self.sensor.step(*self.last_inputs)
 
     def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self.world.object_pose()
+
+
+class SensorInputs:
+    """What the taxel model is given at each tick (stage 0's inputs), kept with a session so
+    that the sensor's parameters can be refitted without rerunning the physics
+    (``etroll calibrate``): the sensing finger's angle (T,), the palm width (T,), the object's
+    link-frame position (T, 3) and quaternion (T, 4), the strip's normal force (T,)."""
+
+    def __init__(self, theta_sensing_rad, palm_width_m, object_pos_m, object_quat_xyzw,
+                 strip_force_n) -> None:
+        self.theta_sensing_rad = np.asarray(theta_sensing_rad, dtype=float)
+        self.palm_width_m = np.asarray(palm_width_m, dtype=float)
+        self.object_pos_m = np.asarray(object_pos_m, dtype=float)
+        self.object_quat_xyzw = np.asarray(object_quat_xyzw, dtype=float)
+        self.strip_force_n = np.asarray(strip_force_n, dtype=float)
+
+    @classmethod
+    def empty(cls, n: int) -> SensorInputs:
+        return cls(np.zeros(n), np.zeros(n), np.zeros((n, 3)), np.tile([0, 0, 0, 1.0], (n, 1)),
+                   np.zeros(n))
+
+    def set(self, k: int, theta, width, pos, quat, force) -> None:
+        self.theta_sensing_rad[k], self.palm_width_m[k] = theta, width
+        self.object_pos_m[k], self.object_quat_xyzw[k] = pos, quat
+        self.strip_force_n[k] = force
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {"theta_sensing": self.theta_sensing_rad, "palm_width": self.palm_width_m,
+                "object_pos": self.object_pos_m, "object_quat": self.object_quat_xyzw,
+                "strip_force": self.strip_force_n}
 
 
 def pulling_by_phase(phase_names) -> list[Finger]:
@@ -142,15 +176,14 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     grasped = np.flatnonzero(phase > 0)
     x0 = estimate_initial_x0(real[grasped[0]] if grasped.size else None, sensor.array)
     predicted = np.zeros_like(real)
-    pos = np.zeros((len(t), 3))
-    quat = np.zeros((len(t), 4))
+    inputs = SensorInputs.empty(len(t))
     with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor) as m:
         for k, st in enumerate(states):
             predicted[k] = m.step(st, pulling[phase[k]])
-            p, q = m.object_pose()
-            pos[k], quat[k] = p, q
+            inputs.set(k, *m.last_inputs)
     return {"t": np.asarray(t, dtype=float), "real_raw": real, "predicted_raw": predicted,
-            "object_pos": pos, "object_quat": quat, "x0_m": x0, "object": obj,
+            "inputs": inputs, "object_pos": inputs.object_pos_m,
+            "object_quat": inputs.object_quat_xyzw, "x0_m": x0, "object": obj,
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "phase_names": phase_names}
