@@ -182,7 +182,7 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             predicted[k] = m.step(st, pulling[phase[k]])
             inputs.set(k, *m.last_inputs)
     return {"t": np.asarray(t, dtype=float), "real_raw": real, "predicted_raw": predicted,
-            "inputs": inputs, "object_pos": inputs.object_pos_m,
+            "inputs": inputs, "states": states, "object_pos": inputs.object_pos_m,
             "object_quat": inputs.object_quat_xyzw, "x0_m": x0, "object": obj,
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,

@@ -1,0 +1,178 @@
+"""Twin sessions on disk: written tick by tick and flushed as they go, so that a fault or Ctrl-C
+leaves a valid file up to that moment; read back for replay, comparison and calibration.
+
+Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
+
+    attrs: format="etroll-session", version, rate_hz, object, x0_m, mode (live-active,
+           live-passive, replay), config (JSON), phase_names (JSON), ended, ticks,
+           object_pose_frame, package_version
+    /t, /phase, /theta, /theta_dot, /torque, /palm_width, /palm_width_rate
+                                 the measured joint states (as a roll file: a session replays)
+    /real/raw          (T, C) Pa  the real taxel stream at each tick (NaN: no sample yet)
+    /predicted/raw     (T, C) Pa  the twin's causal prediction for the same tick
+    /sensor_inputs/{theta_sensing, palm_width, object_pos, object_quat, strip_force}
+                                 what the taxel model was given (for refitting the sensor)
+    /object_pos, /object_quat    the simulated object's link frame (= sensor_inputs')
+    /tick_s            (T,)   s   the tick's own compute time (read + mirror + write)
+    /taxels/used_channels, calibration_slope, calibration_intercept
+Calibrated traces are computed on read: ``(raw - intercept) / slope``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from twin.gripper import GripperState
+
+SESSION_FORMAT = "etroll-session"
+SESSION_VERSION = 1
+
+_SERIES = {  # name: (per-tick shape, unit)
+    "t": ((), "s"), "phase": ((), "1"), "theta": ((2,), "rad"), "theta_dot": ((2,), "rad/s"),
+    "torque": ((2,), "N m"), "palm_width": ((), "m"), "palm_width_rate": ((), "m/s"),
+    "tick_s": ((), "s"),
+    "sensor_inputs/theta_sensing": ((), "rad"), "sensor_inputs/palm_width": ((), "m"),
+    "sensor_inputs/object_pos": ((3,), "m"), "sensor_inputs/object_quat": ((4,), "1"),
+    "sensor_inputs/strip_force": ((), "N"),
+}
+
+
+class SessionWriter:
+    """Append one tick at a time; ``flush_every`` ticks are flushed to disk together. The file
+    is created at a temporary name and renamed into place at once (so the path always holds a
+    readable session), then grows in place."""
+
+    def __init__(self, path: str | os.PathLike[str], *, n_taxels: int, rate_hz: float,
+                 object_name: str, mode: str, config: dict, phase_names, calibration,
+                 used_channels, x0_m: float = 0.0, force: bool = True,
+                 flush_every: int = 45) -> None:
+        from common import __version__
+        from common.files import check_output
+        from twin.io import OBJECT_POSE_FRAME
+
+        self.path = check_output(path, force=force)
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        f = h5py.File(tmp, "w")
+        f.attrs["format"] = SESSION_FORMAT
+        f.attrs["version"] = SESSION_VERSION
+        f.attrs["package_version"] = __version__
+        f.attrs["rate_hz"] = float(rate_hz)
+        f.attrs["object"] = object_name
+        f.attrs["x0_m"] = float(x0_m)
+        f.attrs["mode"] = mode
+        f.attrs["config"] = json.dumps(config)
+        f.attrs["phase_names"] = json.dumps(list(phase_names))
+        f.attrs["object_pose_frame"] = OBJECT_POSE_FRAME
+        f.attrs["ended"] = "running"
+        f.attrs["ticks"] = 0
+        self._d: dict[str, h5py.Dataset] = {}
+        for name, (shape, unit) in _SERIES.items():
+            self._make(f, name, shape, unit)
+        for name in ("real/raw", "predicted/raw"):
+            self._make(f, name, (n_taxels,), "Pa")
+        g = f.create_group("taxels")
+        g["used_channels"] = np.asarray(used_channels, np.int8)
+        g["calibration_slope"] = calibration.slope_pa_per_n
+        g["calibration_slope"].attrs["unit"] = "Pa/N"
+        g["calibration_intercept"] = calibration.intercept_pa
+        g["calibration_intercept"].attrs["unit"] = "Pa"
+        f.flush()
+        f.close()
+        os.replace(tmp, self.path)
+        self.f = h5py.File(self.path, "a")
+        self._d = {name: self.f[name] for name in (*_SERIES, "real/raw", "predicted/raw")}
+        self.n = 0
+        self.flush_every = max(1, int(flush_every))
+        self._rows: list[dict] = []
+
+    def _make(self, f: h5py.File, name: str, shape: tuple, unit: str) -> None:
+        dtype = np.int8 if name == "phase" else np.float64
+        d = f.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=dtype,
+                             chunks=(256, *shape))
+        d.attrs["unit"] = unit
+
+    def add(self, state: GripperState, phase: int, real_raw, predicted_raw, inputs: tuple,
+            tick_s: float = 0.0) -> None:
+        theta_s, width_s, pos, quat, force = inputs
+        self._rows.append({
+            "t": state.time_s, "phase": phase, "theta": state.theta_rad,
+            "theta_dot": state.theta_dot_rad_s, "torque": state.torque_nm,
+            "palm_width": state.palm_width_m, "palm_width_rate": state.palm_width_rate_m_s,
+            "tick_s": tick_s, "sensor_inputs/theta_sensing": theta_s,
+            "sensor_inputs/palm_width": width_s, "sensor_inputs/object_pos": pos,
+            "sensor_inputs/object_quat": quat, "sensor_inputs/strip_force": force,
+            "real/raw": real_raw, "predicted/raw": predicted_raw})
+        if len(self._rows) >= self.flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._rows:
+            return
+        k = len(self._rows)
+        for name, d in self._d.items():
+            d.resize(self.n + k, axis=0)
+            d[self.n:] = np.asarray([r[name] for r in self._rows], dtype=d.dtype)
+        self.n += k
+        self._rows.clear()
+        self.f.attrs["ticks"] = self.n
+        self.f.flush()
+
+    def close(self, ended: str = "complete") -> Path:
+        self.flush()
+        self.f.attrs["ended"] = ended
+        self.f.flush()
+        self.f.close()
+        return self.path
+
+
+def read_session(path: str | os.PathLike[str]) -> dict:
+    """A session as a dict of arrays and attributes (``ValueError``: not a session)."""
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path}: not an HDF5 file ({e})") from None
+    with f:
+        if f.attrs.get("format") != SESSION_FORMAT:
+            raise ValueError(f"{path}: not an E-TRoll twin session")
+        out: dict = {k: f[k][()] for k in _SERIES if k in f}
+        out["real_raw"] = f["real/raw"][()]
+        out["predicted_raw"] = f["predicted/raw"][()]
+        out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
+        for k, v in f.attrs.items():
+            out[k] = v.item() if hasattr(v, "item") else v
+        out["config"] = json.loads(out["config"])
+    return out
+
+
+def as_record(session: dict) -> dict:
+    """A session in the shape :func:`twin.mirror.replay` takes (like a roll file's)."""
+    rec = {k: session[k] for k in ("t", "phase", "theta", "theta_dot", "torque", "palm_width",
+                                   "palm_width_rate") if k in session}
+    rec["taxels"] = {"raw": session["real_raw"]}
+    rec["config"] = {"object_name": session["object"]}
+    rec["phase_names"] = session["phase_names"]
+    rec["rate_hz"] = session["rate_hz"]
+    return rec
+
+
+def save_session(path, session: dict, config: dict, *, mode: str = "replay",
+                 force: bool = True) -> Path:
+    """Write a whole session (twin.mirror.replay's dict plus the measured states) at once."""
+    n = len(session["t"])
+    w = SessionWriter(path, n_taxels=session["real_raw"].shape[1], rate_hz=session["rate_hz"],
+                      object_name=session["object"], mode=mode, config=config,
+                      phase_names=session["phase_names"], calibration=session["calibration"],
+                      used_channels=session["used_channels"], x0_m=session["x0_m"], force=force,
+                      flush_every=max(n, 1))
+    inp = session["inputs"]
+    for k in range(n):
+        st = session["states"][k]
+        w.add(st, int(session["phase"][k]), session["real_raw"][k], session["predicted_raw"][k],
+              (inp.theta_sensing_rad[k], inp.palm_width_m[k], inp.object_pos_m[k],
+               inp.object_quat_xyzw[k], inp.strip_force_n[k]))
+    return w.close("complete")
