@@ -267,12 +267,23 @@ class ServoBus:
                             "its default 16 ms latency set latency_timer_ms=16",
                             self.config.port, exc)
 
-    def close(self) -> dict[int, str]:
+    def close(self, *, torque_off: bool = True) -> dict[int, str]:
         """Turn the torque off on every configured servo (whatever happened before), then close
         the port. Never raises for a servo that did not answer: returns ``{id: reason}`` of the
-        servos whose torque-off was not confirmed (and logs them)."""
+        servos whose torque-off was not confirmed (and logs them).
+
+        ``torque_off=False`` only closes the port: for a listener that must send no write
+        instruction at all (twin mode's passive mode, while other software drives the
+        robot and owns its torque)."""
         with self._lock:
             if self._port is None:
+                return {}
+            if not torque_off:
+                try:
+                    self._port.closePort()
+                except Exception:  # noqa: BLE001 - the port may already be gone
+                    pass
+                self._port = None
                 return {}
             failures: dict[int, str] = {}
             lost = False

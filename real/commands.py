@@ -17,6 +17,7 @@ PROCEDURES = ("table1", "palm-study")
 def register(sub: argparse._SubParsersAction) -> None:
     _add_hw(sub)
     _add_emulate(sub)
+    _add_twin(sub)
 
 
 def _port_args(p: argparse.ArgumentParser) -> None:
@@ -265,4 +266,158 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     sys.stderr.write(f"etroll emulate: stopped after {s.steps} physics steps "
                      f"({s.late_steps} late, max lag {s.max_lag_s * 1e3:.1f} ms), "
                      f"{s.taxel_samples} taxel samples\n")
+    return 0
+
+
+# ---------------------------------------------------------------------------- twin
+def _add_twin(sub: argparse._SubParsersAction) -> None:
+    from urdf.spec import ALL_OBJECTS
+
+    p = sub.add_parser("twin", help="mirror the hardware (live or a recorded run) in the twin",
+                       description="Twin mode: the simulation follows the hardware's joint "
+                       "states tick by tick, predicts every taxel causally, and records the "
+                       "prediction beside the real taxel stream in a session file (flushed as "
+                       "it goes). Live: --port and --taxel-port, --mode active runs Table I on "
+                       "the hardware, --mode passive only listens (no write instruction at all). "
+                       "Offline: --replay RUN.h5 (a file of etroll hw run, or a session).")
+    p.add_argument("--port", default=None, help="servo bus port (live)")
+    p.add_argument("--baud", type=int, default=57600)
+    p.add_argument("--ids", type=int, nargs=3, default=[1, 2, 3],
+                   metavar=("SENSING", "RUBBER", "PALM"))
+    p.add_argument("--latency-timer-ms", type=int, default=1)
+    p.add_argument("--taxel-port", default=None, help="taxel stream port (live)")
+    p.add_argument("--taxel-baud", type=int, default=115200)
+    p.add_argument("--object", choices=list(ALL_OBJECTS), default=None,
+                   help="the object in the hand (live)")
+    p.add_argument("--mode", choices=("active", "passive"), default="active")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="passive mode: listen this long (default: until Ctrl-C)")
+    p.add_argument("--replay", default=None, help="mirror this recorded run instead")
+    p.add_argument("--out", required=True, help="session file to write (HDF5)")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_twin)
+
+
+def cmd_twin(args: argparse.Namespace) -> int:
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _twin(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _twin(args: argparse.Namespace) -> int:
+    output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
+    if args.replay:
+        if args.port or args.taxel_port:
+            raise CliError("--replay mirrors a recorded run: give it without --port/--taxel-port")
+        return _twin_replay(args)
+    if not (args.port and args.taxel_port and args.object):
+        raise CliError("live twin mode needs --port, --taxel-port and --object "
+                       "(or --replay RUN.h5)")
+    if args.duration_s is not None and not (math.isfinite(args.duration_s) and
+                                            args.duration_s > 0):
+        raise CliError("--duration-s must be > 0")
+    return _twin_live(args)
+
+
+def _twin_replay(args: argparse.Namespace) -> int:
+    import time as _time
+
+    from twin.io import read_roll_file
+    from twin.mirror import replay
+    from twin.session import as_record, read_session, save_session
+
+    t0 = _time.perf_counter()
+    try:
+        try:
+            record = as_record(read_session(args.replay))
+        except ValueError:
+            record = read_roll_file(args.replay)
+        session = replay(record)
+    except (ValueError, KeyError, OSError) as e:
+        raise CliError(f"{args.replay}: {e}") from None
+    save_session(args.out, session, {"replay": str(args.replay)}, force=args.force)
+    took = _time.perf_counter() - t0
+    span = float(session["t"][-1] - session["t"][0]) if len(session["t"]) > 1 else 0.0
+    summary = {"replayed": str(args.replay), "ticks": len(session["t"]), "duration_s": span,
+               "seconds": round(took, 2),
+               "times_real_time": round(span / took, 1) if took > 0 else None,
+               "x0_mm": session["x0_m"] * 1e3}
+    print_summary(summary, args.json)
+    if not args.json:
+        wrote(args.out)
+    return 0
+
+
+def _twin_live(args: argparse.Namespace) -> int:
+    from real.errors import DynamixelError
+    from real.tactile import TaxelStreamError
+    from real.twinmode import run_twin, running_error
+    from twin.controllers import make_palm_controller
+    from twin.procedure import TABLE_I, ProcedureError
+    from twin.session import SessionWriter
+    from twin.taxels import unit
+
+    config = _hardware_config(args)
+    array, calibration = unit()
+    used = list(array.params.used_channels)
+    procedure = TABLE_I if args.mode == "active" else None
+    phase_names = [p.name for p in TABLE_I.phases] if args.mode == "active" else ["passive"]
+
+    def writer(x0: float) -> SessionWriter:
+        return SessionWriter(args.out, n_taxels=array.params.n_taxels,
+                             rate_hz=array.params.sample_rate_hz, object_name=args.object,
+                             mode=f"live-{args.mode}", config={"port": args.port,
+                                                               "taxel_port": args.taxel_port,
+                                                               "mode": args.mode},
+                             phase_names=phase_names, calibration=calibration,
+                             used_channels=used, x0_m=x0, force=args.force)
+
+    bar = None
+    if not args.no_progress and not args.json:
+        from tqdm import tqdm
+
+        total = int(TABLE_I.nominal_duration_s() * 45) if args.mode == "active" else (
+            int(args.duration_s * 45) if args.duration_s else None)
+        bar = tqdm(total=total, unit="tick", desc=f"twin {args.mode}", dynamic_ncols=True)
+    reals, preds = [], []
+
+    def on_tick(k: int, d: dict) -> None:
+        reals.append(d["real"])
+        preds.append(d["predicted"])
+        if bar is not None:
+            bar.update(1)
+            if k % 45 == 44:
+                err = running_error(np.asarray(reals), np.asarray(preds), calibration, used)
+                bar.set_postfix_str(f"median RMSE {err:.3f} N")
+
+    import numpy as np
+
+    try:
+        path, error = run_twin(config, args.taxel_port, args.object, writer, mode=args.mode,
+                               procedure=procedure, palm=make_palm_controller("dynamic"),
+                               duration_s=args.duration_s, taxel_baud=args.taxel_baud,
+                               on_tick=on_tick)
+    finally:
+        if bar is not None:
+            bar.close()
+    err = running_error(np.asarray(reals), np.asarray(preds), calibration, used) \
+        if reals else float("nan")
+    if error is not None:
+        where = f"; {len(reals)} ticks in {path}" if path else "; nothing recorded"
+        if isinstance(error, KeyboardInterrupt):
+            sys.stderr.write(f"etroll twin: interrupted{where}\n")
+            return 143 if isinstance(error, _Terminated) else 130
+        if isinstance(error, DynamixelError | TaxelStreamError | ProcedureError | OSError |
+                      ValueError):
+            sys.stderr.write(f"etroll twin: error: {error}{where}\n")
+            return 1
+        raise error
+    summary = {"mode": args.mode, "ticks": len(reals), "median_rmse_n": err, "session": path}
+    print_summary(summary, args.json)
+    if not args.json:
+        wrote(args.out)
     return 0

@@ -1,0 +1,152 @@
+"""Twin mode on the hardware: the mirrored simulation follows the live joint states and
+predicts each taxel tick by tick, beside the real taxel stream, into a session file.
+
+- ``active``: the Table I procedure runs on the hardware (as ``etroll hw run``) while mirroring.
+- ``passive``: other software drives the robot; the twin only listens. It sends no write
+  instruction at all: state reads only, and closing the port leaves the torque as it is.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from real import control_table as ct
+from real.bus import ServoBus
+from real.hardware import HALF_PI, HardwareConfig, HardwareGripper
+from twin.gripper import Finger, GripperState
+
+
+class PassiveGripper:
+    """The hand's state from the bus, read only (no write instruction, ever)."""
+
+    def __init__(self, config: HardwareConfig) -> None:
+        self.config = config
+        self.bus = ServoBus.from_config(config.bus_config())
+        self._t0: float | None = None
+        self._pulling = Finger.RUBBER
+
+    def start(self) -> PassiveGripper:
+        self.bus.open()
+        self.bus.check_models()
+        self._t0 = time.monotonic()
+        return self
+
+    def close(self) -> dict:
+        return self.bus.close(torque_off=False)
+
+    @property
+    def time_s(self) -> float:
+        return 0.0 if self._t0 is None else time.monotonic() - self._t0
+
+    def state(self) -> GripperState:
+        c = self.config
+        s = self.bus.read_states(c.ids)
+        fs, fr, palm = s[c.sensing_id], s[c.rubber_id], s[c.palm_id]
+        return GripperState(
+            time_s=self.time_s,
+            theta_rad=np.array((HALF_PI + fs.position_rad, HALF_PI + fr.position_rad)),
+            theta_dot_rad_s=np.array((fs.velocity_rad_s, fr.velocity_rad_s)),
+            torque_nm=np.array((fs.torque_nm, fr.torque_nm)),
+            palm_width_m=c.width_from_pinion(palm.position_rad),
+            palm_width_rate_m_s=2.0 * c.pinion_radius_m * palm.velocity_rad_s)
+
+    def pulling(self) -> Finger:
+        """The finger in a position mode pulls (the other pushes in current mode); read from
+        the servos' Operating Mode (reads only)."""
+        c = self.config
+        modes = {f: self.bus.read_raw(c.finger_id(f), "operating_mode") for f in Finger}
+        if modes[Finger.SENSING] == ct.CURRENT_MODE and modes[Finger.RUBBER] != ct.CURRENT_MODE:
+            self._pulling = Finger.RUBBER
+        elif modes[Finger.RUBBER] == ct.CURRENT_MODE and modes[Finger.SENSING] != ct.CURRENT_MODE:
+            self._pulling = Finger.SENSING
+        return self._pulling
+
+
+def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_factory:
+             Callable, *, mode: str = "active", procedure=None, palm=None,
+             duration_s: float | None = None, taxel_baud: int = 115200,
+             on_tick: Callable[[int, dict], None] | None = None
+             ) -> tuple[object, BaseException | None]:
+    """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
+    :class:`twin.session.SessionWriter`. Returns (the closed session's path, the exception that
+    stopped the run or None); the torque is off (active) or untouched (passive) by then."""
+    from real.tactile import TaxelStreamReader
+    from twin.mirror import Mirror, estimate_initial_x0, pulling_by_phase
+    from twin.procedure import run_procedure
+    from twin.taxels import StreamingSensor, unit
+
+    if mode not in ("active", "passive"):
+        raise ValueError(f"mode must be active or passive, got {mode!r}")
+    array, calibration = unit()
+    reader = TaxelStreamReader(taxel_port, taxel_baud, n_taxels=array.params.n_taxels)
+    gripper = HardwareGripper(config) if mode == "active" else PassiveGripper(config)
+    writer = mirror = None
+    error: BaseException | None = None
+    ended = "complete"
+    stats = {"ticks": 0}
+    try:
+        reader.start()
+        first = reader.wait_for_first(5.0)
+        gripper.start()
+        state0 = gripper.state()
+        x0 = estimate_initial_x0(first.pressures_pa, array)
+        sensor = StreamingSensor(object_name, array, calibration, None, with_drift=False)
+        mirror = Mirror(object_name, state0, x0_m=x0, sensor=sensor)
+        writer = writer_factory(x0)
+        pulling = pulling_by_phase([p.name for p in procedure.phases]) \
+            if mode == "active" else None
+
+        def tick(k: int, state: GripperState, phase: int, pull: Finger) -> None:
+            t = time.perf_counter()
+            sample = reader.latest()
+            real = np.asarray(sample.pressures_pa) if sample is not None else \
+                np.full(array.params.n_taxels, np.nan)
+            predicted = mirror.step(state, pull)
+            writer.add(state, phase, real, predicted, mirror.last_inputs,
+                       time.perf_counter() - t)
+            stats["ticks"] = k + 1
+            if on_tick is not None:
+                on_tick(k, {"real": real, "predicted": predicted, "phase": phase})
+
+        if mode == "active":
+            run_procedure(gripper, procedure,
+                          palm, on_sample=lambda k, st, ph: tick(k, st, ph, pulling[ph]))
+        else:
+            dt = 1.0 / array.params.sample_rate_hz
+            t0 = time.monotonic()
+            k = 0
+            while duration_s is None or k * dt < duration_s:
+                pull = gripper.pulling() if k % 9 == 0 else gripper._pulling
+                tick(k, gripper.state(), 0, pull)
+                k += 1
+                remaining = t0 + k * dt - time.monotonic()
+                if remaining > 0:
+                    time.sleep(remaining)
+    except KeyboardInterrupt as exc:
+        ended, error = "interrupted", exc
+    except BaseException as exc:
+        ended, error = f"fault: {type(exc).__name__}: {exc}", exc
+    finally:
+        unconfirmed = gripper.close()
+        if unconfirmed:
+            ended += f" (torque-off unconfirmed on IDs {sorted(unconfirmed)})"
+        reader.stop()
+        if mirror is not None:
+            mirror.close()
+        path = writer.close(ended) if writer is not None else None
+    return path, error
+
+
+def running_error(real: np.ndarray, predicted: np.ndarray, calibration, used) -> float:
+    """The live line's figure: median over the used channels of the RMSE between calibrated
+    real and predicted traces so far, N (NaN samples skipped)."""
+    r = calibration.apply(np.asarray(real))[:, used]
+    p = calibration.apply(np.asarray(predicted))[:, used]
+    ok = np.isfinite(r).all(axis=1)
+    if not ok.any():
+        return math.nan
+    return float(np.median(np.sqrt(np.mean((r[ok] - p[ok]) ** 2, axis=0))))
