@@ -234,8 +234,10 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and
                                             args.duration_s > 0):
         raise CliError("--duration-s must be > 0")
+    # the plant thread holds the GIL while it steps the physics; a short switch interval lets
+    # the servo thread answer within the host's reply window (CPython's default is 5 ms)
     emu = EmulatedETroll(params, hardware, faults=args.faults, seed=args.seed,
-                         switch_interval_s=None)
+                         switch_interval_s=5e-5)
     stop = {"now": False}
 
     def on_signal(signum, frame) -> None:  # noqa: ARG001
@@ -416,7 +418,8 @@ def _twin_live(args: argparse.Namespace) -> int:
             sys.stderr.write(f"etroll twin: error: {error}{where}\n")
             return 1
         raise error
-    summary = {"mode": args.mode, "ticks": len(reals), "median_rmse_n": err, "session": path}
+    summary = {"mode": args.mode, "ticks": len(reals), "median_rmse_n": err,
+               "session": str(path)}
     print_summary(summary, args.json)
     if not args.json:
         wrote(args.out)

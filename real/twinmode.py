@@ -90,21 +90,23 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
     stats = {"ticks": 0}
     try:
         reader.start()
-        first = reader.wait_for_first(5.0)
+        reader.wait_for_first(5.0)
         gripper.start()
-        state0 = gripper.state()
-        x0 = estimate_initial_x0(first.pressures_pa, array)
-        sensor = StreamingSensor(object_name, array, calibration, None, with_drift=False)
-        mirror = Mirror(object_name, state0, x0_m=x0, sensor=sensor)
-        writer = writer_factory(x0)
         pulling = pulling_by_phase([p.name for p in procedure.phases]) \
             if mode == "active" else None
 
         def tick(k: int, state: GripperState, phase: int, pull: Finger) -> None:
+            nonlocal mirror, writer
             t = time.perf_counter()
             sample = reader.latest()
             real = np.asarray(sample.pressures_pa) if sample is not None else \
                 np.full(array.params.n_taxels, np.nan)
+            if mirror is None:  # the first tick: the same start as a replay of this session
+                x0 = estimate_initial_x0(real, array)
+                sensor = StreamingSensor(object_name, array, calibration, None,
+                                         with_drift=False)
+                mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor)
+                writer = writer_factory(x0)
             predicted = mirror.step(state, pull)
             writer.add(state, phase, real, predicted, mirror.last_inputs,
                        time.perf_counter() - t)

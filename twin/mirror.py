@@ -173,8 +173,8 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
         sensor = StreamingSensor(obj, array, calibration, rng, with_drift=rng is not None)
     real = np.asarray(record["taxels"]["raw"], dtype=float)
     phase = np.asarray(record["phase"], dtype=int)
-    grasped = np.flatnonzero(phase > 0)
-    x0 = estimate_initial_x0(real[grasped[0]] if grasped.size else None, sensor.array)
+    # the rule the live twin follows: what was known at the first tick (causal)
+    x0 = estimate_initial_x0(real[0] if len(real) else None, sensor.array)
     predicted = np.zeros_like(real)
     inputs = SensorInputs.empty(len(t))
     with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor) as m:
