@@ -292,6 +292,8 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object", choices=list(ALL_OBJECTS), default=None,
                    help="the object in the hand (live)")
     p.add_argument("--mode", choices=("active", "passive"), default="active")
+    p.add_argument("--procedure", choices=PROCEDURES, default="table1",
+                   help="active mode: the procedure to run")
     p.add_argument("--duration-s", type=float, default=None,
                    help="passive mode: listen this long (default: until Ctrl-C)")
     p.add_argument("--replay", default=None, help="mirror this recorded run instead")
@@ -327,11 +329,16 @@ def _twin(args: argparse.Namespace) -> int:
 
 def _twin_replay(args: argparse.Namespace) -> int:
     import time as _time
+    from pathlib import Path
 
     from twin.io import read_roll_file
     from twin.mirror import replay
     from twin.session import as_record, read_session, save_session
 
+    src = Path(args.replay)
+    if not src.is_file():
+        raise CliError(f"{args.replay}: " + ("is a directory" if src.is_dir() else
+                                             "no such file"))
     t0 = _time.perf_counter()
     try:
         try:
@@ -340,7 +347,8 @@ def _twin_replay(args: argparse.Namespace) -> int:
             record = read_roll_file(args.replay)
         session = replay(record)
     except (ValueError, KeyError, OSError) as e:
-        raise CliError(f"{args.replay}: {e}") from None
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise CliError(f"{args.replay}: not a recorded run or session ({first})") from None
     save_session(args.out, session, {"replay": str(args.replay)}, force=args.force)
     took = _time.perf_counter() - t0
     span = float(session["t"][-1] - session["t"][0]) if len(session["t"]) > 1 else 0.0
@@ -366,8 +374,11 @@ def _twin_live(args: argparse.Namespace) -> int:
     config = _hardware_config(args)
     array, calibration = unit()
     used = list(array.params.used_channels)
-    procedure = TABLE_I if args.mode == "active" else None
-    phase_names = [p.name for p in TABLE_I.phases] if args.mode == "active" else ["passive"]
+    from twin.procedure import PALM_STUDY
+
+    procedure = (TABLE_I if args.procedure == "table1" else PALM_STUDY) \
+        if args.mode == "active" else None
+    phase_names = [p.name for p in procedure.phases] if procedure else ["passive"]
 
     def writer(x0: float) -> SessionWriter:
         return SessionWriter(args.out, n_taxels=array.params.n_taxels,
@@ -382,7 +393,7 @@ def _twin_live(args: argparse.Namespace) -> int:
     if not args.no_progress and not args.json:
         from tqdm import tqdm
 
-        total = int(TABLE_I.nominal_duration_s() * 45) if args.mode == "active" else (
+        total = int(procedure.nominal_duration_s() * 45) if procedure else (
             int(args.duration_s * 45) if args.duration_s else None)
         bar = tqdm(total=total, unit="tick", desc=f"twin {args.mode}", dynamic_ncols=True)
     reals, preds = [], []
