@@ -44,15 +44,28 @@ class Mirror:
     angles); ``x0_m``/``angle0_rad``: the object's initial pose (see
     :func:`estimate_initial_x0`). ``sensor``: the taxel model whose readings are predicted."""
 
+    #: The rubber's contact compliance for the "compliant" drive, N/m and N s/m: E A / t with
+    #: E = 1 MPa (the sensor model's foundation), a 50 x 2 mm line patch over t = 3 mm:
+    #: ~3e4 N/m (assumption, as docs/sources.md); damping chosen near critical for a 17 g object.
+    COMPLIANT_STIFFNESS_N_M = 3.0e4
+    COMPLIANT_DAMPING_N_S_M = 30.0
+    DRIVES = ("current", "compliant")
+
     def __init__(self, obj: PrismSpec | str, first: GripperState, *, x0_m: float = 0.0,
                  angle0_rad: float = 0.0, params: PhysicsParams | None = None,
-                 sensor: StreamingSensor | None = None) -> None:
+                 sensor: StreamingSensor | None = None, drive: str = "current") -> None:
         self.obj = resolve_object(obj)
         width = float(first.palm_width_m)
         g = DEFAULT_GRIPPER
         if not (math.isfinite(width) and g.palm_width_min_m <= width <= g.palm_width_max_m):
             raise ValueError(f"measured palm width {width * 1e3:.1f} mm outside the hand's range")
+        if drive not in self.DRIVES:
+            raise ValueError(f"drive must be one of {self.DRIVES}, got {drive!r}")
+        self.drive = drive
         self.world = SimWorld(self.obj, x0_m=x0_m, angle0_rad=angle0_rad, params=params)
+        if drive == "compliant":
+            self.world.soften_finger_surfaces(self.COMPLIANT_STIFFNESS_N_M,
+                                              self.COMPLIANT_DAMPING_N_S_M)
         self.sensor = sensor or StreamingSensor(self.obj)
         self.last: GripperState = first
         self.t0 = float(first.time_s)
@@ -87,7 +100,10 @@ class Mirror:
             theta = self.last.theta_rad + a * (state.theta_rad - self.last.theta_rad)
             width = self.last.palm_width_m + a * (state.palm_width_m - self.last.palm_width_m)
             w.track_finger(pulling, float(theta[pulling]), float(rate_theta[pulling]))
-            w.command_finger_torque(pushing, float(state.torque_nm[pushing]))
+            if self.drive == "current":
+                w.command_finger_torque(pushing, float(state.torque_nm[pushing]))
+            else:  # both fingers to their measured angles; the rubber's compliance gives
+                w.track_finger(pushing, float(theta[pushing]), float(rate_theta[pushing]))
             w.track_palm(float(width), float(rate_width))
             w.step()
         self.last = state
@@ -145,7 +161,7 @@ def pulling_by_phase(phase_names) -> list[Finger]:
 
 
 def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingSensor | None
-           = None, rng: np.random.Generator | None = None) -> dict:
+           = None, rng: np.random.Generator | None = None, drive: str = "current") -> dict:
     """Mirror a recorded run (:func:`twin.io.read_roll_file` of an ``etroll hw run`` file):
     the predicted raw taxel readings at every tick, the simulated object pose, and the
     measured (real) readings beside them. Noise-free unless ``rng`` is given."""
@@ -177,7 +193,7 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     x0 = estimate_initial_x0(real[0] if len(real) else None, sensor.array)
     predicted = np.zeros_like(real)
     inputs = SensorInputs.empty(len(t))
-    with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor) as m:
+    with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor, drive=drive) as m:
         for k, st in enumerate(states):
             predicted[k] = m.step(st, pulling[phase[k]])
             inputs.set(k, *m.last_inputs)

@@ -239,6 +239,13 @@ class SimWorld:
                                  force=g.palm_force_limit_n / 2, positionGain=0.3,
                                  velocityGain=1.0, physicsClientId=self._cid)
 
+    def soften_finger_surfaces(self, stiffness_n_m: float, damping_n_s_m: float) -> None:
+        """Give the strip and the pad a contact compliance (PyBullet per-link contact stiffness
+        and damping), e.g. the rubber's E A / t; rigid by default."""
+        for link in (self.l_strip, self.l_pad):
+            pb.changeDynamics(self.hand, link, contactStiffness=stiffness_n_m,
+                              contactDamping=damping_n_s_m, physicsClientId=self._cid)
+
     def step(self) -> None:
         """One physics step."""
         pb.stepSimulation(physicsClientId=self._cid)
