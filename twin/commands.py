@@ -25,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_roll(sub)
     _add_palm_study(sub)
     _add_snapshot(sub)
+    _add_calibrate(sub)
 
 
 def _add_pose_args(p: argparse.ArgumentParser) -> None:
@@ -162,4 +163,62 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
                   caption="seen from -y, the rolling plane: left, the sensing finger (the "
                   "taxel strip, dark); right, the rubber finger (red pad)")
     wrote(args.out)
+    return 0
+
+
+# ---------------------------------------------------------------------------- calibrate
+def _add_calibrate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="fit the taxel model to a real strip from twin sessions",
+                       description="Fit the sensor model's parameters (per-taxel gains and "
+                       "baselines; the strip's hole offset, kernel spread and relaxation) so "
+                       "that the twin's predicted raw traces match the real ones, from twin "
+                       "sessions (etroll twin --out), and write them to a params TOML.")
+    p.add_argument("sessions", nargs="+", metavar="SESSION.h5",
+                   help="twin session files to fit on")
+    p.add_argument("--out", required=True, help="params file to write (TOML)")
+    p.add_argument("--holdout", default=None, metavar="SESSION.h5",
+                   help="a session not used for fitting: the metrics before and after on it")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--force", action="store_true", help="replace an existing params file")
+    p.set_defaults(func=cmd_calibrate)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import os
+
+    from twin.calibrate import fit_sensor, load_session
+
+    output_path(args.out, force=args.force, suffixes=(".toml",))
+    paths = list(args.sessions) + ([args.holdout] if args.holdout else [])
+    real = [os.path.realpath(x) for x in args.sessions]
+    if len(set(real)) != len(real):
+        raise CliError("a session is given twice")
+    if args.holdout and os.path.realpath(args.holdout) in real:
+        raise CliError(f"--holdout {args.holdout} is also a fitting session; hold out another")
+    loaded = {}
+    for path in paths:  # every input read and checked before the fit
+        if not os.path.isfile(path):
+            raise CliError(f"{path}: no such file" if not os.path.exists(path) else
+                           f"{path}: not a regular file")
+        try:
+            loaded[path] = load_session(path)
+        except ValueError as e:
+            raise CliError(str(e)) from None
+    try:
+        result = fit_sensor([loaded[x] for x in args.sessions])
+        holdout = result.evaluate(loaded[args.holdout]) if args.holdout else None
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    written = result.save_params(args.out, force=args.force)
+    if args.json:
+        from common.cli import clean
+
+        out = result.to_dict()
+        if holdout is not None:
+            out["holdout"] = holdout
+        out["written"] = str(written)
+        print(json.dumps(clean(out), indent=2))
+        return 0
+    print(result.table(holdout))
+    wrote(written)
     return 0

@@ -1,0 +1,325 @@
+"""twin.calibrate and ``etroll calibrate``: fitting the taxel model to a real strip.
+
+Synthetic sessions (exact recovery): a palm study's sensor inputs, the "real" raw from a strip
+with known per-taxel gains, baselines and a 1.0 mm hole offset (the twin's default: 0.6 mm)
+plus the chip's noise; the "predicted" raw from the twin's unit. One end-to-end test mirrors a
+run against the in-process emulated E-TRoll.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from twin.calibrate import apply_params_to_unit, fit_sensor, load_params
+from twin.gripper import Finger, GripperState
+from twin.mirror import SensorInputs
+from twin.procedure import PALM_STUDY
+from twin.roll import RollConfig, run_roll
+from twin.sensor import BarometerArray
+from twin.taxels import across_extent, line_loads, sense, unit
+
+#: the "real" strip, relative to the twin's unit: 10-20 % gain spread, baseline offsets, the
+#: hole 1.0 mm off the package centre
+TRUE_GAINS = np.array([1.12, 0.85, 1.18, 0.88, 1.15, 0.83, 1.19, 0.86, 1.13, 0.84, 1.17, 0.89])
+TRUE_OFFSETS_PA = np.array([150, -220, 310, -90, 40, -260, 180, 120, -330, 270, -60, 200.0])
+TRUE_HOLE_M = 1.0e-3
+
+
+def true_strip(offsets: bool = True, fwhm_m: float | None = None) -> BarometerArray:
+    base, _ = unit()
+    p = base.params
+    layout = replace(p.layout, hole_offset_m=TRUE_HOLE_M)
+    params = replace(p, layout=layout, fwhm_along_m=fwhm_m or p.fwhm_along_m)
+    return BarometerArray(params, base.gains * TRUE_GAINS,
+                          base.baselines_pa + (TRUE_OFFSETS_PA if offsets else 0.0),
+                          layout.holes_along_strip())
+
+
+@functools.cache
+def _roll(obj: str, x0_m: float):
+    return run_roll(RollConfig(obj, x0_m=x0_m), PALM_STUDY)
+
+
+def synthetic_session(obj: str, x0_m: float, seed: int, strip: BarometerArray,
+                      noise: bool = True) -> dict:
+    """A session dict as twin.mirror.replay returns it, with the "real" raw sensed by
+    ``strip`` from the roll's own sensor inputs."""
+    roll = _roll(obj, x0_m)
+    base, cal = unit()
+    p = base.params
+    inputs = SensorInputs(roll.theta_rad[:, Finger.SENSING], roll.palm_width_m,
+                          roll.object_pos_m, roll.object_quat_xyzw,
+                          roll.strip_contacts[..., 2].sum(axis=1))
+    d = inputs.as_dict()
+    grid, q = line_loads(roll.config.prism, p, d["theta_sensing"], d["palm_width"],
+                         d["object_pos"], d["object_quat"], d["strip_force"])
+    ext = np.array([across_extent(float(y), roll.config.prism.height_m, p.strip_width_m)
+                    for y in roll.object_pos_m[:, 1]])
+    rng = np.random.default_rng(seed) if noise else None
+    real = sense(q, grid, ext, strip, cal, rng, roll.rate_hz, with_drift=False).raw_pa
+    predicted = sense(q, grid, ext, base, cal, None, roll.rate_hz, with_drift=False).raw_pa
+    states = [GripperState(time_s=float(roll.t_s[k]), theta_rad=roll.theta_rad[k],
+                           theta_dot_rad_s=roll.theta_dot_rad_s[k], torque_nm=roll.torque_nm[k],
+                           palm_width_m=float(roll.palm_width_m[k]),
+                           palm_width_rate_m_s=float(roll.palm_width_rate_m_s[k]))
+              for k in range(roll.samples)]
+    return {"name": f"{obj}-{seed}", "t": roll.t_s, "phase": roll.phase, "states": states,
+            "phase_names": roll.phase_names, "real_raw": real, "predicted_raw": predicted,
+            "inputs": inputs, "object_pos": roll.object_pos_m,
+            "object_quat": roll.object_quat_xyzw, "x0_m": x0_m, "object": obj,
+            "calibration": cal, "used_channels": p.used_channels, "rate_hz": roll.rate_hz}
+
+
+@pytest.fixture(scope="module")
+def sessions():
+    strip = true_strip()
+    return {"fit": synthetic_session("cylinder", 0.002, 1, strip),
+            "holdout": synthetic_session("hexagon", -0.003, 2, strip)}
+
+
+@pytest.fixture(scope="module")
+def fitted(sessions):
+    return fit_sensor([sessions["fit"]])
+
+
+# ------------------------------------------------------------------------------ recovery
+def test_the_fit_recovers_the_strip(fitted):
+    r = fitted
+    loaded = np.flatnonzero(r.loaded)
+    assert len(loaded) >= 5  # the cylinder rolls over at least five taxels
+    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) < 0.10)
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
+    assert abs(r.fwhm_along_m - unit()[0].params.fwhm_along_m) < 0.3e-3
+    base = unit()[0].baselines_pa
+    assert np.all(np.abs(r.baselines_pa - (base + TRUE_OFFSETS_PA)) < 5.0)  # every taxel
+    assert np.all(r.gains[~r.loaded] == 1.0)  # not loaded: the unit's gain, said so
+    assert np.all(np.isnan(r.gains_sd[~r.loaded]))
+    # uncertainties from the Jacobian: finite and positive, the residual sd the chip's noise
+    assert 0 < r.sd["hole_offset_m"] < 0.1e-3 and np.all(r.gains_sd[loaded] > 0)
+    assert np.all(np.isfinite(r.baselines_pa_sd))
+    assert 4.0 < r.residual_sd_pa < 6.0
+    assert r.after["combined"]["nrmse"] < 0.5 * r.before["combined"]["nrmse"]
+
+
+@pytest.mark.parametrize("offsets", [True, False], ids=["baseline-offsets", "unit-baselines"])
+def test_the_fit_at_least_halves_the_error_on_a_holdout(sessions, fitted, offsets):
+    """On another object and noise seed, not fitted; with the unit's baselines the gain is
+    all from the gains and the hole offset."""
+    if offsets:
+        r, holdout = fitted, sessions["holdout"]
+    else:
+        strip = true_strip(offsets=False)
+        r = fit_sensor([synthetic_session("cylinder", 0.002, 1, strip)])
+        holdout = synthetic_session("hexagon", -0.003, 2, strip)
+    ev = r.evaluate(holdout)
+    assert ev["after"]["nrmse"] <= 0.5 * ev["before"]["nrmse"], ev
+    assert len(ev["after"]["nrmse_per_channel"]) == 12
+
+
+def test_a_wider_kernel_is_recovered():
+    strip = true_strip(fwhm_m=7.5e-3)
+    r = fit_sensor([synthetic_session("cylinder", 0.002, 3, strip)])
+    assert abs(r.fwhm_along_m - 7.5e-3) < 0.3e-3
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
+
+
+def test_nan_samples_are_skipped(sessions):
+    s = dict(sessions["fit"])
+    real = s["real_raw"].copy()
+    real[:15] = np.nan  # the live twin's ticks before the first taxel sample
+    real[np.random.default_rng(0).random(real.shape) < 0.05] = np.nan
+    s["real_raw"] = real
+    r = fit_sensor([s])
+    used = list(r.channels)
+    assert r.n_samples == int(np.isfinite(real[:, used]).sum())
+    loaded = np.flatnonzero(r.loaded)
+    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) < 0.10)
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
+    assert math.isfinite(r.after["combined"]["nrmse"])
+
+
+def test_the_default_prediction_is_the_twins(sessions, fitted):
+    """"Before" recomputed from the inputs is what the twin predicted (to the chip's quantum)."""
+    from twin.calibrate import _default_prediction, _prepare
+
+    s = sessions["fit"]
+    pred = _default_prediction(_prepare(s, unit()[0], 0), unit()[0])
+    assert np.max(np.abs(pred - s["predicted_raw"])) < 0.1
+
+
+# ------------------------------------------------------------------------------ params file
+def test_params_round_trip(fitted, sessions, tmp_path):
+    path = fitted.save_params(tmp_path / "params.toml")
+    text = path.read_text()
+    for key in ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction", "gains =",
+                "baselines_pa =", "gains_sd", "hole_offset_mm_sd", "source", "fitted_on"):
+        assert key in text
+    base, _ = unit()
+    array = load_params(path)
+    assert np.allclose(array.gains, base.gains * fitted.gains, rtol=1e-6)
+    assert np.allclose(array.baselines_pa, fitted.baselines_pa, atol=0.1)  # chip quantum
+    assert np.allclose(array.holes_m, array.centers_m + fitted.hole_offset_m, atol=1e-9)
+    assert array.params.fwhm_along_m == pytest.approx(fitted.fwhm_along_m, rel=1e-6)
+    assert array.params.relaxation_fraction == pytest.approx(fitted.relaxation_fraction,
+                                                             rel=1e-6)
+    array2, cal = apply_params_to_unit(path)
+    assert np.array_equal(array2.gains, array.gains) and cal.slope_pa_per_n.shape == (12,)
+    # the twin with the fitted strip predicts the real strip (noise-free) on the holdout
+    holdout = synthetic_session("hexagon", -0.003, 2, true_strip(), noise=False)
+    ev = fitted.evaluate(holdout)
+    assert ev["after"]["nrmse"] < 0.2 * ev["before"]["nrmse"]
+
+
+def _write(tmp_path, fitted, edit) -> str:
+    import tomllib
+
+    path = fitted.save_params(tmp_path / "p.toml")
+    data = tomllib.loads(path.read_text())
+    edit(data["sensor"])
+    lines = ["[sensor]"]
+    for k, v in data["sensor"].items():
+        lines.append(f"{k} = {json.dumps(v) if not isinstance(v, float) else repr(v)}"
+                     .replace("NaN", "nan"))
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: s.update(gains=s["gains"][:11]), "gains needs 12 values"),
+    (lambda s: s["gains"].__setitem__(3, -1.0), r"gains\[3\] = -1.0 outside"),
+    (lambda s: s.update(hole_offset_mm=9.0), "hole_offset_mm = 9.0 outside"),
+    (lambda s: s.update(fwhm_along_mm="wide"), "fwhm_along_mm must be a finite number"),
+    (lambda s: s.update(relaxation_fraction=float("inf")), "relaxation_fraction must be a fin"),
+    (lambda s: s.pop("baselines_pa"), "missing key .sensor. baselines_pa"),
+    (lambda s: s["baselines_pa"].__setitem__(0, 5.0), r"baselines_pa\[0\] = 5.0 outside"),
+    (lambda s: s.update(hole_offset=1.0), "unknown key .sensor. hole_offset"),
+    (lambda s: s.update(gains_sd=[-1.0] * 12), "gains_sd must be >= 0"),
+])
+def test_bad_params_values_name_the_key(tmp_path, fitted, edit, message):
+    path = _write(tmp_path, fitted, edit)
+    with pytest.raises(ValueError, match=message) as e:
+        load_params(path)
+    assert str(e.value).startswith(path) and "\n" not in str(e.value)
+
+
+def test_a_broken_params_file_is_one_clear_error(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sensor\nhole_offset_mm = 1\n")
+    with pytest.raises(ValueError, match="not a params TOML"):
+        load_params(bad)
+    with pytest.raises(ValueError, match="no such params file"):
+        load_params(tmp_path / "missing.toml")
+    (tmp_path / "other.toml").write_text("[plant]\nseed = 1\n")
+    with pytest.raises(ValueError, match="unknown table"):
+        load_params(tmp_path / "other.toml")
+
+
+# ------------------------------------------------------------------------------ command
+@pytest.fixture(scope="module")
+def session_files(sessions, tmp_path_factory):
+    from twin.session import save_session
+
+    d = tmp_path_factory.mktemp("sessions")
+    return {k: str(save_session(d / f"{k}.h5", s, {"synthetic": True}))
+            for k, s in sessions.items()}
+
+
+def test_the_command_fits_reports_and_writes(session_files, tmp_path, capsys):
+    from etroll.cli import main
+
+    out = tmp_path / "params.toml"
+    assert main(["calibrate", session_files["fit"], "--holdout", session_files["holdout"],
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "hole offset (mm)" in text and "holdout after" in text
+    assert text.strip().splitlines()[-1] == f"written to {out}"
+    array = load_params(out)
+    assert abs(array.params.layout.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
+    assert main(["calibrate", session_files["fit"], "--holdout", session_files["holdout"],
+                 "--out", str(out), "--json", "--force"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["holdout"]["after"]["nrmse"] <= 0.5 * res["holdout"]["before"]["nrmse"]
+    assert res["fitted_on"] == [session_files["fit"]]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["{tmp}/missing.h5"], "missing.h5: no such file"),
+    (["{tmp}/text.h5"], "text.h5: not an HDF5 file"),
+    (["{tmp}/roll.h5"], "roll.h5: not an E-TRoll twin session"),
+    (["{fit}", "--holdout", "{fit}"], "is also a fitting session"),
+    (["{fit}", "--holdout", "{tmp}/missing.h5"], "missing.h5: no such file"),
+    (["{fit}", "--out", "{tmp}/p.txt"], "unsupported format .txt"),
+    (["{fit}", "--out", "{tmp}/old.toml"], "old.toml exists; pass --force"),
+    (["{fit}", "--out", "/nonexistent-dir/p.toml"], "does not exist"),
+])
+def test_bad_input_is_one_line_and_exit_2(session_files, tmp_path, capsys, monkeypatch, args,
+                                          message):
+    import h5py
+
+    import twin.calibrate
+    from etroll.cli import main
+
+    def no_fit(*a, **k):
+        raise AssertionError("fitted before the inputs were checked")
+
+    monkeypatch.setattr(twin.calibrate, "fit_sensor", no_fit)
+    (tmp_path / "text.h5").write_text("not hdf5\n")
+    (tmp_path / "old.toml").write_text("")
+    with h5py.File(tmp_path / "roll.h5", "w") as f:
+        f.attrs["format"] = "etroll-roll"
+    argv = [a.format(tmp=tmp_path, fit=session_files["fit"]) for a in args]
+    if "--out" not in argv:
+        argv += ["--out", str(tmp_path / "p.toml")]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main(["calibrate", *argv]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("etroll calibrate: error:") and message in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+# ------------------------------------------------------------------------------ end to end
+def test_end_to_end_against_the_emulated_plant(tmp_path):
+    """A palm study on the hardware path against an in-process emulated E-TRoll whose strip has
+    known gains and a 1.0 mm hole offset, mirrored by the twin; fitted on that session, checked
+    on a second run (another noise seed) not fitted. The plant's object starts where the
+    mirror assumes it (x0 = 0): an error in the mirror's initial pose shifts the fitted hole
+    offset by as much (the fit cannot tell them apart)."""
+    from real.hardware import HardwareConfig
+    from real.plant import EmulatedETroll, PlantParams
+    from real.record import run_hardware, save_hardware_record
+    from twin.controllers import make_palm_controller
+    from twin.io import read_roll_file
+    from twin.mirror import replay
+    from twin.session import save_session
+
+    def session(seed: int) -> str:
+        plant = PlantParams(seed=seed, hole_offset_m=TRUE_HOLE_M, x0_m=0.0,
+                            taxel_gains=tuple(TRUE_GAINS))
+        emu = EmulatedETroll(plant, HardwareConfig(), seed=seed)
+        try:
+            servo_port, taxel_port = emu.start()
+            rec, error = run_hardware(HardwareConfig(port=servo_port), taxel_port, "cylinder",
+                                      PALM_STUDY, make_palm_controller("dynamic"),
+                                      procedure_name="palm-study")
+        finally:
+            emu.stop()
+        assert error is None, error
+        run = tmp_path / f"run{seed}.h5"
+        save_hardware_record(rec, run, {"seed": seed})
+        return str(save_session(tmp_path / f"session{seed}.h5", replay(read_roll_file(run)),
+                                {"replay": str(run)}))
+
+    fit_on, holdout = session(11), session(12)
+    r = fit_sensor([fit_on])
+    loaded = np.flatnonzero(r.loaded)
+    assert len(loaded) >= 4
+    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) < 0.10), r.gains
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3, r.hole_offset_m
+    ev = r.evaluate(holdout)
+    assert ev["after"]["nrmse"] <= 0.5 * ev["before"]["nrmse"], ev

@@ -1,0 +1,752 @@
+"""Fitting the taxel model to a real strip: the sensor parameters that make the twin's predicted
+raw traces match the measured ones (``etroll calibrate``).
+
+What is fitted, from twin sessions (:func:`twin.io.save_session`, which keep the sensor model's
+inputs per tick, so the physics is not rerun):
+
+* per taxel, linear: the gain relative to the twin's unit (:func:`twin.taxels.unit`) and the
+  baseline, Pa: for a fixed spatial kernel ``real = baseline + gain * unit_pressure``, solved in
+  closed form inside the outer fit (variable projection); a taxel the sessions hardly load (its
+  unit pressure never reaches ``LOADED_PA`` with the twin's defaults) keeps the unit's gain (1)
+  and gets its baseline only, since its gain would only fit model error;
+* for the strip, nonlinear (scipy.optimize.least_squares): the hole's offset along the strip
+  from the package centre (the layout's ``hole_offset_m``), the kernel spread ``fwhm_along_m``,
+  the relaxation fraction, and its time constant when the data identify it (see
+  :func:`fit_sensor`).
+
+The surface line loads depend only on a session's inputs and the rubber's foundation modulus,
+so they are computed once per session; each evaluation redoes the spatial response
+(:meth:`twin.sensor.BarometerArray.pressure_profile`) and the relaxation
+(:func:`twin.sensor.relax`). Samples where the real trace is NaN, or pinned at the chip's floor
+or ceiling (censored), are skipped. Residuals are in Pa, every channel weighted equally; the
+channels in the nonlinear fit are the sessions' ``used_channels`` (the paper's ten), the others
+get their gain and baseline afterwards with the strip parameters held.
+
+Uncertainties: one standard deviation from the Jacobian of all residuals
+with respect to all parameters at the optimum, ``sqrt(diag((J^T J)^-1)) * s`` with ``s`` the
+residual sd (SSR / (N - p)). This assumes independent residuals; the residuals of a real strip
+also hold model error, correlated in time, so these are lower bounds on the real uncertainty.
+
+Metrics: the normalised RMSE of a channel is its RMSE over the valid samples divided by the
+session's scale, the largest real swing (max - min) among the used channels; the session's
+overall value is the root mean square of its used channels' values (channels weighted equally).
+"Before" is the twin's defaults (``base_array``, by default the twin's unit), "after" the fit.
+
+Params file (TOML, :meth:`CalibrationResult.save_params`, :func:`load_params`)::
+
+    [sensor]
+    source = "..."                # what wrote it
+    fitted_on = ["a.h5", ...]     # the sessions fitted
+    unit_seed = 2024              # the twin's unit the gains are relative to
+    hole_offset_mm = 0.98         # hole offset along the strip from the package centre, mm
+    fwhm_along_mm = 6.1           # kernel spread along the strip, mm
+    relaxation_fraction = 0.03    # 1
+    relaxation_tau_s = 2.5        # s
+    gains = [...]                 # per taxel, relative to the twin's unit, 1
+    baselines_pa = [...]          # per taxel, absolute, Pa
+    # every value has an ``<name>_sd`` sibling: one standard deviation (nan: not identified)
+    [fit]                         # informative, not read back
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from twin.sensor import BarometerArray, BarometerParams, Calibration, calibrate, relax
+
+#: A taxel counts as loaded when the twin's unit pressure on it reaches this, Pa (forty times
+#: the chip's noise): only then is its gain fitted (otherwise held at the unit's, 1).
+LOADED_PA = 200.0
+#: Range of a fitted gain relative to the unit (a gain on a bound is held there).
+GAIN_RANGE = (0.05, 20.0)
+#: Bounds of the nonlinear parameters: hole offset mm, fwhm mm, relaxation fraction, tau s.
+BOUNDS = ((-3.5, 1.0, 0.0, 0.2), (3.5, 20.0, 0.3, 30.0))
+#: Outlier rejection: residuals beyond this many robust sd of their channel (after a fit) are
+#: left out of the next fit. The mirror's first ticks can hold a simulated contact transient
+#: of kilopascals that no sensor parameter explains.
+REJECT_SD = 6.0
+#: tau is reported as identified when its relative sd is below this.
+TAU_IDENTIFIED_REL_SD = 0.3
+NONLINEAR = ("hole_offset_m", "fwhm_along_m", "relaxation_fraction", "relaxation_tau_s")
+
+
+# ------------------------------------------------------------------------------ sessions
+def load_session(path: str | os.PathLike[str]) -> dict:
+    """A twin session file (:mod:`twin.session`) as the dict :func:`fit_sensor` takes;
+    ValueError (one line naming the file) for anything that is not a session with sensor
+    inputs."""
+    from twin.session import read_session
+
+    try:
+        s = read_session(path)
+    except (OSError, KeyError) as e:
+        raise ValueError(f"{path}: not a readable twin session ({e})") from None
+    except ValueError as e:
+        raise ValueError(str(e).splitlines()[0]) from None
+    names = ("theta_sensing", "palm_width", "object_pos", "object_quat", "strip_force")
+    missing = [n for n in names if f"sensor_inputs/{n}" not in s]
+    if missing:
+        raise ValueError(f"{path}: the session has no /sensor_inputs ({', '.join(missing)}); "
+                         "mirror the run again")
+    out = {"name": str(path), "real_raw": s["real_raw"], "predicted_raw": s["predicted_raw"],
+           "inputs": {n: s[f"sensor_inputs/{n}"] for n in names}, "object": str(s["object"]),
+           "rate_hz": float(s["rate_hz"])}
+    if "used_channels" in s.get("taxels", {}):
+        out["used_channels"] = tuple(int(c) for c in s["taxels"]["used_channels"])
+    return out
+
+
+def _inputs_dict(inputs) -> dict[str, np.ndarray]:
+    if hasattr(inputs, "as_dict"):
+        inputs = inputs.as_dict()
+    return {k: np.asarray(v, dtype=float) for k, v in inputs.items()}
+
+
+@dataclass
+class _Prepared:
+    """One session, ready for the fit: real (T, C), stage 0 computed once, masks."""
+
+    name: str
+    real: np.ndarray
+    rate_hz: float
+    grid: np.ndarray
+    load: np.ndarray  # (T, J) N/m
+    across: np.ndarray  # (T, 2) m
+    valid: np.ndarray  # (T, C) bool: finite, not pinned at the chip's range
+    used: tuple[int, ...]
+    scale_pa: float
+    fit: np.ndarray = None  # (T, C) bool: valid and not rejected as an outlier (the fit's rows)
+
+    def __post_init__(self) -> None:
+        if self.fit is None:
+            self.fit = self.valid.copy()
+
+
+def _prepare(session: dict | str | os.PathLike[str], base: BarometerArray, index: int
+             ) -> _Prepared:
+    from twin.taxels import across_extent, line_loads
+    from urdf.spec import resolve_object
+
+    s = load_session(session) if not isinstance(session, dict) else session
+    name = str(s.get("name", f"session {index}"))
+    p = base.params
+    try:
+        real = np.asarray(s["real_raw"], dtype=float)
+        inputs = _inputs_dict(s["inputs"])
+        obj = resolve_object(s["object"])
+    except KeyError as e:
+        raise ValueError(f"{name}: a session needs real_raw, inputs and object ({e})") from None
+    n = p.n_taxels
+    if real.ndim != 2 or real.shape[1] != n or real.shape[0] < 2:
+        raise ValueError(f"{name}: real raw must be (T, {n}) with T >= 2, got {real.shape}")
+    t = real.shape[0]
+    for k, v in inputs.items():
+        if v.shape[0] != t:
+            raise ValueError(f"{name}: sensor input {k} has {v.shape[0]} rows, real raw {t}")
+    rate = float(s.get("rate_hz", p.sample_rate_hz))
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"{name}: rate_hz must be > 0, got {rate!r}")
+    force = inputs["strip_force"]
+    ok_in = np.isfinite(force) & np.isfinite(inputs["object_pos"]).all(1) & \
+        np.isfinite(inputs["object_quat"]).all(1) & np.isfinite(inputs["theta_sensing"]) & \
+        np.isfinite(inputs["palm_width"])
+    quat = np.where(ok_in[:, None], inputs["object_quat"], [0.0, 0.0, 0.0, 1.0])
+    pos = np.where(ok_in[:, None], inputs["object_pos"], 0.0)
+    grid, q = line_loads(obj, p, np.where(ok_in, inputs["theta_sensing"], 0.0),
+                         np.where(ok_in, inputs["palm_width"], 0.07), pos, quat,
+                         np.where(ok_in, np.maximum(force, 0.0), 0.0))
+    q[~ok_in] = 0.0
+    across = np.array([across_extent(float(y), obj.height_m, p.strip_width_m)
+                       for y in pos[:, 1]])
+    eps = p.quantum_pa
+    valid = np.isfinite(real) & (real < p.ceiling_pa - eps) & (real > p.floor_pa + eps) & \
+        ok_in[:, None]
+    used = tuple(int(c) for c in s.get("used_channels", p.used_channels))
+    if not used or min(used) < 0 or max(used) >= n:
+        raise ValueError(f"{name}: used_channels {used} outside 0..{n - 1}")
+    if valid[:, list(used)].sum() < 10:
+        raise ValueError(f"{name}: fewer than 10 valid real samples on the used channels")
+    spans = [np.ptp(real[valid[:, c], c]) for c in used if valid[:, c].any()]
+    scale = max(max(spans, default=0.0), 1.0)
+    return _Prepared(name, real, rate, grid, q, across, valid, used, float(scale))
+
+
+# ------------------------------------------------------------------------------ the model
+def _params_with(base: BarometerParams, x: np.ndarray) -> BarometerParams:
+    """``base`` with the nonlinear parameters ``x`` (hole mm, fwhm mm, r, tau s)."""
+    layout = replace(base.layout, hole_offset_m=float(x[0]) * 1e-3)
+    return replace(base, layout=layout, fwhm_along_m=float(x[1]) * 1e-3,
+                   relaxation_fraction=float(x[2]), relaxation_tau_s=float(x[3]))
+
+
+def _unit_pressure(s: _Prepared, base: BarometerArray, x: np.ndarray) -> np.ndarray:
+    """The twin's unit's pressure above baseline (T, C) Pa, relaxed, for parameters ``x``."""
+    params = _params_with(base.params, x)
+    arr = BarometerArray(params, base.gains, base.baselines_pa, params.layout.holes_along_strip())
+    pressure = arr.pressure_profile(s.grid, s.load, s.across[:, 0], s.across[:, 1])
+    return relax(pressure, params, s.rate_hz)
+
+
+def _x_of(params: BarometerParams) -> np.ndarray:
+    return np.array([params.layout.hole_offset_m * 1e3, params.fwhm_along_m * 1e3,
+                     params.relaxation_fraction, params.relaxation_tau_s])
+
+
+class _Problem:
+    """The stacked least-squares problem over sessions: per channel, rows of every session's
+    fitted samples; linear parameters per channel: baseline, gain (held at 1 where
+    ``free_gain[c]`` is False), a drift rate per session (with ``fit_drift``)."""
+
+    def __init__(self, sessions: list[_Prepared], base: BarometerArray, channels: list[int],
+                 fit_drift: bool, free_gain: dict[int, bool]) -> None:
+        self.sessions, self.base, self.channels = sessions, base, channels
+        self.fit_drift, self.free_gain = fit_drift, free_gain
+        self.y = {c: np.concatenate([s.real[s.fit[:, c], c] for s in sessions])
+                  for c in channels}
+        self.drift_cols = {}
+        for c in channels:  # one column per session: time on that session's rows, else 0
+            blocks = [np.flatnonzero(s.fit[:, c]) / s.rate_hz for s in sessions]
+            d = np.zeros((sum(b.size for b in blocks), len(sessions) if fit_drift else 0))
+            if fit_drift:
+                o = 0
+                for i, b in enumerate(blocks):
+                    d[o:o + b.size, i] = b
+                    o += b.size
+            self.drift_cols[c] = d
+
+    def pressures(self, x: np.ndarray) -> list[np.ndarray]:
+        return [_unit_pressure(s, self.base, x) for s in self.sessions]
+
+    def design(self, c: int, pressures: list[np.ndarray]) -> np.ndarray:
+        """(N_c, 2 + drift) columns: 1 (baseline), unit pressure (gain), drift terms."""
+        pc = np.concatenate([p[s.fit[:, c], c] for s, p in zip(self.sessions, pressures,
+                                                                   strict=True)])
+        return np.column_stack([np.ones_like(pc), pc, self.drift_cols[c]])
+
+    def solve(self, c: int, a: np.ndarray) -> np.ndarray:
+        """Linear parameters of channel ``c`` (baseline, gain, drift...), least squares; a gain
+        held (unloaded taxel) or out of ``GAIN_RANGE`` stays at 1 or its bound."""
+        y = self.y[c]
+        rest = [j for j in range(a.shape[1]) if j != 1]
+        if self.free_gain[c]:
+            beta, *_ = np.linalg.lstsq(a, y, rcond=None)
+            g = min(max(beta[1], GAIN_RANGE[0]), GAIN_RANGE[1])
+            if g == beta[1]:
+                return beta
+        else:
+            g = 1.0
+        sub, *_ = np.linalg.lstsq(a[:, rest], y - g * a[:, 1], rcond=None)
+        return np.insert(sub, 1, g)
+
+    def residuals(self, x: np.ndarray, betas: dict | None = None) -> np.ndarray:
+        """Data residuals (Pa) of every channel, stacked; with ``betas`` None the linear
+        parameters are projected out (solved for ``x``)."""
+        pressures = self.pressures(x)
+        out = []
+        for c in self.channels:
+            a = self.design(c, pressures)
+            beta = self.solve(c, a) if betas is None else betas[c]
+            out.append(self.y[c] - a @ beta)
+        return np.concatenate(out)
+
+    def betas(self, x: np.ndarray) -> dict[int, np.ndarray]:
+        pressures = self.pressures(x)
+        return {c: self.solve(c, self.design(c, pressures)) for c in self.channels}
+
+    def n_data(self) -> int:
+        return int(sum(v.size for v in self.y.values()))
+
+
+# ------------------------------------------------------------------------------ the result
+@dataclass
+class CalibrationResult:
+    """Fitted sensor parameters, their one-sd uncertainties, and the metrics before and after.
+
+    ``gains`` are relative to the twin's unit (``base_array``), ``baselines_pa`` absolute;
+    ``loaded`` marks the taxels whose gain was fitted (the others keep the unit's, 1, with
+    an sd of nan).
+    ``before``/``after``: per session, ``{"nrmse": overall, "nrmse_per_channel": [...],
+    "rmse_pa": overall, "scale_pa": ...}``; ``combined`` pools the sessions."""
+
+    hole_offset_m: float
+    fwhm_along_m: float
+    relaxation_fraction: float
+    relaxation_tau_s: float
+    gains: np.ndarray
+    baselines_pa: np.ndarray
+    sd: dict[str, float]
+    gains_sd: np.ndarray
+    baselines_pa_sd: np.ndarray
+    loaded: np.ndarray
+    tau_identified: bool
+    before: dict
+    after: dict
+    residual_sd_pa: float
+    n_samples: int  # samples fitted (valid, not rejected), over the fitted channels
+    fitted_on: list[str]
+    channels: list[int]
+    optimizer: dict
+    base_array: BarometerArray = field(repr=False)
+    drift_pa_per_s: dict = field(default_factory=dict)
+    n_rejected: int = 0  # valid samples left out of the fit as outliers (see REJECT_SD)
+
+    # .......................................................................... the model
+    def params(self) -> BarometerParams:
+        return _params_with(self.base_array.params, self._x())
+
+    def _x(self) -> np.ndarray:
+        return np.array([self.hole_offset_m * 1e3, self.fwhm_along_m * 1e3,
+                         self.relaxation_fraction, self.relaxation_tau_s])
+
+    def array(self) -> BarometerArray:
+        """The fitted strip, usable by the twin (e.g. :class:`twin.taxels.StreamingSensor`)."""
+        p = self.params()
+        return BarometerArray(p, self.base_array.gains * self.gains, self.baselines_pa,
+                              p.layout.holes_along_strip())
+
+    def evaluate(self, session: dict | str | os.PathLike[str]) -> dict:
+        """Metrics before (``base_array``) and after (the fit) on a session, e.g. a holdout
+        not used for fitting: ``{"name", "before": {...}, "after": {...}}``."""
+        s = _prepare(session, self.base_array, 0)
+        return {"name": s.name, "before": _metrics(s, _default_prediction(s, self.base_array)),
+                "after": _metrics(s, self.predict(s))}
+
+    def predict(self, session) -> np.ndarray:
+        """Predicted raw (T, C) Pa with the fitted parameters (no drift, no noise)."""
+        s = session if isinstance(session, _Prepared) else _prepare(session, self.base_array, 0)
+        return self.baselines_pa + self.gains * _unit_pressure(s, self.base_array, self._x())
+
+    # .......................................................................... reporting
+    def to_dict(self) -> dict:
+        return {"hole_offset_mm": self.hole_offset_m * 1e3,
+                "hole_offset_mm_sd": self.sd["hole_offset_m"] * 1e3,
+                "fwhm_along_mm": self.fwhm_along_m * 1e3,
+                "fwhm_along_mm_sd": self.sd["fwhm_along_m"] * 1e3,
+                "relaxation_fraction": self.relaxation_fraction,
+                "relaxation_fraction_sd": self.sd["relaxation_fraction"],
+                "relaxation_tau_s": self.relaxation_tau_s,
+                "relaxation_tau_s_sd": self.sd["relaxation_tau_s"],
+                "tau_identified": self.tau_identified,
+                "gains": self.gains.tolist(), "gains_sd": self.gains_sd.tolist(),
+                "baselines_pa": self.baselines_pa.tolist(),
+                "baselines_pa_sd": self.baselines_pa_sd.tolist(),
+                "loaded": [bool(b) for b in self.loaded], "channels": self.channels,
+                "residual_sd_pa": self.residual_sd_pa, "n_samples": self.n_samples,
+                "n_rejected": self.n_rejected,
+                "fitted_on": self.fitted_on, "before": self.before, "after": self.after,
+                "optimizer": self.optimizer}
+
+    def table(self, holdout: dict | None = None) -> str:
+        """A plain-text report: the parameters with their sd, then nRMSE per channel."""
+        d = self.to_dict()
+        p0 = self.base_array.params
+        lines = ["strip parameters        twin default     fitted (+- 1 sd)",
+                 f"hole offset (mm)        {p0.layout.hole_offset_m * 1e3:12.3f}     "
+                 f"{d['hole_offset_mm']:.3f} +- {d['hole_offset_mm_sd']:.3f}",
+                 f"kernel fwhm along (mm)  {p0.fwhm_along_m * 1e3:12.3f}     "
+                 f"{d['fwhm_along_mm']:.3f} +- {d['fwhm_along_mm_sd']:.3f}",
+                 f"relaxation fraction     {p0.relaxation_fraction:12.4f}     "
+                 f"{d['relaxation_fraction']:.4f} +- {d['relaxation_fraction_sd']:.4f}",
+                 f"relaxation tau (s)      {p0.relaxation_tau_s:12.3f}     "
+                 f"{d['relaxation_tau_s']:.3f} +- {d['relaxation_tau_s_sd']:.3f}"
+                 + ("" if self.tau_identified else "  (not identified: held)"),
+                 f"residual sd {self.residual_sd_pa:.1f} Pa over {self.n_samples} samples "
+                 f"({self.n_rejected} outliers left out)",
+                 ""]
+        sets = [("fit", self.before["combined"], self.after["combined"])]
+        if holdout is not None:
+            sets.append(("holdout", holdout["before"], holdout["after"]))
+        head = "ch  gain (+- sd)      baseline Pa (+- sd)   " + "  ".join(
+            f"{name + ' before':>14} {name + ' after':>13}" for name, _, _ in sets)
+        lines.append(head)
+        for c in range(self.gains.size):
+            mark = "" if self.loaded[c] else "*"
+            row = (f"{c + 1:2d}  {self.gains[c]:6.3f} +- {self.gains_sd[c]:5.3f}{mark:1} "
+                   f"{self.baselines_pa[c]:10.1f} +- {self.baselines_pa_sd[c]:6.1f}   ")
+            row += "  ".join(f"{b['nrmse_per_channel'][c]:14.4f} {a['nrmse_per_channel'][c]:13.4f}"
+                             for _, b, a in sets)
+            lines.append(row + ("" if c in self.channels else "  (not used)"))
+        lines.append("all " + " " * 39 + "  ".join(f"{b['nrmse']:14.4f} {a['nrmse']:13.4f}"
+                                                     for _, b, a in sets))
+        lines.append("nRMSE: RMSE / the session's largest real swing on the used channels; "
+                     "* gain not determined by the data (taxel hardly loaded)")
+        return "\n".join(lines)
+
+    # .......................................................................... params file
+    def save_params(self, path: str | os.PathLike[str], force: bool = True,
+                    source: str | None = None) -> Path:
+        """Write the params TOML (module docstring), atomically."""
+        from common import __version__
+        from common.files import write_text_atomically
+        from twin.taxels import UNIT_SEED
+
+        d = self.to_dict()
+        src = source or f"etroll calibrate (twin.calibrate.fit_sensor), etroll {__version__}"
+        out = ["# E-TRoll Twin sensor parameters fitted to a real strip (twin.calibrate).",
+               "# Units in the key names; <key>_sd: one standard deviation from the Jacobian at",
+               "# the optimum (sqrt(diag((J^T J)^-1)) * residual sd; nan: not identified).",
+               "# gains are relative to the twin's unit (twin.taxels.unit(seed=unit_seed)).",
+               "[sensor]",
+               f"source = {_toml_str(src)}",
+               "fitted_on = [" + ", ".join(_toml_str(n) for n in self.fitted_on) + "]",
+               f"unit_seed = {UNIT_SEED}"]
+        for key in ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction",
+                    "relaxation_tau_s"):
+            out += [f"{key} = {_toml_float(d[key])}", f"{key}_sd = {_toml_float(d[key + '_sd'])}"]
+        for key in ("gains", "gains_sd", "baselines_pa", "baselines_pa_sd"):
+            out.append(f"{key} = [" + ", ".join(_toml_float(v) for v in d[key]) + "]")
+        out.append("loaded = [" + ", ".join("true" if v else "false" for v in d["loaded"]) + "]")
+        comb_b, comb_a = self.before["combined"], self.after["combined"]
+        out += ["", "[fit]  # informative: not read back",
+                f"tau_identified = {'true' if self.tau_identified else 'false'}",
+                f"residual_sd_pa = {_toml_float(self.residual_sd_pa)}",
+                f"n_samples = {self.n_samples}",
+                f"n_rejected = {self.n_rejected}",
+                "channels = [" + ", ".join(str(c) for c in self.channels) + "]",
+                f"nrmse_before = {_toml_float(comb_b['nrmse'])}",
+                f"nrmse_after = {_toml_float(comb_a['nrmse'])}", ""]
+        return write_text_atomically(path, "\n".join(out), force=force)
+
+
+def _toml_str(s: str) -> str:
+    return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _toml_float(v: float) -> str:
+    v = float(v)
+    if math.isnan(v):
+        return "nan"
+    if math.isinf(v):
+        return "inf" if v > 0 else "-inf"
+    return repr(float(f"{v:.8g}"))
+
+
+# ------------------------------------------------------------------------------ metrics
+def _default_prediction(s: _Prepared, base: BarometerArray) -> np.ndarray:
+    """What the twin with ``base`` predicts (noise-free, no drift): its own holes too."""
+    p = base.params
+    pressure = base.pressure_profile(s.grid, s.load, s.across[:, 0], s.across[:, 1])
+    return base.baselines_pa + relax(pressure, p, s.rate_hz)
+
+
+def _metrics(s: _Prepared, predicted: np.ndarray) -> dict:
+    n = s.real.shape[1]
+    rmse = np.full(n, np.nan)
+    for c in range(n):
+        v = s.valid[:, c]
+        if v.any():
+            rmse[c] = float(np.sqrt(np.mean((s.real[v, c] - predicted[v, c]) ** 2)))
+    used = list(s.used)
+    overall = float(np.sqrt(np.nanmean(rmse[used] ** 2)))
+    return {"nrmse": overall / s.scale_pa, "nrmse_per_channel": (rmse / s.scale_pa).tolist(),
+            "rmse_pa": overall, "rmse_pa_per_channel": rmse.tolist(), "scale_pa": s.scale_pa}
+
+
+def _combine(per_session: list[dict]) -> dict:
+    """Sessions pooled: root mean square of the sessions' values (each normalised by its own
+    scale)."""
+    def rms(key):
+        return np.sqrt(np.nanmean(np.square([m[key] for m in per_session]), axis=0))
+
+    return {"nrmse": float(rms("nrmse")), "nrmse_per_channel": rms("nrmse_per_channel").tolist(),
+            "rmse_pa": float(rms("rmse_pa")),
+            "rmse_pa_per_channel": rms("rmse_pa_per_channel").tolist()}
+
+
+# ------------------------------------------------------------------------------ the fit
+def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
+               fit_tau: bool | None = None, fit_drift: bool = False,
+               channels: list[int] | None = None, reject_sd: float | None = None
+               ) -> CalibrationResult:
+    """Fit the strip's parameters to ``sessions`` (paths of session files, or dicts like
+    :func:`twin.mirror.replay`'s / :func:`load_session`'s: ``real_raw`` (T, C), ``inputs``
+    (a :class:`twin.mirror.SensorInputs` or its ``as_dict()``), ``object``, ``rate_hz``,
+    optional ``used_channels`` and ``name``).
+
+    ``base_array``: the twin's unit the gains are relative to and the defaults ("before");
+    default :func:`twin.taxels.unit`. ``fit_tau``: True fits the relaxation time constant,
+    False holds it, None (default) fits it and holds it at the default when its relative sd
+    exceeds ``TAU_IDENTIFIED_REL_SD`` or it ends on a bound. ``fit_drift``: a linear drift per
+    channel and session as a nuisance (not saved). ``channels``: those in the nonlinear fit
+    (default: the sessions' common used channels). ``reject_sd``: samples whose residual
+    after a fit exceeds this many robust sd (1.4826 MAD) of their channel's residuals are left
+    out and the fit redone (default ``REJECT_SD``; 0 keeps every sample); the metrics still
+    count them. Raises ValueError for bad sessions."""
+    from scipy.optimize import least_squares
+
+    if base_array is None:
+        from twin.taxels import unit
+
+        base_array = unit()[0]
+    reject_sd = REJECT_SD if reject_sd is None else float(reject_sd)
+    if not sessions:
+        raise ValueError("fit_sensor needs at least one session")
+    prepared = [_prepare(s, base_array, i) for i, s in enumerate(sessions)]
+    n = base_array.params.n_taxels
+    if channels is None:
+        common = set(prepared[0].used)
+        for s in prepared[1:]:
+            common &= set(s.used)
+        channels = sorted(common)
+    channels = [int(c) for c in channels]
+    if not channels or min(channels) < 0 or max(channels) >= n:
+        raise ValueError(f"channels {channels} outside 0..{n - 1}")
+    x_default = np.clip(_x_of(base_array.params), BOUNDS[0], BOUNDS[1])
+    peak0 = np.max([np.abs(p).max(axis=0) for p in
+                    (_unit_pressure(s, base_array, x_default) for s in prepared)], axis=0)
+    free_gain = {c: bool(peak0[c] >= LOADED_PA) for c in range(n)}
+    lo, hi = np.array(BOUNDS[0], float), np.array(BOUNDS[1], float)
+
+    def run(prob: _Problem, free: np.ndarray, x_start: np.ndarray):
+        def fun(z):
+            x = x_start.copy()
+            x[free] = z
+            return prob.residuals(x)
+        sol = least_squares(fun, x_start[free], bounds=(lo[free], hi[free]),
+                            x_scale=np.array([1.0, 1.0, 0.01, 1.0])[free], method="trf")
+        x = x_start.copy()
+        x[free] = sol.x
+        return x, sol
+
+    def solve(prob: _Problem, x0: np.ndarray):
+        free = np.array([True, True, True, fit_tau is not False])
+        x_opt, sol = run(prob, free, x0)
+        if fit_tau is None:  # tau kept only when the data identify it
+            sd_try = _uncertainty(prob, x_opt, free)[0]
+            on_bound = x_opt[3] <= lo[3] * 1.01 or x_opt[3] >= hi[3] * 0.99
+            if on_bound or not sd_try[3] < TAU_IDENTIFIED_REL_SD * x_opt[3]:
+                free = np.array([True, True, True, False])
+                x_start = x_opt.copy()
+                x_start[3] = x_default[3]
+                x_opt, sol = run(prob, free, x_start)
+        return x_opt, sol, free
+
+    prob = _Problem(prepared, base_array, channels, fit_drift, free_gain)
+    # a coarse start over the hole offset (the one parameter with far local minima), then fit
+    starts = np.arange(BOUNDS[0][0], BOUNDS[1][0] + 1e-9, 0.5)
+    costs = []
+    for h in starts:
+        x = x_default.copy()
+        x[0] = h
+        costs.append(float(np.sum(prob.residuals(x) ** 2)))
+    x0 = x_default.copy()
+    x0[0] = starts[int(np.argmin(costs))]
+    x_opt, sol, free = solve(prob, x0)
+    # outliers (e.g. the mirror's start-up transient): samples further than REJECT_SD robust sd
+    # of their channel's residuals from the fit are dropped and the fit is redone, up to 3 times
+    for _ in range(3 if reject_sd else 0):
+        if not _reject_outliers(prob, x_opt, reject_sd):
+            break
+        prob = _Problem(prepared, base_array, channels, fit_drift, free_gain)
+        x_opt, sol, free = solve(prob, x_opt)
+    tau_identified = bool(free[3])
+    sd_nl, sd_lin, s_res = _uncertainty(prob, x_opt, free)
+
+    # linear parameters of every channel (the unused ones with the strip parameters held)
+    gains, bases = np.ones(n), base_array.baselines_pa.astype(float).copy()
+    gains_sd, bases_sd = np.full(n, np.nan), np.full(n, np.nan)
+    extra = [c for c in range(n) if c not in channels and
+             sum(s.fit[:, c].sum() for s in prepared) >= 10]
+    lin = {c: (prob, b) for c, b in prob.betas(x_opt).items()}
+    if extra:
+        prob_extra = _Problem(prepared, base_array, extra, fit_drift, free_gain)
+        lin.update({c: (prob_extra, b) for c, b in prob_extra.betas(x_opt).items()})
+        sd_lin.update(_uncertainty(prob_extra, x_opt, np.zeros(4, bool))[1])
+    drift = {}
+    for c, (_, beta) in lin.items():
+        bases[c], gains[c] = beta[0], beta[1]
+        gains_sd[c], bases_sd[c] = sd_lin[c]
+        if fit_drift:
+            drift[c] = beta[2:].tolist()
+    loaded = np.array([free_gain[c] and c in lin for c in range(n)])
+
+    result = CalibrationResult(
+        hole_offset_m=float(x_opt[0]) * 1e-3, fwhm_along_m=float(x_opt[1]) * 1e-3,
+        relaxation_fraction=float(x_opt[2]), relaxation_tau_s=float(x_opt[3]),
+        gains=gains, baselines_pa=bases,
+        sd={"hole_offset_m": sd_nl[0] * 1e-3, "fwhm_along_m": sd_nl[1] * 1e-3,
+            "relaxation_fraction": sd_nl[2], "relaxation_tau_s": sd_nl[3]},
+        gains_sd=gains_sd, baselines_pa_sd=bases_sd, loaded=loaded,
+        tau_identified=tau_identified, before={}, after={}, residual_sd_pa=s_res,
+        n_samples=prob.n_data(), fitted_on=[s.name for s in prepared], channels=channels,
+        optimizer={"success": bool(sol.success), "message": str(sol.message),
+                   "nfev": int(sol.nfev), "cost": float(sol.cost)},
+        base_array=base_array, drift_pa_per_s=drift,
+        n_rejected=int(sum((s.valid & ~s.fit)[:, channels].sum() for s in prepared)))
+    before = [_metrics(s, _default_prediction(s, base_array)) for s in prepared]
+    after = [_metrics(s, result.predict(s)) for s in prepared]
+    result.before = {"sessions": before, "combined": _combine(before)}
+    result.after = {"sessions": after, "combined": _combine(after)}
+    return result
+
+
+def _reject_outliers(prob: _Problem, x: np.ndarray, k_sd: float) -> int:
+    """Drop from the sessions' fit masks the samples further than ``k_sd`` robust sd of their
+    channel's residuals at ``x``; returns how many were newly dropped."""
+    pressures = prob.pressures(x)
+    betas = prob.betas(x)
+    dropped = 0
+    for c in prob.channels:
+        beta = betas[c]
+        res = [s.real[:, c] - (beta[0] + beta[1] * p[:, c]) for s, p in
+               zip(prob.sessions, pressures, strict=True)]
+        if prob.fit_drift:
+            res = [r - beta[2 + i] * np.arange(r.size) / s.rate_hz
+                   for i, (r, s) in enumerate(zip(res, prob.sessions, strict=True))]
+        pooled = np.concatenate([r[s.fit[:, c]] for r, s in zip(res, prob.sessions,
+                                                                 strict=True)])
+        med = float(np.median(pooled))
+        sd = 1.4826 * float(np.median(np.abs(pooled - med)))
+        if sd <= 0:
+            continue
+        for r, s in zip(res, prob.sessions, strict=True):
+            bad = s.fit[:, c] & (np.abs(np.nan_to_num(r - med)) > k_sd * sd)
+            dropped += int(bad.sum())
+            s.fit[bad, c] = False
+    return dropped
+
+
+def _uncertainty(prob: _Problem, x: np.ndarray, free: np.ndarray
+                 ) -> tuple[np.ndarray, dict[int, tuple[float, float]], float]:
+    """One-sd uncertainties of the nonlinear parameters ``free`` (NaN where held) and of each
+    channel's (gain, baseline) (gain NaN where held), from the joint Jacobian of the residuals
+    with respect to all fitted parameters at the optimum; and the residual sd."""
+    betas = prob.betas(x)
+    r0 = prob.residuals(x, betas)
+    cols = []
+    for i in np.flatnonzero(free):  # nonlinear columns: central differences, linear held
+        h = 1e-4 * max(abs(x[i]), 1.0) if i != 2 else 1e-5
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        cols.append((prob.residuals(xp, betas) - prob.residuals(xm, betas)) / (2 * h))
+    pressures = prob.pressures(x)
+    offset, lin_index = 0, {}
+    for c in prob.channels:
+        a = prob.design(c, pressures)
+        m = a.shape[0]
+        held = not prob.free_gain[c] or not GAIN_RANGE[0] < betas[c][1] < GAIN_RANGE[1]
+        for j in range(a.shape[1]):
+            if j == 1 and held:
+                continue
+            col = np.zeros(r0.size)
+            col[offset:offset + m] = -a[:, j]
+            lin_index[(c, j)] = len(cols)
+            cols.append(col)
+        offset += m
+    jac = np.column_stack(cols)
+    ssr = float(np.sum(r0**2))
+    s = math.sqrt(ssr / max(r0.size - jac.shape[1], 1))
+    cov = np.linalg.pinv(jac.T @ jac) * s * s
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    sd_nl = np.full(4, np.nan)
+    sd_nl[free] = sd[:int(free.sum())]
+    sd_lin = {c: (float(sd[lin_index[(c, 1)]]) if (c, 1) in lin_index else math.nan,
+                  float(sd[lin_index[(c, 0)]])) for c in prob.channels}
+    return sd_nl, sd_lin, s
+
+
+# ------------------------------------------------------------------------------ params file
+_REQUIRED = ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction", "gains", "baselines_pa")
+_OPTIONAL = ("relaxation_tau_s", "source", "fitted_on", "unit_seed", "loaded")
+_RANGES = {"hole_offset_mm": (-3.75, 3.75), "fwhm_along_mm": (0.5, 30.0),
+           "relaxation_fraction": (0.0, 0.5), "relaxation_tau_s": (0.05, 120.0)}
+
+
+def load_params(path: str | os.PathLike[str], base_array: BarometerArray | None = None
+                ) -> BarometerArray:
+    """The strip a params TOML describes, as a :class:`BarometerArray` the twin can use (the
+    gains relative to ``base_array``, default the twin's unit). Validated: every required key,
+    no unknown key, numbers finite and in range, one value per taxel; a ValueError naming the
+    file and the key otherwise."""
+    import tomllib
+
+    from twin.taxels import UNIT_SEED, unit
+
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such params file") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory, not a params file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{path}: not a params TOML ({e})") from None
+    extra_tables = set(data) - {"sensor", "fit"}
+    if extra_tables:
+        raise ValueError(f"{path}: unknown table(s) {sorted(extra_tables)}; expected [sensor]")
+    sensor = data.get("sensor")
+    if not isinstance(sensor, dict):
+        raise ValueError(f"{path}: no [sensor] table")
+    known = set(_REQUIRED) | set(_OPTIONAL)
+    known |= {k + "_sd" for k in (*_REQUIRED, "relaxation_tau_s")}
+    unknown = sorted(set(sensor) - known)
+    if unknown:
+        raise ValueError(f"{path}: unknown key [sensor] {unknown[0]}")
+    for k in _REQUIRED:
+        if k not in sensor:
+            raise ValueError(f"{path}: missing key [sensor] {k}")
+    if base_array is None:
+        seed = sensor.get("unit_seed", UNIT_SEED)
+        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+            raise ValueError(f"{path}: [sensor] unit_seed must be a whole number >= 0, got "
+                             f"{seed!r}")
+        base_array = unit(seed=seed)[0]
+    bp = base_array.params
+    n = bp.n_taxels
+
+    def number(key: str) -> float:
+        v = sensor[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ValueError(f"{path}: [sensor] {key} must be a finite number, got {v!r}")
+        lo, hi = _RANGES[key]
+        if not lo <= v <= hi:
+            raise ValueError(f"{path}: [sensor] {key} = {v!r} outside [{lo}, {hi}]")
+        return float(v)
+
+    def vector(key: str, lo: float, hi: float) -> np.ndarray:
+        v = sensor[key]
+        if not isinstance(v, list) or len(v) != n:
+            got = len(v) if isinstance(v, list) else type(v).__name__
+            raise ValueError(f"{path}: [sensor] {key} needs {n} values (one per taxel), got "
+                             f"{got}")
+        for i, x in enumerate(v):
+            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+                raise ValueError(f"{path}: [sensor] {key}[{i}] must be a finite number, got "
+                                 f"{x!r}")
+            if not lo <= x <= hi:
+                raise ValueError(f"{path}: [sensor] {key}[{i}] = {x!r} outside [{lo}, {hi}]")
+        return np.asarray(v, dtype=float)
+
+    for k in [k for k in sensor if k.endswith("_sd")]:
+        v = sensor[k]
+        vals = v if isinstance(v, list) else [v]
+        if isinstance(v, list) and len(v) != n:
+            raise ValueError(f"{path}: [sensor] {k} needs {n} values, got {len(v)}")
+        if any(isinstance(x, bool) or not isinstance(x, int | float) or x < 0 for x in vals):
+            raise ValueError(f"{path}: [sensor] {k} must be >= 0 (or nan), got {v!r}")
+    hole = number("hole_offset_mm")
+    fwhm = number("fwhm_along_mm")
+    frac = number("relaxation_fraction")
+    tau = number("relaxation_tau_s") if "relaxation_tau_s" in sensor else bp.relaxation_tau_s
+    gains = vector("gains", *GAIN_RANGE)
+    bases = vector("baselines_pa", bp.floor_pa, bp.ceiling_pa)
+    params = _params_with(bp, np.array([hole, fwhm, frac, tau]))
+    return BarometerArray(params, base_array.gains * gains, bases,
+                          params.layout.holes_along_strip())
+
+
+def apply_params_to_unit(path: str | os.PathLike[str], base_array: BarometerArray | None = None
+                         ) -> tuple[BarometerArray, Calibration]:
+    """The fitted strip and its calibration (the paper's weights, III-B, with the unit's
+    calibration noise stream), ready for :class:`twin.taxels.StreamingSensor` or
+    :func:`twin.mirror.replay`'s ``sensor``."""
+    from twin.taxels import UNIT_SEED
+
+    array = load_params(path, base_array)
+    return array, calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
