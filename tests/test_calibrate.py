@@ -200,6 +200,7 @@ def _write(tmp_path, fitted, edit) -> str:
     (lambda s: s["baselines_pa"].__setitem__(0, 5.0), r"baselines_pa\[0\] = 5.0 outside"),
     (lambda s: s.update(hole_offset=1.0), "unknown key .sensor. hole_offset"),
     (lambda s: s.update(gains_sd=[-1.0] * 12), "gains_sd must be >= 0"),
+    (lambda s: s.update(loaded=[1] * 12), "loaded needs 12 true/false"),
 ])
 def test_bad_params_values_name_the_key(tmp_path, fitted, edit, message):
     path = _write(tmp_path, fitted, edit)
@@ -243,7 +244,7 @@ def test_the_command_fits_reports_and_writes(session_files, tmp_path, capsys):
     assert abs(array.params.layout.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
     assert main(["calibrate", session_files["fit"], "--holdout", session_files["holdout"],
                  "--out", str(out), "--json", "--force"]) == 0
-    res = json.loads(capsys.readouterr().out)
+    res = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(c))
     assert res["holdout"]["after"]["nrmse"] <= 0.5 * res["holdout"]["before"]["nrmse"]
     assert res["fitted_on"] == [session_files["fit"]]
 

@@ -730,6 +730,15 @@ def load_params(path: str | os.PathLike[str], base_array: BarometerArray | None 
             raise ValueError(f"{path}: [sensor] {k} needs {n} values, got {len(v)}")
         if any(isinstance(x, bool) or not isinstance(x, int | float) or x < 0 for x in vals):
             raise ValueError(f"{path}: [sensor] {k} must be >= 0 (or nan), got {v!r}")
+    if "loaded" in sensor and not (isinstance(sensor["loaded"], list) and
+                                   len(sensor["loaded"]) == n and
+                                   all(isinstance(b, bool) for b in sensor["loaded"])):
+        raise ValueError(f"{path}: [sensor] loaded needs {n} true/false values")
+    if "source" in sensor and not isinstance(sensor["source"], str):
+        raise ValueError(f"{path}: [sensor] source must be a string")
+    if "fitted_on" in sensor and not (isinstance(sensor["fitted_on"], list) and
+                                      all(isinstance(x, str) for x in sensor["fitted_on"])):
+        raise ValueError(f"{path}: [sensor] fitted_on must be a list of strings")
     hole = number("hole_offset_mm")
     fwhm = number("fwhm_along_mm")
     frac = number("relaxation_fraction")

@@ -217,7 +217,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if holdout is not None:
             out["holdout"] = holdout
         out["written"] = str(written)
-        print(json.dumps(clean(out), indent=2))
+
+        def no_nan(v):  # JSON has no NaN: null (an uncertainty not identified)
+            if isinstance(v, dict):
+                return {k: no_nan(x) for k, x in v.items()}
+            if isinstance(v, list):
+                return [no_nan(x) for x in v]
+            return None if isinstance(v, float) and not math.isfinite(v) else v
+
+        print(json.dumps(no_nan(clean(out)), indent=2))
         return 0
     print(result.table(holdout))
     wrote(written)
