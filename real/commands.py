@@ -297,6 +297,8 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration-s", type=float, default=None,
                    help="passive mode: listen this long (default: until Ctrl-C)")
     p.add_argument("--replay", default=None, help="mirror this recorded run instead")
+    p.add_argument("--params", default=None,
+                   help="sensor parameters fitted by etroll calibrate (TOML) for the prediction")
     p.add_argument("--out", required=True, help="session file to write (HDF5)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true")
@@ -314,6 +316,14 @@ def cmd_twin(args: argparse.Namespace) -> int:
 
 def _twin(args: argparse.Namespace) -> int:
     output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
+    args.sensor_unit = None
+    if args.params:
+        from twin.calibrate import apply_params_to_unit
+
+        try:
+            args.sensor_unit = apply_params_to_unit(args.params)
+        except (ValueError, OSError) as e:
+            raise CliError(str(e)) from None
     if args.replay:
         if args.port or args.taxel_port:
             raise CliError("--replay mirrors a recorded run: give it without --port/--taxel-port")
@@ -345,7 +355,13 @@ def _twin_replay(args: argparse.Namespace) -> int:
             record = as_record(read_session(args.replay))
         except ValueError:
             record = read_roll_file(args.replay)
-        session = replay(record)
+        sensor = None
+        if args.sensor_unit is not None:
+            from twin.taxels import StreamingSensor
+
+            obj = record["config"]["object_name"]
+            sensor = StreamingSensor(obj, *args.sensor_unit, None, with_drift=False)
+        session = replay(record, sensor=sensor)
     except (ValueError, KeyError, OSError) as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CliError(f"{args.replay}: not a recorded run or session ({first})") from None
@@ -372,7 +388,7 @@ def _twin_live(args: argparse.Namespace) -> int:
     from twin.taxels import unit
 
     config = _hardware_config(args)
-    array, calibration = unit()
+    array, calibration = args.sensor_unit or unit()
     used = list(array.params.used_channels)
     from twin.procedure import PALM_STUDY
 
@@ -413,7 +429,7 @@ def _twin_live(args: argparse.Namespace) -> int:
         path, error = run_twin(config, args.taxel_port, args.object, writer, mode=args.mode,
                                procedure=procedure, palm=make_palm_controller("dynamic"),
                                duration_s=args.duration_s, taxel_baud=args.taxel_baud,
-                               on_tick=on_tick)
+                               on_tick=on_tick, sensor_unit=args.sensor_unit)
     finally:
         if bar is not None:
             bar.close()

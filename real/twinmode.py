@@ -69,7 +69,7 @@ class PassiveGripper:
 def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_factory:
              Callable, *, mode: str = "active", procedure=None, palm=None,
              duration_s: float | None = None, taxel_baud: int = 115200,
-             on_tick: Callable[[int, dict], None] | None = None
+             on_tick: Callable[[int, dict], None] | None = None, sensor_unit=None
              ) -> tuple[object, BaseException | None]:
     """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
     :class:`twin.session.SessionWriter`. Returns (the closed session's path, the exception that
@@ -81,7 +81,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
 
     if mode not in ("active", "passive"):
         raise ValueError(f"mode must be active or passive, got {mode!r}")
-    array, calibration = unit()
+    array, calibration = sensor_unit or unit()
     reader = TaxelStreamReader(taxel_port, taxel_baud, n_taxels=array.params.n_taxels)
     gripper = HardwareGripper(config) if mode == "active" else PassiveGripper(config)
     writer = mirror = None
@@ -107,7 +107,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
                                          with_drift=False)
                 mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor)
                 writer = writer_factory(x0)
-            predicted = mirror.step(state, pull)
+            predicted = mirror.step(state, pull, real)
             writer.add(state, phase, real, predicted, mirror.last_inputs,
                        time.perf_counter() - t)
             stats["ticks"] = k + 1

@@ -70,6 +70,9 @@ def _add_roll(sub: argparse._SubParsersAction) -> None:
     _add_pose_args(p)
     p.add_argument("--out", default=None, help="write the roll to this HDF5 file")
     p.add_argument("--plot", default=None, help="draw the paper's Fig. 10 for this roll (PNG)")
+    p.add_argument("--params", default=None,
+                   help="sensor parameters fitted by etroll calibrate (TOML) instead of the "
+                   "default unit")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_roll)
 
@@ -81,8 +84,16 @@ def cmd_roll(args: argparse.Namespace) -> int:
     from twin.roll import run_roll
     from twin.taxels import sense_roll
 
+    array = calibration = None
+    if args.params:
+        from twin.calibrate import apply_params_to_unit
+
+        try:
+            array, calibration = apply_params_to_unit(args.params)
+        except (ValueError, OSError) as e:
+            raise CliError(str(e)) from None
     roll = run_roll(config)
-    traces = sense_roll(roll)
+    traces = sense_roll(roll, array, calibration)
     summary = {**roll.summary(), **traces.summary()}
     written = []
     if args.out:

@@ -53,7 +53,8 @@ class Mirror:
 
     def __init__(self, obj: PrismSpec | str, first: GripperState, *, x0_m: float = 0.0,
                  angle0_rad: float = 0.0, params: PhysicsParams | None = None,
-                 sensor: StreamingSensor | None = None, drive: str = "current") -> None:
+                 sensor: StreamingSensor | None = None, drive: str = "current",
+                 resync: bool = False) -> None:
         self.obj = resolve_object(obj)
         width = float(first.palm_width_m)
         g = DEFAULT_GRIPPER
@@ -70,6 +71,9 @@ class Mirror:
         self.last: GripperState = first
         self.t0 = float(first.time_s)
         self.ticks = 0
+        self.resync = resync
+        self.resynced_at: int | None = None  # the tick the object was re-synced at, if any
+        self.resync_shift_m = 0.0
         #: what the sensor model was given at the last tick: (theta_sensing, palm width,
         #: object position (3,), quaternion (4,), strip normal force) in SI units
         self.last_inputs: tuple = ()
@@ -83,9 +87,21 @@ class Mirror:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def step(self, state: GripperState, pulling: Finger) -> np.ndarray:
+    #: Contact strong enough to locate the object from the taxels: 200 Pa above baseline on the
+    #: strongest taxel of both streams (forty times the chip noise; assumption).
+    RESYNC_PA = 200.0
+
+    def step(self, state: GripperState, pulling: Finger, real_raw=None) -> np.ndarray:
         """Advance to ``state`` (measured at tick k) and return the predicted raw readings (n,)
-        Pa at that instant."""
+        Pa at that instant. With ``resync`` and ``real_raw`` (the real readings of the same
+        tick), the first
+        tick on which both the real and the predicted strip clearly feel the object re-syncs
+        it: the object is shifted along the sensing finger by the difference between the real
+        and the predicted centres of the readings (the same estimator on both streams, so the
+        holes' offset cancels only if the twin's hole offset is the real one: the re-sync and
+        the hole offset both shift the response along the strip, so a session re-synced this
+        way cannot calibrate the hole offset; off by default), from the next tick on. Causal:
+        tick k uses ticks <= k."""
         w = self.world
         dt = w.dt
         t_prev = self.last.time_s - self.t0
@@ -113,7 +129,31 @@ class Mirror:
         force = w.surface_contacts(Finger.SENSING).total_n
         self.last_inputs = (float(st.theta_rad[Finger.SENSING]), float(st.palm_width_m), pos,
                             quat, float(force))
-        return self.sensor.step(*self.last_inputs)
+        predicted = self.sensor.step(*self.last_inputs)
+        if self.resync and real_raw is not None and self.resynced_at is None:
+            self._maybe_resync(np.asarray(real_raw, dtype=float), predicted, st)
+        return predicted
+
+    def _centre(self, raw: np.ndarray) -> float | None:
+        a = self.sensor.array
+        used = list(a.params.used_channels)
+        excess = (raw - a.baselines_pa)[used]
+        if not np.isfinite(excess).all() or excess.max() < self.RESYNC_PA:
+            return None
+        w = np.clip(excess, 0.0, None)
+        return float((w * a.holes_m[used]).sum() / w.sum())
+
+    def _maybe_resync(self, real: np.ndarray, predicted: np.ndarray, st) -> None:
+        from twin.geometry import surface_frames
+
+        c_real, c_pred = self._centre(real), self._centre(predicted)
+        if c_real is None or c_pred is None:
+            return
+        shift = c_real - c_pred
+        _, rot = surface_frames(np.array([st.theta_rad[Finger.SENSING]]),
+                                np.array([st.palm_width_m]), Finger.SENSING)
+        self.world.shift_object(rot[0][:, 2] * shift)  # along the strip (frame z axis)
+        self.resynced_at, self.resync_shift_m = self.ticks - 1, shift
 
     def object_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self.world.object_pose()
@@ -161,7 +201,8 @@ def pulling_by_phase(phase_names) -> list[Finger]:
 
 
 def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingSensor | None
-           = None, rng: np.random.Generator | None = None, drive: str = "current") -> dict:
+           = None, rng: np.random.Generator | None = None, drive: str = "current",
+           resync: bool = False) -> dict:
     """Mirror a recorded run (:func:`twin.io.read_roll_file` of an ``etroll hw run`` file):
     the predicted raw taxel readings at every tick, the simulated object pose, and the
     measured (real) readings beside them. Noise-free unless ``rng`` is given."""
@@ -193,13 +234,15 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     x0 = estimate_initial_x0(real[0] if len(real) else None, sensor.array)
     predicted = np.zeros_like(real)
     inputs = SensorInputs.empty(len(t))
-    with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor, drive=drive) as m:
+    with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor, drive=drive,
+                resync=resync) as m:
         for k, st in enumerate(states):
-            predicted[k] = m.step(st, pulling[phase[k]])
+            predicted[k] = m.step(st, pulling[phase[k]], real[k])
             inputs.set(k, *m.last_inputs)
     return {"t": np.asarray(t, dtype=float), "real_raw": real, "predicted_raw": predicted,
             "inputs": inputs, "states": states, "object_pos": inputs.object_pos_m,
             "object_quat": inputs.object_quat_xyzw, "x0_m": x0, "object": obj,
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
+            "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,
             "phase_names": phase_names}

@@ -239,6 +239,16 @@ class SimWorld:
                                  force=g.palm_force_limit_n / 2, positionGain=0.3,
                                  velocityGain=1.0, physicsClientId=self._cid)
 
+    def shift_object(self, delta_m) -> None:
+        """Move the object by ``delta_m`` (3,) in the base frame, keeping its orientation and
+        velocity (twin mode's re-sync: a shift along the grasping fingers keeps the grasp)."""
+        c = self._cid
+        pos, orn = pb.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        lin, ang = pb.getBaseVelocity(self.body, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(self.body, np.add(pos, delta_m).tolist(), orn,
+                                           physicsClientId=c)
+        pb.resetBaseVelocity(self.body, lin, ang, physicsClientId=c)
+
     def soften_finger_surfaces(self, stiffness_n_m: float, damping_n_s_m: float) -> None:
         """Give the strip and the pad a contact compliance (PyBullet per-link contact stiffness
         and damping), e.g. the rubber's E A / t; rigid by default."""
