@@ -55,8 +55,9 @@ def main(argv: list[str] | None = None) -> int:
                       "ticks_without_contact": round(float(np.mean(f <= 0)), 4)}
     chosen = out["current"]
     out["chosen"] = "current"
-    out["target"] = "contact on every grasped tick, jitter < 0.05 N"
-    out["target_met"] = bool(chosen["ticks_without_contact"] == 0 and chosen["jitter_n"] < 0.05)
+    out["target_jitter_n"] = 0.05  # and contact on every grasped tick
+    out["target_met"] = bool(chosen["ticks_without_contact"] == 0
+                             and chosen["jitter_n"] < out["target_jitter_n"])
     print(json.dumps(out))
     return 0
 
