@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             plant = PlantParams(object=obj, x0_m=x0, angle0_rad=a0, seed=args.plant_seed)
             with EmulatedETroll(plant, HardwareConfig(), seed=i) as emu:
-                rec, error = run_hardware(HardwareConfig(port=emu.servo_port), emu.taxel_port,
+                rec, error = run_hardware(emu.host_config(), emu.taxel_port,
                                           obj, procedure, make_palm_controller("dynamic"),
                                           procedure_name=name)
             if error is not None:

@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "run.h5"
         with EmulatedETroll(PlantParams(), HardwareConfig()) as emu:
-            rec, error = run_hardware(HardwareConfig(port=emu.servo_port), emu.taxel_port,
+            rec, error = run_hardware(emu.host_config(), emu.taxel_port,
                                       "cylinder", PALM_STUDY, make_palm_controller("dynamic"),
                                       procedure_name="palm-study")
         if error is not None:

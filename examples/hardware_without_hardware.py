@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-from real.hardware import HardwareConfig
 from real.plant import EmulatedETroll, load_plant_file
 from real.record import run_hardware
 from twin.controllers import make_palm_controller
@@ -26,7 +25,7 @@ def main() -> None:
     with EmulatedETroll(params, hardware) as emu:
         servo_port, taxel_port = emu.servo_port, emu.taxel_port
         print(f"emulated servos on {servo_port}, taxels on {taxel_port}")
-        rec, error = run_hardware(HardwareConfig(port=servo_port), taxel_port, params.object,
+        rec, error = run_hardware(emu.host_config(), taxel_port, params.object,
                                   PALM_STUDY, make_palm_controller("dynamic"),
                                   procedure_name="palm-study")
         torque = [emu.bus.servo(i).get("torque_enable") for i in hardware.ids]

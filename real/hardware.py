@@ -58,7 +58,7 @@ class HardwareConfig:
     # ample; the XM430's own Current Limit (EEPROM) stays at its factory 3.2 A.
     max_push_current_a: float = 1.0
     latency_timer_ms: int = 1
-    retries: int = 1
+    retries: int = 2  # a read that gets no or a corrupt reply is tried twice more
     spec: GripperSpec = DEFAULT_GRIPPER
 
     def __post_init__(self) -> None:

@@ -283,6 +283,19 @@ class EmulatedETroll:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def host_config(self, **kw: Any) -> HardwareConfig:
+        """The host's configuration for this emulator: its servo port and mapping, with the
+        SDK's default 16 ms LATENCY_TIMER and two retries. An emulator sharing the host's
+        machine (and, in process, its interpreter) answers late under load; the 1 ms window of
+        a low-latency adapter then loses replies that a real bus would deliver."""
+        hw = self.hardware
+        base = {"port": (self.bus.port or "") if self.bus is not None else "", "baud": hw.baud,
+                "sensing_id": hw.sensing_id, "rubber_id": hw.rubber_id, "palm_id": hw.palm_id,
+                "sensing": hw.sensing, "rubber": hw.rubber, "palm": hw.palm,
+                "palm_zero_width_m": hw.palm_zero_width_m, "latency_timer_ms": 16, "retries": 2}
+        base.update(kw)
+        return HardwareConfig(**base)
+
     def servo(self, finger_or_palm: Finger | str) -> EmulatedServo:
         hw = self.hardware
         dxl_id = hw.palm_id if finger_or_palm == "palm" else hw.finger_id(finger_or_palm)

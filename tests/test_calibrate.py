@@ -305,7 +305,7 @@ def test_end_to_end_against_the_emulated_plant(tmp_path):
         emu = EmulatedETroll(plant, HardwareConfig(), seed=seed)
         try:
             servo_port, taxel_port = emu.start()
-            rec, error = run_hardware(HardwareConfig(port=servo_port), taxel_port, "cylinder",
+            rec, error = run_hardware(emu.host_config(), taxel_port, "cylinder",
                                       PALM_STUDY, make_palm_controller("dynamic"),
                                       procedure_name="palm-study")
         finally:

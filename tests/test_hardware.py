@@ -58,7 +58,7 @@ def run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 
 
 def ping(port: str) -> dict:
-    res = run("hw", "ping", "--port", port, "--json")
+    res = run("hw", "ping", "--port", port, "--json", "--latency-timer-ms", "16")
     assert res.returncode == 0, res.stderr
     return json.loads(res.stdout)
 
@@ -86,6 +86,7 @@ def test_ping_with_nothing_on_the_port_is_one_line():
 def test_hw_run_of_the_palm_study_gives_a_roll_file_learn_accepts(emulator, tmp_path):
     out = tmp_path / "run.h5"
     res = run("hw", "run", "--port", emulator.servo_port, "--taxel-port", emulator.taxel_port,
+              "--latency-timer-ms", "16",
               "--object", "cylinder", "--procedure", "palm-study", "--out", str(out),
               "--no-progress", "--json")
     assert res.returncode == 0, res.stderr
@@ -124,7 +125,7 @@ def _in_process_run(faults: str, tmp_path, seed: int = 0):
     emu = EmulatedETroll(PlantParams(), HardwareConfig(), faults=faults, seed=seed)
     try:
         servo_port, taxel_port = emu.start()
-        rec, error = run_hardware(HardwareConfig(port=servo_port), taxel_port, "cylinder",
+        rec, error = run_hardware(emu.host_config(), taxel_port, "cylinder",
                                   PALM_STUDY, make_palm_controller("dynamic"),
                                   procedure_name="palm-study")
         torque = {i: emu.bus.servo(i).get("torque_enable") for i in emu.hardware.ids}
@@ -180,6 +181,7 @@ def test_garbage_on_the_taxel_stream_is_counted_not_fatal(tmp_path):
 def test_sigterm_stops_a_run_with_torque_off_and_the_ticks_written(emulator, tmp_path):
     out = tmp_path / "run.h5"
     proc = subprocess.Popen([*ETROLL, "hw", "run", "--port", emulator.servo_port,
+                             "--latency-timer-ms", "16",
                              "--taxel-port", emulator.taxel_port, "--object", "cylinder",
                              "--out", str(out), "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -39,7 +39,7 @@ def _run(mode: str, tmp_path, faults: str | None = None, duration_s: float | Non
     try:
         servo_port, taxel_port = emu.start()
         names = [p.name for p in PALM_STUDY.phases] if mode == "active" else ["passive"]
-        out, error = run_twin(HardwareConfig(port=servo_port), taxel_port, "cylinder",
+        out, error = run_twin(emu.host_config(), taxel_port, "cylinder",
                               _writer(path, f"live-{mode}", names), mode=mode,
                               procedure=PALM_STUDY if mode == "active" else None,
                               palm=make_palm_controller("dynamic"), duration_s=duration_s)
