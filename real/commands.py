@@ -20,8 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_twin(sub)
 
 
-def _port_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--port", required=True, help="servo bus port, e.g. /dev/ttyUSB0")
+def _port_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--port", required=required, default=None,
+                   help="servo bus port, e.g. /dev/ttyUSB0")
     p.add_argument("--baud", type=int, default=57600, help="servo bus baud rate")
     p.add_argument("--ids", type=int, nargs=3, default=[1, 2, 3],
                    metavar=("SENSING", "RUBBER", "PALM"), help="servo IDs")
@@ -144,6 +145,23 @@ def _on_sigterm(signum, frame) -> None:  # noqa: ARG001
     raise _Terminated()
 
 
+def _report_stop(prog: str, error: BaseException, where: str) -> int:
+    """One line for a run that a fault or a signal stopped; its exit status (130 Ctrl-C,
+    143 SIGTERM, 1 a fault). Anything else is a bug and is raised."""
+    from real.errors import DynamixelError
+    from real.tactile import TaxelStreamError
+    from twin.procedure import ProcedureError
+
+    if isinstance(error, KeyboardInterrupt):
+        sys.stderr.write(f"{prog}: interrupted{where}\n")
+        return 143 if isinstance(error, _Terminated) else 130
+    if isinstance(error, DynamixelError | TaxelStreamError | ProcedureError | OSError |
+                  ValueError):
+        sys.stderr.write(f"{prog}: error: {error}{where}\n")
+        return 1
+    raise error
+
+
 def cmd_hw_run(args: argparse.Namespace) -> int:
     previous = signal.signal(signal.SIGTERM, _on_sigterm)  # first: before anything can start
     try:
@@ -153,11 +171,9 @@ def cmd_hw_run(args: argparse.Namespace) -> int:
 
 
 def _hw_run(args: argparse.Namespace) -> int:
-    from real.errors import DynamixelError
     from real.record import config_dict, hardware_summary, run_hardware, save_hardware_record
-    from real.tactile import TaxelStreamError
     from twin.controllers import make_palm_controller
-    from twin.procedure import PALM_STUDY, TABLE_I, ProcedureError
+    from twin.procedure import PALM_STUDY, TABLE_I
 
     config = _hardware_config(args)
     output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
@@ -189,14 +205,7 @@ def _hw_run(args: argparse.Namespace) -> int:
         summary = hardware_summary(rec)
     if error is not None:
         where = f"; {rec.ticks} ticks written to {args.out}" if rec.ticks else "; nothing recorded"
-        if isinstance(error, KeyboardInterrupt):
-            sys.stderr.write(f"etroll hw run: interrupted{where}; torque off\n")
-            return 143 if isinstance(error, _Terminated) else 130
-        if isinstance(error, DynamixelError | TaxelStreamError | ProcedureError | OSError |
-                      ValueError):
-            sys.stderr.write(f"etroll hw run: error: {error}{where}; torque off\n")
-            return 1
-        raise error
+        return _report_stop("etroll hw run", error, where + "; torque off")
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -282,11 +291,7 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                        "it goes). Live: --port and --taxel-port, --mode active runs Table I on "
                        "the hardware, --mode passive only listens (no write instruction at all). "
                        "Offline: --replay RUN.h5 (a file of etroll hw run, or a session).")
-    p.add_argument("--port", default=None, help="servo bus port (live)")
-    p.add_argument("--baud", type=int, default=57600)
-    p.add_argument("--ids", type=int, nargs=3, default=[1, 2, 3],
-                   metavar=("SENSING", "RUBBER", "PALM"))
-    p.add_argument("--latency-timer-ms", type=int, default=1)
+    _port_args(p, required=False)
     p.add_argument("--taxel-port", default=None, help="taxel stream port (live)")
     p.add_argument("--taxel-baud", type=int, default=115200)
     p.add_argument("--object", choices=list(ALL_OBJECTS), default=None,
@@ -379,11 +384,9 @@ def _twin_replay(args: argparse.Namespace) -> int:
 
 
 def _twin_live(args: argparse.Namespace) -> int:
-    from real.errors import DynamixelError
-    from real.tactile import TaxelStreamError
     from real.twinmode import run_twin, running_error
     from twin.controllers import make_palm_controller
-    from twin.procedure import TABLE_I, ProcedureError
+    from twin.procedure import TABLE_I
     from twin.session import SessionWriter
     from twin.taxels import unit
 
@@ -437,14 +440,7 @@ def _twin_live(args: argparse.Namespace) -> int:
         if reals else float("nan")
     if error is not None:
         where = f"; {len(reals)} ticks in {path}" if path else "; nothing recorded"
-        if isinstance(error, KeyboardInterrupt):
-            sys.stderr.write(f"etroll twin: interrupted{where}\n")
-            return 143 if isinstance(error, _Terminated) else 130
-        if isinstance(error, DynamixelError | TaxelStreamError | ProcedureError | OSError |
-                      ValueError):
-            sys.stderr.write(f"etroll twin: error: {error}{where}\n")
-            return 1
-        raise error
+        return _report_stop("etroll twin", error, where)
     summary = {"mode": args.mode, "ticks": len(reals), "median_rmse_n": err,
                "session": str(path)}
     print_summary(summary, args.json)
