@@ -233,6 +233,9 @@ class EmulatedETroll:
         self._taxel_rate = taxel_rate_hz
         self._grasp_began: float | None = None
         self.error: BaseException | None = None
+        #: the plant's ground truth at each taxel sample, for checking a twin against it:
+        #: (time s since the plant started, object link-frame position (3,) m, quaternion (4,))
+        self.truth: list[tuple[float, np.ndarray, np.ndarray]] = []
 
     # --- lifetime -------------------------------------------------------------------------------
     def start(self) -> tuple[str, str]:
@@ -421,6 +424,7 @@ class EmulatedETroll:
         w = self.world
         st = w.state()
         pos, quat = w.object_pose()
+        self.truth.append((sim_t, np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)))
         force = w.surface_contacts(Finger.SENSING).total_n
         raw = self.sensor.step(float(st.theta_rad[Finger.SENSING]), st.palm_width_m, pos, quat,
                                force)

@@ -677,9 +677,11 @@ def load_params(path: str | os.PathLike[str], base_array: BarometerArray | None 
         raise ValueError(f"{path}: is a directory, not a params file") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise ValueError(f"{path}: not a params TOML ({e})") from None
-    extra_tables = set(data) - {"sensor", "fit"}
+    extra_tables = set(data) - {"sensor", "fit", "contact"}
     if extra_tables:
-        raise ValueError(f"{path}: unknown table(s) {sorted(extra_tables)}; expected [sensor]")
+        raise ValueError(f"{path}: unknown table(s) {sorted(extra_tables)}; expected [sensor]"
+                         " and optionally [contact]")
+    _contact_from(data, path)  # validated here too: a params file is good or refused whole
     sensor = data.get("sensor")
     if not isinstance(sensor, dict):
         raise ValueError(f"{path}: no [sensor] table")
@@ -750,6 +752,44 @@ def load_params(path: str | os.PathLike[str], base_array: BarometerArray | None 
                           params.layout.holes_along_strip())
 
 
+#: The contact parameters a params file may hold ([contact]), with their ranges (1).
+CONTACT_KEYS = {"strip_friction": (0.05, 5.0), "rubber_friction": (0.05, 5.0)}
+
+
+def _contact_from(data: dict, path) -> dict[str, tuple[float, float]]:
+    contact = data.get("contact", {})
+    if not isinstance(contact, dict):
+        raise ValueError(f"{path}: [contact] must be a table")
+    known = set(CONTACT_KEYS) | {k + "_sd" for k in CONTACT_KEYS} | {"source", "fitted_on"}
+    unknown = sorted(set(contact) - known)
+    if unknown:
+        raise ValueError(f"{path}: unknown key [contact] {unknown[0]}")
+    out = {}
+    for key, (lo, hi) in CONTACT_KEYS.items():
+        if key not in contact:
+            continue
+        v, sd = contact[key], contact.get(key + "_sd", math.nan)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ValueError(f"{path}: [contact] {key} must be a finite number, got {v!r}")
+        if not lo <= v <= hi:
+            raise ValueError(f"{path}: [contact] {key} = {v!r} outside [{lo}, {hi}]")
+        if isinstance(sd, bool) or not isinstance(sd, int | float) or sd < 0:
+            raise ValueError(f"{path}: [contact] {key}_sd must be >= 0 (or nan), got {sd!r}")
+        out[key] = (float(v), float(sd))
+    return out
+
+
+def load_contact(path: str | os.PathLike[str]) -> dict[str, tuple[float, float]]:
+    """The contact parameters of a params file's ``[contact]`` table: ``{name: (value, sd)}``
+    for the keys present (``CONTACT_KEYS``, friction coefficients, 1; sd nan when not
+    identified); empty when the file has no ``[contact]``. The whole file is validated
+    (:func:`load_params`), so a file accepted here is usable for the sensor too."""
+    import tomllib
+
+    load_params(path)
+    return _contact_from(tomllib.loads(Path(path).read_text()), path)
+
+
 def apply_params_to_unit(path: str | os.PathLike[str], base_array: BarometerArray | None = None
                          ) -> tuple[BarometerArray, Calibration]:
     """The fitted strip and its calibration (the paper's weights, III-B, with the unit's
@@ -759,3 +799,22 @@ def apply_params_to_unit(path: str | os.PathLike[str], base_array: BarometerArra
 
     array = load_params(path, base_array)
     return array, calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
+
+
+def load_params_sd(path: str | os.PathLike[str]) -> dict[str, float | np.ndarray]:
+    """The one-sd uncertainties a params file states (``<key>_sd`` in [sensor]; nan where not
+    identified or not given), in the file's units: ``hole_offset_mm``, ``fwhm_along_mm``,
+    ``relaxation_fraction``, ``relaxation_tau_s`` (floats) and ``gains``, ``baselines_pa``
+    ((n,) arrays). The file is validated whole (:func:`load_params`)."""
+    import tomllib
+
+    array = load_params(path)
+    sensor = tomllib.loads(Path(path).read_text())["sensor"]
+    n = array.params.n_taxels
+    out: dict[str, float | np.ndarray] = {}
+    for key in ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction", "relaxation_tau_s"):
+        out[key] = float(sensor.get(key + "_sd", math.nan))
+    for key in ("gains", "baselines_pa"):
+        v = sensor.get(key + "_sd", [math.nan] * n)
+        out[key] = np.asarray(v if isinstance(v, list) else [v] * n, dtype=float)
+    return out
