@@ -9,7 +9,7 @@ import signal
 import sys
 import time
 
-from common.cli import CliError, Parser, nonneg_int, output_path, print_summary, wrote
+from common.cli import CliError, Parser, finite_float, nonneg_int, output_path, print_summary, wrote
 
 PROCEDURES = ("table1", "palm-study")
 
@@ -301,6 +301,9 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    help="active mode: the procedure to run")
     p.add_argument("--duration-s", type=float, default=None,
                    help="passive mode: listen this long (default: until Ctrl-C)")
+    p.add_argument("--rate-hz", type=finite_float, default=None,
+                   help="live: the twin loop's rate, Hz (active: the procedure runs at it; "
+                   "passive: the polling rate); unset: 45 Hz, the taxel rate")
     p.add_argument("--replay", default=None, help="mirror this recorded run instead")
     p.add_argument("--params", default=None,
                    help="sensor parameters fitted by etroll calibrate (TOML) for the prediction")
@@ -329,9 +332,13 @@ def _twin(args: argparse.Namespace) -> int:
             args.sensor_unit = apply_params_to_unit(args.params)
         except (ValueError, OSError) as e:
             raise CliError(str(e)) from None
+    if args.rate_hz is not None and args.rate_hz <= 0:
+        raise CliError("--rate-hz must be > 0")
     if args.replay:
         if args.port or args.taxel_port:
             raise CliError("--replay mirrors a recorded run: give it without --port/--taxel-port")
+        if args.rate_hz is not None:
+            raise CliError("--replay mirrors the recorded ticks: give it without --rate-hz")
         return _twin_replay(args)
     if not (args.port and args.taxel_port and args.object):
         raise CliError("live twin mode needs --port, --taxel-port and --object "
@@ -398,22 +405,25 @@ def _twin_live(args: argparse.Namespace) -> int:
     procedure = (TABLE_I if args.procedure == "table1" else PALM_STUDY) \
         if args.mode == "active" else None
     phase_names = [p.name for p in procedure.phases] if procedure else ["passive"]
+    rate = args.rate_hz or array.params.sample_rate_hz
+    per_second = max(1, round(rate))
 
     def writer(x0: float) -> SessionWriter:
         return SessionWriter(args.out, n_taxels=array.params.n_taxels,
-                             rate_hz=array.params.sample_rate_hz, object_name=args.object,
+                             rate_hz=rate, object_name=args.object,
                              mode=f"live-{args.mode}", config={"port": args.port,
                                                                "taxel_port": args.taxel_port,
                                                                "mode": args.mode},
                              phase_names=phase_names, calibration=calibration,
-                             used_channels=used, x0_m=x0, force=args.force)
+                             used_channels=used, x0_m=x0, force=args.force,
+                             flush_every=per_second)
 
     bar = None
     if not args.no_progress and not args.json:
         from tqdm import tqdm
 
-        total = int(procedure.nominal_duration_s() * 45) if procedure else (
-            int(args.duration_s * 45) if args.duration_s else None)
+        total = int(procedure.nominal_duration_s() * rate) if procedure else (
+            int(args.duration_s * rate) if args.duration_s else None)
         bar = tqdm(total=total, unit="tick", desc=f"twin {args.mode}", dynamic_ncols=True)
     reals, preds = [], []
 
@@ -422,7 +432,7 @@ def _twin_live(args: argparse.Namespace) -> int:
         preds.append(d["predicted"])
         if bar is not None:
             bar.update(1)
-            if k % 45 == 44:
+            if k % per_second == per_second - 1:
                 err = running_error(np.asarray(reals), np.asarray(preds), calibration, used)
                 bar.set_postfix_str(f"median RMSE {err:.3f} N")
 
@@ -432,7 +442,8 @@ def _twin_live(args: argparse.Namespace) -> int:
         path, error = run_twin(config, args.taxel_port, args.object, writer, mode=args.mode,
                                procedure=procedure, palm=make_palm_controller("dynamic"),
                                duration_s=args.duration_s, taxel_baud=args.taxel_baud,
-                               on_tick=on_tick, sensor_unit=args.sensor_unit)
+                               on_tick=on_tick, sensor_unit=args.sensor_unit,
+                               rate_hz=args.rate_hz)
     finally:
         if bar is not None:
             bar.close()

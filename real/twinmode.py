@@ -4,10 +4,16 @@ predicts each taxel tick by tick, beside the real taxel stream, into a session f
 - ``active``: the Table I procedure runs on the hardware (as ``etroll hw run``) while mirroring.
 - ``passive``: other software drives the robot; the twin only listens. It sends no write
   instruction at all: state reads only, and closing the port leaves the torque as it is.
+
+The loop runs at ``rate_hz`` (default 45 Hz, the taxels' rate; ``etroll twin --rate-hz``): each
+tick drains the taxel stream, mirrors the tick with the newest sample as its real reading, and
+hands every sample drained to the session, so the session holds the whole stream whatever the
+tick rate.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -69,25 +75,59 @@ class PassiveGripper:
 def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_factory:
              Callable, *, mode: str = "active", procedure=None, palm=None,
              duration_s: float | None = None, taxel_baud: int = 115200,
-             on_tick: Callable[[int, dict], None] | None = None, sensor_unit=None
-             ) -> tuple[object, BaseException | None]:
+             on_tick: Callable[[int, dict], None] | None = None, sensor_unit=None,
+             rate_hz: float | None = None) -> tuple[object, BaseException | None]:
     """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
-    :class:`twin.session.SessionWriter`. Returns (the closed session's path, the exception that
+    :class:`twin.session.SessionWriter`. ``rate_hz``: the loop's rate, Hz (active: the
+    procedure is run at it; passive: the polling rate; default: the procedure's, or the taxel
+    rate passively, both 45 Hz). Returns (the closed session's path, the exception that
     stopped the run or None); the torque is off (active) or untouched (passive) by then."""
-    from real.tactile import TaxelStreamReader
+    from real.tactile import TaxelStreamError, TaxelStreamLost, TaxelStreamReader
     from twin.mirror import Mirror, estimate_initial_x0, pulling_by_phase
     from twin.procedure import run_procedure
     from twin.taxels import StreamingSensor, unit
 
     if mode not in ("active", "passive"):
         raise ValueError(f"mode must be active or passive, got {mode!r}")
+    if rate_hz is not None and not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz)
+                                    and rate_hz > 0):
+        raise ValueError(f"rate_hz must be a finite number > 0, got {rate_hz!r}")
     array, calibration = sensor_unit or unit()
+    if mode == "active":
+        if rate_hz is not None:  # the procedure at this sampling rate (phases unchanged)
+            procedure = dataclasses.replace(procedure, rate_hz=float(rate_hz))
+        rate = procedure.rate_hz
+    else:
+        rate = float(rate_hz or array.params.sample_rate_hz)
+    # built before the first tick: its first use imports scipy (~0.5 s), which no tick can pay;
+    # fresh either way, so a replay starts it in the same state
+    sensor = StreamingSensor(object_name, array, calibration, None, with_drift=False,
+                             rate_hz=rate)
     reader = TaxelStreamReader(taxel_port, taxel_baud, n_taxels=array.params.n_taxels)
     gripper = HardwareGripper(config) if mode == "active" else PassiveGripper(config)
     writer = mirror = None
     error: BaseException | None = None
     ended = "complete"
     stats = {"ticks": 0}
+    stream: list = []  # taxel samples drained and not yet handed to the writer
+    newest = [None]  # the newest sample received so far
+
+    def take() -> list:
+        try:
+            fresh = reader.drain()
+        except TaxelStreamLost as exc:  # what arrived before the loss is still recorded
+            stream.extend(exc.pending)
+            raise
+        stream.extend(fresh)
+        if fresh:
+            newest[0] = fresh[-1]
+        return fresh
+
+    def hand_over() -> None:
+        if writer is not None and stream:
+            writer.add_stream(stream)
+            stream.clear()
+
     try:
         reader.start()
         reader.wait_for_first(5.0)
@@ -98,15 +138,15 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
         def tick(k: int, state: GripperState, phase: int, pull: Finger) -> None:
             nonlocal mirror, writer
             t = time.perf_counter()
-            sample = reader.latest()
+            take()
+            sample = newest[0]
             real = np.asarray(sample.pressures_pa) if sample is not None else \
                 np.full(array.params.n_taxels, np.nan)
             if mirror is None:  # the first tick: the same start as a replay of this session
                 x0 = estimate_initial_x0(real, array)
-                sensor = StreamingSensor(object_name, array, calibration, None,
-                                         with_drift=False)
                 mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor)
                 writer = writer_factory(x0)
+            hand_over()
             predicted = mirror.step(state, pull, real)
             writer.add(state, phase, real, predicted, mirror.last_inputs,
                        time.perf_counter() - t)
@@ -118,11 +158,12 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
             run_procedure(gripper, procedure,
                           palm, on_sample=lambda k, st, ph: tick(k, st, ph, pulling[ph]))
         else:
-            dt = 1.0 / array.params.sample_rate_hz
+            dt = 1.0 / rate
+            every = max(1, round(0.2 * rate))  # the servos' modes re-read every 0.2 s
             t0 = time.monotonic()
             k = 0
             while duration_s is None or k * dt < duration_s:
-                pull = gripper.pulling() if k % 9 == 0 else gripper._pulling
+                pull = gripper.pulling() if k % every == 0 else gripper._pulling
                 tick(k, gripper.state(), 0, pull)
                 k += 1
                 remaining = t0 + k * dt - time.monotonic()
@@ -137,9 +178,14 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
         if unconfirmed:
             ended += f" (torque-off unconfirmed on IDs {sorted(unconfirmed)})"
         reader.stop()
+        try:  # what arrived since the last tick: the session holds every sample received
+            take()
+        except TaxelStreamError:
+            pass
+        hand_over()
         if mirror is not None:
             mirror.close()
-        path = writer.close(ended) if writer is not None else None
+        path = writer.close(ended, reader.stats()) if writer is not None else None
     return path, error
 
 

@@ -3,18 +3,26 @@ leaves a valid file up to that moment; read back for replay, comparison and cali
 
 Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
 
-    attrs: format="etroll-session", version, rate_hz, object, x0_m, mode (live-active,
-           live-passive, replay), config (JSON), phase_names (JSON), ended, ticks,
+    attrs: format="etroll-session", version, rate_hz (the twin loop's), object, x0_m, mode
+           (live-active, live-passive, replay), config (JSON), phase_names (JSON), ended, ticks,
            object_pose_frame, package_version
     /t, /phase, /theta, /theta_dot, /torque, /palm_width, /palm_width_rate
                                  the measured joint states (as a roll file: a session replays)
-    /real/raw          (T, C) Pa  the real taxel stream at each tick (NaN: no sample yet)
+    /real/raw          (T, C) Pa  the real taxel stream at each tick: the newest sample
+                                  received by then (NaN: no sample yet)
     /predicted/raw     (T, C) Pa  the twin's causal prediction for the same tick
     /sensor_inputs/{theta_sensing, palm_width, object_pos, object_quat, strip_force}
                                  what the taxel model was given (for refitting the sensor)
     /object_pos, /object_quat    the simulated object's link frame (= sensor_inputs')
     /tick_s            (T,)   s   the tick's own compute time (read + mirror + write)
     /taxels/used_channels, calibration_slope, calibration_intercept
+    /taxel_stream/{arrival_s, device_s, raw}   (S,), (S,), (S, C)  s, s, Pa: every taxel sample
+                                 received, at the stream's own rate, as ``etroll hw run`` writes
+                                 it (arrival: the host's monotonic clock; device: its clock,
+                                 unwrapped); flushed with the ticks, so a session shows whether
+                                 any sample was missed. Empty in a replay (version 1: absent).
+                                 attrs: the reader's counters at the end (dropped, gaps, missed,
+                                 malformed, ...), live sessions only
 Calibrated traces are computed on read: ``(raw - intercept) / slope``.
 """
 
@@ -30,7 +38,7 @@ import numpy as np
 from twin.gripper import GripperState
 
 SESSION_FORMAT = "etroll-session"
-SESSION_VERSION = 1
+SESSION_VERSION = 2  # 2: /taxel_stream
 
 _SERIES = {  # name: (per-tick shape, unit)
     "t": ((), "s"), "phase": ((), "1"), "theta": ((2,), "rad"), "theta_dot": ((2,), "rad/s"),
@@ -40,6 +48,14 @@ _SERIES = {  # name: (per-tick shape, unit)
     "sensor_inputs/object_pos": ((3,), "m"), "sensor_inputs/object_quat": ((4,), "1"),
     "sensor_inputs/strip_force": ((), "N"),
 }
+
+
+def _stream_datasets(n_taxels: int) -> tuple:
+    """/taxel_stream's datasets: (name, per-sample shape, unit, doc)."""
+    return (("taxel_stream/arrival_s", (), "s",
+             "arrival (monotonic clock) of every sample received"),
+            ("taxel_stream/device_s", (), "s", "the device's timestamp, unwrapped"),
+            ("taxel_stream/raw", (n_taxels,), "Pa", "every sample as streamed"))
 
 
 class SessionWriter:
@@ -81,14 +97,22 @@ class SessionWriter:
         g["calibration_slope"].attrs["unit"] = "Pa/N"
         g["calibration_intercept"] = calibration.intercept_pa
         g["calibration_intercept"].attrs["unit"] = "Pa"
+        for name, shape, unit, doc in _stream_datasets(n_taxels):
+            d = f.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape),
+                                 dtype=np.float64, chunks=(256, *shape))
+            d.attrs["unit"] = unit
+            d.attrs["doc"] = doc
         f.flush()
         f.close()
         os.replace(tmp, self.path)
         self.f = h5py.File(self.path, "a")
         self._d = {name: self.f[name] for name in (*_SERIES, "real/raw", "predicted/raw")}
+        self._s = [self.f[name] for name, *_ in _stream_datasets(n_taxels)]
         self.n = 0
+        self.samples = 0  # taxel samples written to /taxel_stream
         self.flush_every = max(1, int(flush_every))
         self._rows: list[dict] = []
+        self._stream: list = []
 
     def _make(self, f: h5py.File, name: str, shape: tuple, unit: str) -> None:
         dtype = np.int8 if name == "phase" else np.float64
@@ -110,21 +134,42 @@ class SessionWriter:
         if len(self._rows) >= self.flush_every:
             self.flush()
 
+    def add_stream(self, samples) -> None:
+        """Taxel samples received (:class:`real.tactile.TaxelSample`, oldest first), every one
+        of them; written to ``/taxel_stream`` at the next flush, with the ticks."""
+        self._stream.extend(samples)
+
     def flush(self) -> None:
-        if not self._rows:
+        if not self._rows and not self._stream:
             return
         k = len(self._rows)
-        for name, d in self._d.items():
-            d.resize(self.n + k, axis=0)
-            d[self.n:] = np.asarray([r[name] for r in self._rows], dtype=d.dtype)
-        self.n += k
-        self._rows.clear()
-        self.f.attrs["ticks"] = self.n
+        if k:
+            for name, d in self._d.items():
+                d.resize(self.n + k, axis=0)
+                d[self.n:] = np.asarray([r[name] for r in self._rows], dtype=d.dtype)
+            self.n += k
+            self._rows.clear()
+            self.f.attrs["ticks"] = self.n
+        m = len(self._stream)
+        if m:
+            arrival, device, raw = self._s
+            for d in self._s:
+                d.resize(self.samples + m, axis=0)
+            arrival[self.samples:] = [x.arrival_time_s for x in self._stream]
+            device[self.samples:] = [x.device_time_s for x in self._stream]
+            raw[self.samples:] = np.asarray([x.pressures_pa for x in self._stream], dtype=float)
+            self.samples += m
+            self._stream.clear()
         self.f.flush()
 
-    def close(self, ended: str = "complete") -> Path:
+    def close(self, ended: str = "complete", stream_stats: dict | None = None) -> Path:
+        """Flush, say how the session ended; ``stream_stats``: the taxel reader's counters
+        (:meth:`real.tactile.TaxelStreamReader.stats`), kept as attributes of /taxel_stream."""
         self.flush()
         self.f.attrs["ended"] = ended
+        for k, v in (stream_stats or {}).items():
+            if isinstance(v, int | float | str | bool):
+                self.f["taxel_stream"].attrs[k] = v
         self.f.flush()
         self.f.close()
         return self.path
@@ -143,6 +188,14 @@ def read_session(path: str | os.PathLike[str]) -> dict:
         out["real_raw"] = f["real/raw"][()]
         out["predicted_raw"] = f["predicted/raw"][()]
         out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
+        # every taxel sample received: {arrival_s, device_s, raw}, and the reader's counters
+        out["taxel_stream"], out["taxel_stream_stats"] = {}, {}
+        for name, shape, *_ in _stream_datasets(out["real_raw"].shape[1]):
+            key = name.split("/")[1]
+            out["taxel_stream"][key] = f[name][()] if name in f else np.zeros((0, *shape))
+        if "taxel_stream" in f:  # version 1: none
+            out["taxel_stream_stats"] = {k: v.item() if hasattr(v, "item") else v
+                                         for k, v in f["taxel_stream"].attrs.items()}
         for k, v in f.attrs.items():
             out[k] = v.item() if hasattr(v, "item") else v
         out["config"] = json.loads(out["config"])

@@ -1,0 +1,159 @@
+"""A twin session records the whole taxel stream, every sample received, whatever the twin's
+tick rate (here 100 Hz against the 45 Hz stream), and ``etroll twin --rate-hz`` refuses bad
+rates in one line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import real.tactile
+from real.hardware import HardwareConfig
+from real.plant import EmulatedETroll, PlantParams
+from twin.session import SessionWriter, read_session
+from twin.taxels import unit
+
+ETROLL = [sys.executable, "-m", "etroll"]
+
+
+def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_path, monkeypatch):
+    """The emulator sends only while the twin's reader has its port open (before, pyserial's
+    open flushes the input; after, nobody listens): a gate around its writes, opened once the
+    port is open and closed when the reader is stopped (after letting it read what was sent).
+    A sample the gate holds back counts as dropped by the emulator, so ``taxel_samples -
+    taxel_dropped`` is what it sent to the twin; the session must hold each of them."""
+    from real.twinmode import run_twin
+    from twin.controllers import make_palm_controller
+    from twin.procedure import PALM_STUDY
+
+    gate = {"open": False}
+    sent_us: list[int] = []
+    open_serial = real.tactile._open_serial
+    stop = real.tactile.TaxelStreamReader.stop
+
+    def opened(port, baud):
+        ser = open_serial(port, baud)
+        gate["open"] = True
+        return ser
+
+    def stopped(self):
+        if gate["open"]:
+            gate["open"] = False
+            time.sleep(0.2)  # the reader thread takes what is already on the line
+        stop(self)
+
+    monkeypatch.setattr(real.tactile, "_open_serial", opened)
+    monkeypatch.setattr(real.tactile.TaxelStreamReader, "stop", stopped)
+    array, calibration = unit()
+    path = tmp_path / "s.h5"
+
+    def writer(x0: float) -> SessionWriter:
+        return SessionWriter(
+            path,
+            n_taxels=12,
+            rate_hz=100.0,
+            object_name="cylinder",
+            mode="live-active",
+            config={},
+            phase_names=[p.name for p in PALM_STUDY.phases],
+            calibration=calibration,
+            used_channels=array.params.used_channels,
+            x0_m=x0,
+            flush_every=100,
+        )
+
+    emu = EmulatedETroll(PlantParams(), HardwareConfig())
+    try:
+        _, taxel_port = emu.start()
+        write = emu.taxels.write_sample
+
+        def gated(device_time_us, pressures_pa):
+            if not gate["open"]:
+                return False
+            ok = write(device_time_us, pressures_pa)
+            if ok:
+                sent_us.append(int(device_time_us))
+            return ok
+
+        emu.taxels.write_sample = gated  # this instance only
+        _, error = run_twin(
+            emu.host_config(),
+            taxel_port,
+            "cylinder",
+            writer,
+            mode="active",
+            procedure=PALM_STUDY,
+            palm=make_palm_controller("dynamic"),
+            rate_hz=100.0,
+        )
+    finally:
+        emu.stop()
+    assert error is None
+    s = read_session(path)
+    stream = s["taxel_stream"]
+    sent = emu.stats.taxel_samples - emu.stats.taxel_dropped
+    assert sent == len(sent_us) > 300  # a palm study: ~10 s of 45 Hz
+    assert len(stream["device_s"]) == sent  # every sample the emulator sent, none missed
+    np.testing.assert_array_equal(np.round(stream["device_s"] * 1e6).astype(int), sent_us)
+    assert stream["raw"].shape == (sent, 12) and np.isfinite(stream["raw"]).all()
+    assert np.all(np.diff(stream["arrival_s"]) >= 0)
+    assert s["taxel_stream_stats"]["dropped"] == 0 and s["taxel_stream_stats"]["gaps"] == 0
+    # the twin ran at 100 Hz: more ticks than samples, and each tick's real reading is the
+    # newest sample of the stream by then
+    assert s["rate_hz"] == 100.0 and s["ended"] == "complete"
+    assert np.median(np.diff(s["t"])) == pytest.approx(0.01, abs=1e-3)
+    assert s["ticks"] > 2 * sent
+    rows = {r.tobytes() for r in stream["raw"]}
+    assert all(r.tobytes() in rows for r in s["real_raw"])
+
+
+@pytest.mark.parametrize("rate", ["0", "-45", "abc", "nan", "inf", ""])
+def test_bad_rate_hz_is_one_line(tmp_path, rate):
+    out = tmp_path / "s.h5"
+    res = subprocess.run(
+        [
+            *ETROLL,
+            "twin",
+            "--port",
+            "/dev/null",
+            "--taxel-port",
+            "/dev/null",
+            "--object",
+            "cylinder",
+            "--rate-hz",
+            rate,
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "--rate-hz" in res.stderr
+    assert not out.exists()
+
+
+def test_rate_hz_with_replay_is_one_line(tmp_path):
+    out = tmp_path / "s.h5"
+    res = subprocess.run(
+        [
+            *ETROLL,
+            "twin",
+            "--replay",
+            str(tmp_path / "run.h5"),
+            "--rate-hz",
+            "100",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "--rate-hz" in res.stderr and not out.exists()
