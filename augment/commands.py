@@ -6,7 +6,15 @@ import argparse
 import json
 import sys
 
-from common.cli import CliError, Parser, nonneg_int, plural, positive_int, print_summary
+from common.cli import (
+    CliError,
+    Parser,
+    nonneg_float,
+    nonneg_int,
+    plural,
+    positive_int,
+    print_summary,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,6 +43,15 @@ def _add_augment(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ray-address", default=None,
                    help="Ray cluster address, host:port (needs --backend ray)")
     p.add_argument("--config", default=None, help="TOML file of ranges (augment/config.py)")
+    p.add_argument("--params", default=None, metavar="PARAMS.toml",
+                   help="parameters fitted by etroll calibrate: every roll is sensed with the "
+                   "calibrated strip, and the file's [contact] frictions replace the default "
+                   "ones (unless --config sets them); default: the project's unit, or the "
+                   "config file's params")
+    p.add_argument("--params-spread", type=nonneg_float, default=None, metavar="K",
+                   help="randomise around the calibrated values: each roll draws them from "
+                   "normals with sd = K x the params file's sd (needs --params; default 0, the "
+                   "calibrated values exactly)")
     p.add_argument("--shard-size", type=positive_int, default=None,
                    help="rolls per shard (default: from the roll count)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -50,7 +67,8 @@ def cmd_augment(args: argparse.Namespace) -> int:
         raise CliError("--ray-address needs --backend ray")
     try:
         cfg = build_config(args.config, per_class=args.per_class, seed=args.seed,
-                           objects=tuple(args.objects) if args.objects else None)
+                           objects=tuple(args.objects) if args.objects else None,
+                           params=args.params, params_spread=args.params_spread)
         summary = generate(cfg, args.out, workers=args.workers, backend=args.backend,
                            ray_address=args.ray_address, progress=not args.no_progress,
                            shard_size=args.shard_size)

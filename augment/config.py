@@ -18,6 +18,12 @@ TOML keys (all optional)::
     taxel_gain_spread = 0.0        # extra relative sd of each taxel's gain, per roll
     taxel_offset_sd_pa = 0.0       # extra baseline offset sd, per roll
     hole_offset_tolerance_mm = 0.0 # sd of each hole's position, per roll
+    params = "params.toml"         # calibrated parameters (etroll calibrate), relative to this
+                                   # file: every roll is sensed with the fitted strip, and its
+                                   # [contact] frictions replace strip_friction/rubber_friction
+                                   # unless this file sets those itself
+    params_spread = 0.0            # K: each roll draws the calibrated values from normals with
+                                   # sd = K x the file's sd (0: the calibrated values exactly)
 
     [[custom_objects]]             # user-supplied convex prisms, added as classes
     name = "heptagon"
@@ -39,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from augment.params import CalibratedParams, params_stream
 from urdf.spec import ALL_OBJECTS, PrismSpec
 
 
@@ -116,6 +123,11 @@ class AugmentConfig:
     taxel_gain_spread: float = 0.0
     taxel_offset_sd_pa: float = 0.0
     hole_offset_tolerance_m: float = 0.0
+    # Calibrated parameters (augment.params), held by value; their [contact] frictions, if any,
+    # supersede the friction ranges above (build_config sets those ranges to the calibrated
+    # values, and leaves out a friction the config file sets itself).
+    params: CalibratedParams | None = None
+    params_spread: float = 0.0  # K: sd = K x the params file's sd, per roll (0: exact values)
 
     def __post_init__(self) -> None:
         from twin.controllers import PALM_CONTROLLERS
@@ -147,6 +159,15 @@ class AugmentConfig:
         if self.noise_pa.lo < 0 or min(self.taxel_gain_spread, self.taxel_offset_sd_pa,
                                        self.hole_offset_tolerance_m) < 0:
             raise ConfigError("noise and spreads must be >= 0")
+        k = self.params_spread
+        if isinstance(k, bool) or not isinstance(k, int | float) or not math.isfinite(k) or k < 0:
+            raise ConfigError(f"params_spread must be a finite number >= 0, got {k!r}")
+        object.__setattr__(self, "params_spread", float(k))
+        if self.params is not None and not isinstance(self.params, CalibratedParams):
+            raise ConfigError("params must be augment.params.CalibratedParams (use build_config)")
+        if self.params is None and self.params_spread > 0:
+            raise ConfigError("params_spread needs params (--params): a params file to "
+                              "randomise around")
 
     @property
     def classes(self) -> tuple[PrismSpec, ...]:
@@ -157,11 +178,33 @@ class AugmentConfig:
         return self.per_class * len(self.classes)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Plain data (stored in every dataset as JSON). Without params, the keys ``params``
+        and ``params_spread`` are left out, so such a config keeps the digest it had before
+        they existed; with params, ``params`` holds the file's content (the values)."""
+        d = asdict(self)
+        if self.params is None:
+            del d["params"], d["params_spread"]
+        else:
+            d["params"] = self.params.to_dict()
+        return d
 
     def digest(self) -> str:
-        """Identity of the dataset's content: every roll follows from it."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+        """Identity of the dataset's content: every roll follows from it (so the params file's
+        values count, where it was read from does not)."""
+        d = self.to_dict()
+        if "params" in d:
+            d["params"] = {k: v for k, v in d["params"].items() if k != "file"}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+    def sensor(self):
+        """The dataset's sensor unit and its calibration (twin.sensor BarometerArray and
+        Calibration): the calibrated strip at its calibrated values (params), or the project's
+        unit (twin.taxels.unit). Each roll's unit varies around it (:func:`roll_sensor`)."""
+        if self.params is not None:
+            return self.params.array(), self.params.calibration()
+        from twin.taxels import unit
+
+        return unit()
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> AugmentConfig:
@@ -174,6 +217,8 @@ class AugmentConfig:
                 d[f] = Range(v["lo"], v["hi"]) if isinstance(v, dict) else Range.of(v, f)
         d["objects"] = tuple(d.get("objects", ()))
         d["custom_objects"] = tuple(_prism_from_stored(c) for c in d.get("custom_objects", ()))
+        if d.get("params") is not None:
+            d["params"] = CalibratedParams.from_dict(d["params"])
         return cls(**d)
 
 
@@ -188,7 +233,7 @@ def _prism_from_stored(c: dict[str, Any]) -> PrismSpec:
 _TOML_KEYS = {"seed", "per_class", "objects", "palm", "x_range_mm", "random_angle",
               "object_friction", "strip_friction", "rubber_friction", "mass_scale",
               "push_torque_nm", "noise_pa", "taxel_gain_spread", "taxel_offset_sd_pa",
-              "hole_offset_tolerance_mm", "custom_objects"}
+              "hole_offset_tolerance_mm", "custom_objects", "params", "params_spread"}
 
 
 def _custom_object(d: dict[str, Any]) -> PrismSpec:
@@ -240,11 +285,16 @@ def config_from_toml(path: str | Path) -> dict[str, Any]:
     if extra:
         raise ConfigError(f"config file {path}: unknown keys {sorted(extra)}")
     try:
-        return _convert(data)
+        kw = _convert(data)
     except (TypeError, ValueError) as e:
         if isinstance(e, ConfigError):
             raise ConfigError(f"config file {path}: {e}") from None
         raise ConfigError(f"config file {path}: a value has the wrong type ({e})") from None
+    if "params" in data:  # relative to the config file
+        if not isinstance(data["params"], str) or not data["params"]:
+            raise ConfigError(f"config file {path}: params must be a file name (a string)")
+        kw["params"] = str(p.parent / data["params"])
+    return kw
 
 
 def _convert(data: dict[str, Any]) -> dict[str, Any]:
@@ -269,15 +319,25 @@ def _convert(data: dict[str, Any]) -> dict[str, Any]:
         elif k in ("object_friction", "strip_friction", "rubber_friction", "mass_scale",
                    "push_torque_nm", "noise_pa"):
             kw[k] = Range.of(v, k)
+        elif k == "params":
+            pass  # a path: resolved by config_from_toml
         else:
             kw[k] = v
     return kw
 
 
 def build_config(toml_path: str | None = None, **overrides: Any) -> AugmentConfig:
-    """Defaults, then the TOML file, then the non-None overrides (CLI flags)."""
+    """Defaults, then the TOML file, then the non-None overrides (CLI flags). ``params`` (a
+    path, or :class:`CalibratedParams`) is read whole; its ``[contact]`` frictions set the
+    strip/rubber friction ranges to the calibrated values unless the TOML file or an override
+    sets that range itself (then the config wins and the friction is left out of the params)."""
     kw = config_from_toml(toml_path) if toml_path else {}
     kw.update({k: v for k, v in overrides.items() if v is not None})
+    if "params" in kw:
+        kw["params"] = _load_params(kw["params"], kw)
+    elif "params_spread" in kw:
+        raise ConfigError("params_spread (--params-spread) needs params (--params): a params "
+                          "file to randomise around")
     known = {f.name for f in fields(AugmentConfig)}
     unknown = set(kw) - known
     if unknown:
@@ -286,6 +346,24 @@ def build_config(toml_path: str | None = None, **overrides: Any) -> AugmentConfi
         return AugmentConfig(**kw)
     except TypeError as e:
         raise ConfigError(str(e)) from None
+
+
+def _load_params(source: Any, kw: dict[str, Any]) -> CalibratedParams:
+    """The params of ``source`` (a path or CalibratedParams), with the frictions the config
+    sets itself left out; the others become the config's (constant) friction ranges."""
+    if isinstance(source, CalibratedParams):
+        params = source
+    elif isinstance(source, str | Path):
+        try:
+            params = CalibratedParams.from_file(source)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+    else:
+        raise ConfigError(f"params must be a params file, got {source!r}")
+    params = params.without_contact([name for name in params.contact_values if name in kw])
+    for name, value in params.contact_values.items():
+        kw[name] = Range(value, value)
+    return params
 
 
 # ------------------------------------------------------------------ per-roll parameters
@@ -303,6 +381,9 @@ class RollSample:
     values: dict[str, float]
     sensor_seed: np.random.SeedSequence  # the sensor-unit variation stream
     seed: int = 0
+    # with params: this roll's calibrated values (CalibratedParams.draw; frictions also in
+    # ``values``), drawn from the first child of the sensor-unit stream (augment.params)
+    strip: dict[str, Any] | None = None
 
     def roll_config(self, cfg: AugmentConfig):
         """The :class:`twin.roll.RollConfig` of this roll (``etroll roll --seed S --index I``
@@ -346,5 +427,23 @@ def sample_roll(cfg: AugmentConfig, index: int) -> RollSample:
         "push_torque_nm": cfg.push_torque_nm.draw(rng),
         "noise_pa": cfg.noise_pa.draw(rng),
     }
+    strip = None
+    if cfg.params is not None:
+        strip = cfg.params.draw(cfg.params_spread, np.random.default_rng(params_stream(sensor_ss)))
+        for name in cfg.params.contact_values:  # the calibrated frictions supersede the ranges
+            v[name] = strip.pop(name)
     return RollSample(index=index, label=label, prism=prism, values=v, sensor_seed=sensor_ss,
-                      seed=cfg.seed)
+                      seed=cfg.seed, strip=strip)
+
+
+def roll_sensor(cfg: AugmentConfig, s: RollSample):
+    """Roll ``s``'s sensor unit and the dataset's calibration: the dataset's unit
+    (:meth:`AugmentConfig.sensor`; with params, the strip at the roll's drawn values) varied by
+    the config's per-roll knobs from the roll's sensor-unit stream."""
+    base, calibration = cfg.sensor()
+    if s.strip is not None:
+        base = cfg.params.array(s.strip)
+    array = base.varied(np.random.default_rng(s.sensor_seed), cfg.taxel_gain_spread,
+                        cfg.taxel_offset_sd_pa, cfg.hole_offset_tolerance_m,
+                        noise_pa=s.values["noise_pa"])
+    return array, calibration

@@ -15,7 +15,8 @@ shards in ``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
     /object_quat    (N, S, 4) float32       x, y, z, w
     /params/<name>  (N,) or (N, C)          every sampled parameter (units in attrs)
     /label_names    (K,)      str
-    /calibration/{slope,intercept,r_squared}  (C,)  the unit's fit (Pa/N, Pa, 1)
+    /calibration/{slope,intercept,r_squared}  (C,)  the unit's fit (Pa/N, Pa, 1): the project's
+                    unit, or the calibrated strip of a dataset made with params (config)
     attrs: format, version, package_version, digest, config (JSON), n_rolls, samples,
            rate_hz, shard_size, n_shards, shards, finished_shards, complete, used_channels,
            phase_names
@@ -114,7 +115,9 @@ ROLL_FIELDS: tuple[Field, ...] = (
 
 def taxel_params():
     """The sensor every dataset roll is sensed with (the project's unit, twin.taxels.unit): the
-    one source of the taxel count, the used channels and the sampling rate."""
+    one source of the taxel count, the used channels and the sampling rate. A dataset made
+    with calibrated params senses with the fitted strip, which is this unit's layout with
+    another hole offset (AugmentConfig.sensor): the same count, channels and rate."""
     from twin.taxels import unit
 
     return unit()[0].params
@@ -191,13 +194,12 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
     from common.files import write_hdf5_atomically
     from twin.io import OBJECT_POSE_FRAME
     from twin.procedure import TABLE_I
-    from twin.taxels import unit
 
     n = cfg.n_rolls
     digest = cfg.digest()
     rel = shard_dir(out).name
     spans = [shard_span(k, n, shard_size) for k in sorted(finished)]
-    _, cal = unit()
+    _, cal = cfg.sensor()  # the project's unit, or the calibrated strip (params)
 
     def fill(f: h5py.File) -> None:
         f.attrs["format"] = DATASET_FORMAT
@@ -386,6 +388,11 @@ def info(path: str | os.PathLike[str]) -> dict:
             "shards": int(f.attrs["n_shards"]), "seed": cfg["seed"],
             "package_version": str(f.attrs["package_version"]), "digest": str(f.attrs["digest"]),
         }
+        if cfg.get("params") is not None:  # made with calibrated parameters (etroll calibrate)
+            prm = cfg["params"]
+            out["params"] = {"source": prm.get("source"), "fitted_on": prm.get("fitted_on", []),
+                             "file": prm.get("file"), "spread": cfg.get("params_spread", 0.0),
+                             "contact": sorted(prm.get("contact", {}))}
         if sh.missing:
             out["missing"] = _missing_line(sh) + "; rerun the same etroll augment command to " \
                 "resume"

@@ -40,7 +40,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from augment.config import SAMPLED, AugmentConfig, sample_roll
+from augment.config import SAMPLED, AugmentConfig, roll_sensor, sample_roll
 from augment.dataset import (
     DATASET_FORMAT,
     DATASET_VERSION,
@@ -100,14 +100,11 @@ def simulate_roll(cfg: AugmentConfig, index: int, samples: int) -> dict[str, np.
     sense_roll), from the same random streams (twin.seeds.roll_streams)."""
     from twin.procedure import ProcedureError
     from twin.roll import run_roll
-    from twin.taxels import sense_roll, unit
+    from twin.taxels import sense_roll
 
     s = sample_roll(cfg, index)
     v = s.values
-    base, calibration = unit()
-    array = base.varied(np.random.default_rng(s.sensor_seed), cfg.taxel_gain_spread,
-                        cfg.taxel_offset_sd_pa, cfg.hole_offset_tolerance_m,
-                        noise_pa=v["noise_pa"])
+    array, calibration = roll_sensor(cfg, s)  # the dataset's unit (or calibrated strip), varied
     out = empty_roll(samples, array.holes_m.size)
     out["label"] = np.int16(s.label)
     for name, _ in SAMPLED:

@@ -71,8 +71,8 @@ def _add_roll(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="write the roll to this HDF5 file")
     p.add_argument("--plot", default=None, help="draw the paper's Fig. 10 for this roll (PNG)")
     p.add_argument("--params", default=None,
-                   help="sensor parameters fitted by etroll calibrate (TOML) instead of the "
-                   "default unit")
+                   help="parameters fitted by etroll calibrate (TOML): the fitted strip instead "
+                   "of the default unit, and the [contact] frictions when the file has them")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_roll)
 
@@ -86,12 +86,18 @@ def cmd_roll(args: argparse.Namespace) -> int:
 
     array = calibration = None
     if args.params:
-        from twin.calibrate import apply_params_to_unit
+        from dataclasses import replace
+
+        from twin.calibrate import apply_params_to_unit, load_contact
 
         try:
             array, calibration = apply_params_to_unit(args.params)
+            contact = load_contact(args.params)  # {strip_friction, rubber_friction: (v, sd)}
         except (ValueError, OSError) as e:
             raise CliError(str(e)) from None
+        if contact:
+            physics = replace(config.physics, **{k: v for k, (v, _sd) in contact.items()})
+            config = replace(config, physics=physics)
     roll = run_roll(config)
     traces = sense_roll(roll, array, calibration)
     summary = {**roll.summary(), **traces.summary()}
