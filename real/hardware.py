@@ -25,7 +25,7 @@ import numpy as np
 
 from real import control_table as ct
 from real.bus import Goal, JointCalibration, ServoBus, ServoBusConfig
-from twin.gripper import Finger, GripperState
+from twin.gripper import DriveEvent, Finger, GripperState
 from urdf.spec import DEFAULT_GRIPPER, GripperSpec
 
 HALF_PI = math.pi / 2
@@ -136,6 +136,9 @@ class HardwareGripper:
         self._t0: float | None = None
         self.timing = TickTiming()
         self._last_read_s = 0.0
+        #: every change of a finger's drive, in order (twin.gripper.DriveEvent): what held
+        #: each joint between two state reads, for a mirror of this run
+        self.drive_events: list[DriveEvent] = []
 
     # --- lifetime -------------------------------------------------------------------------------
     def start(self) -> HardwareGripper:
@@ -158,6 +161,7 @@ class HardwareGripper:
             self.close()
             raise
         self._t0 = time.monotonic()
+        self.drive_events = [DriveEvent(0.0, f, "position") for f in Finger]
         return self
 
     def close(self) -> dict[int, str]:
@@ -251,11 +255,24 @@ class HardwareGripper:
         if self._modes.get(dxl_id) == mode:
             return False
         self._pending.pop(dxl_id, None)  # goals of the old mode no longer apply
+        finger = self._finger_of.get(dxl_id)
+        if finger is not None:
+            self.drive_events.append(DriveEvent(self.time_s, finger, "off"))
         self.bus.set_operating_mode(dxl_id, mode, enable_torque=False)
         self.bus.write_goals({dxl_id: goal})
         self.bus.set_torque(dxl_id, True)
         self._modes[dxl_id] = mode
+        if finger is not None:
+            current = mode == ct.CURRENT_MODE
+            torque = ct.current_to_torque_nm(goal.current_a) if current and \
+                goal.current_a is not None else math.nan
+            self.drive_events.append(DriveEvent(self.time_s, finger,
+                                                "current" if current else "position", torque))
         return True
+
+    @property
+    def _finger_of(self) -> dict[int, Finger]:
+        return {self.config.finger_id(f): f for f in Finger}
 
     def _merge(self, dxl_id: int, goal: Goal) -> None:
         old = self._pending.get(dxl_id)

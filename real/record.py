@@ -18,6 +18,8 @@ Layout (a roll file, ``twin/io.py``; HDF5, SI units, ``unit`` attributes)::
     /hw/taxel_arrival_s   (T,)  s   arrival time of the taxel sample used at the tick (NaN none)
     /hw/taxel_device_s    (T,)  s   its device timestamp
     /hw/taxel_new         (T,)  1   new taxel samples since the previous tick (0: none arrived)
+    /hw/drive_events/{t, finger, drive, torque}  each finger's torque-off / torque-on in a mode
+                          (twin.gripper.DriveEvent): what held each joint between two reads
     /taxel_stream/{arrival_s, device_s, raw}   every taxel sample received, at its own rate
     attrs of /hw: taxel stream counters (lines, malformed, dropped, gaps), missed deadlines
 """
@@ -52,6 +54,7 @@ class HardwareRecord:
     stream: list = field(default_factory=list)  # every TaxelSample received, in order
     stream_stats: dict = field(default_factory=dict)
     missed_deadlines: int = 0
+    drive_events: list = field(default_factory=list)  # twin.gripper.DriveEvent, in order
 
     def add(self, state: GripperState, phase: int, sample, new: int, bus_s: float,
             lateness_s: float) -> None:
@@ -123,7 +126,23 @@ def run_hardware(config: HardwareConfig, taxel_port: str, object_name: str, proc
             rec.stream_stats = {}
         reader.stop()
         rec.missed_deadlines = gripper.timing.missed(1.0 / procedure.rate_hz)
+        rec.drive_events = list(gripper.drive_events)
     return rec, error
+
+
+def write_drive_events(group, events, ds) -> None:
+    """``/hw/drive_events/{t, finger, drive, torque}``: every change of a finger's drive
+    (twin.gripper.DriveEvent; ``drive`` indexes twin.gripper.DRIVES)."""
+    from twin.gripper import DRIVES
+
+    g = group.create_group("drive_events")
+    ds(g, "t", np.array([e.time_s for e in events], dtype=float), "s", "the gripper's clock")
+    ds(g, "finger", np.array([int(e.finger) for e in events], dtype=np.int8), "1",
+       "0 sensing, 1 rubber")
+    ds(g, "drive", np.array([DRIVES.index(e.drive) for e in events], dtype=np.int8), "1",
+       "index into " + ", ".join(DRIVES))
+    ds(g, "torque", np.array([e.torque_nm for e in events], dtype=float), "N m",
+       "goal torque in current mode (nan otherwise)")
 
 
 def save_hardware_record(rec: HardwareRecord, path: str | Path, config: dict,
@@ -187,6 +206,7 @@ def save_hardware_record(rec: HardwareRecord, path: str | Path, config: dict,
             if isinstance(v, int | float | str | bool):
                 h.attrs[f"stream_{k}"] = v
         h.attrs["missed_deadlines"] = rec.missed_deadlines
+        write_drive_events(h, rec.drive_events, ds)
         st = f.create_group("taxel_stream")
         n = len(rec.stream)
         ds(st, "arrival_s", np.array([x.arrival_time_s for x in rec.stream]), "s",

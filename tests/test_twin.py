@@ -6,12 +6,15 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
 from real.hardware import HardwareConfig
 from real.plant import EmulatedETroll, PlantParams
+from twin.gripper import Finger
 from twin.session import SessionWriter, read_session
 from twin.taxels import unit
 
@@ -112,3 +115,73 @@ def test_bad_twin_arguments_are_one_line(tmp_path):
                              timeout=60)
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not (tmp_path / "s.h5").exists()
+
+
+# ------------------------------------------------------------------------------ drive log
+SWAP_RUN = Path(__file__).resolve().parent / "data" / "swap_run.h5"
+
+
+def _worst_in_plane_mm(record: dict, device_s, t_truth, p_truth) -> float:
+    """The largest distance in the hand's plane (x, z) between the replayed mirror's object
+    and the plant's own, at each tick's taxel sample (the plant's clock), mm."""
+    from twin.mirror import replay
+
+    ok = np.isfinite(device_s)
+    at = np.clip(np.searchsorted(t_truth, device_s[ok] - 1e-7), 0, len(t_truth) - 1)
+    pos = replay(record)["object_pos"][ok]
+    return float(np.abs(pos - p_truth[at])[:, [0, 2]].max() * 1e3)
+
+
+def test_the_mirror_keeps_the_squeeze_through_a_role_swap():
+    """A recorded run with a role swap (tests/data/record_swap_run.py made it on the emulated
+    plant, with the twin's friction and pose, and kept the plant's ground truth). A swap turns
+    each finger's torque off for ~15 ms while its mode changes; with the run's drive log the
+    mirror holds those joints as the gearbox does and its object stays within 1.2 mm of the
+    plant's (about 1 mm is the swap's own transient, which 45 Hz states cannot resolve).
+    Without the log (the old mirror: the pushing finger's measured current, read just after
+    the switch, applied over the whole interval) the squeeze goes and the object slides
+    ~10 mm."""
+    from twin.io import read_roll_file
+
+    record = read_roll_file(SWAP_RUN)
+    with h5py.File(SWAP_RUN) as f:
+        device_s = f["hw/taxel_device_s"][()]
+        t_truth, p_truth = f["plant_truth/t"][()], f["plant_truth/object_pos"][()]
+    assert [e.drive for e in record["drive_events"]].count("off") == 3  # grasp + the swap's 2
+    with_log = _worst_in_plane_mm(record, device_s, t_truth, p_truth)
+    without = _worst_in_plane_mm({k: v for k, v in record.items() if k != "drive_events"},
+                                 device_s, t_truth, p_truth)
+    assert with_log < 1.2, with_log
+    assert without > 5.0, without
+
+
+def test_a_live_swap_run_is_mirrored_within_a_few_mm(tmp_path):
+    """The same roll live on the in-process emulator (its plant shares this interpreter and
+    lags real time under load, tens of ms on a busy 2-core machine, which a real robot does
+    not): the hardware logs its drives and the mirror follows the plant within 3 mm."""
+    import importlib.util
+
+    from real.record import run_hardware, save_hardware_record
+    from twin.controllers import make_palm_controller
+    from twin.io import read_roll_file
+
+    spec = importlib.util.spec_from_file_location("record_swap_run",
+                                                  SWAP_RUN.parent / "record_swap_run.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    plant = PlantParams(strip_friction=1.2, rubber_friction=1.5, x0_m=0.0)
+    with EmulatedETroll(plant, HardwareConfig(), seed=3) as emu:
+        rec, error = run_hardware(emu.host_config(), emu.taxel_port, "cylinder",
+                                  mod.swap_procedure(), make_palm_controller("dynamic"),
+                                  procedure_name="swap")
+        truth = list(emu.truth)
+    assert error is None, error
+    path = save_hardware_record(rec, tmp_path / "run.h5", {})
+    record = read_roll_file(path)
+    kinds = [(e.finger, e.drive) for e in record["drive_events"]]
+    assert kinds.count((Finger.SENSING, "off")) == 2 and kinds.count((Finger.RUBBER, "off")) == 1
+    with h5py.File(path) as f:
+        device_s = f["hw/taxel_device_s"][()]
+    t_truth = np.array([t for t, _, _ in truth])
+    p_truth = np.array([p for _, p, _ in truth])
+    assert _worst_in_plane_mm(record, device_s, t_truth, p_truth) < 3.0

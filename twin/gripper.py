@@ -38,6 +38,28 @@ class GripperState:
     palm_width_rate_m_s: float = 0.0
 
 
+#: What drives a finger joint (a servo's torque and operating mode): held by its gearbox with the
+#: torque off, tracking a goal position, or holding a goal current (torque).
+DRIVES = ("off", "position", "current")
+
+
+@dataclass(frozen=True)
+class DriveEvent:
+    """A finger's drive changed at ``time_s`` (the gripper's clock, s): to ``drive`` (one of
+    :data:`DRIVES`), with ``torque_nm`` the goal torque (theta sense) when it is ``current``
+    (nan otherwise). The hardware logs one at each torque-off and torque-on of a mode switch,
+    so that a mirror knows what held each joint between two state reads."""
+
+    time_s: float
+    finger: Finger
+    drive: str
+    torque_nm: float = float("nan")
+
+    def __post_init__(self) -> None:
+        if self.drive not in DRIVES:
+            raise ValueError(f"drive must be one of {DRIVES}, got {self.drive!r}")
+
+
 @runtime_checkable
 class Gripper(Protocol):
     """What the procedure needs of a hand, simulated or real."""

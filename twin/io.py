@@ -88,6 +88,8 @@ def read_roll_file(path: str | os.PathLike[str]) -> dict:
         out: dict = {k: f[k][()] for k in f if isinstance(f[k], h5py.Dataset)}
         if "taxels" in f:
             out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
+        if "hw/drive_events" in f:
+            out["drive_events"] = read_drive_events(f["hw/drive_events"])
         out["config"] = json.loads(f.attrs["config"])
         out["summary"] = json.loads(f.attrs["summary"])
         for key in ("phase_names", "rate_hz", "source", "ended"):
@@ -95,6 +97,16 @@ def read_roll_file(path: str | os.PathLike[str]) -> dict:
                 v = f.attrs[key]
                 out[key] = v.item() if hasattr(v, "item") else v
     return out
+
+
+def read_drive_events(group: h5py.Group) -> list:
+    """The :class:`twin.gripper.DriveEvent` list a hardware run or session stored."""
+    from twin.gripper import DRIVES, DriveEvent, Finger
+
+    t, finger = group["t"][()], group["finger"][()]
+    drive, torque = group["drive"][()], group["torque"][()]
+    return [DriveEvent(float(t[i]), Finger(int(finger[i])), DRIVES[int(drive[i])],
+                       float(torque[i])) for i in range(len(t))]
 
 
 #: Per-sample datasets every roll file has (simulated or recorded on the hardware).

@@ -8,6 +8,14 @@ the pulling finger and the palm to their measured states (interpolated between s
 physics rate, with velocity feed-forward) and the pushing finger with its measured torque (from
 its present current), as the real servo does in current mode; the object is simulated.
 
+Which finger is driven how comes from the hardware's own log of its drives
+(:class:`twin.gripper.DriveEvent`: each torque-off and torque-on of a mode switch) when there is
+one: a finger in position mode tracks its measured angle, one in current mode holds the measured
+torque (the goal torque while the measurement predates the switch), and one with its torque off
+(the tens of milliseconds of a mode switch) is held by its gearbox, as the plant assumes. Without
+a log (old recordings, passive listening) the phase's pulling finger is position-driven and the
+other current-driven.
+
 Causality: the prediction for tick k uses only the states up to tick k. At tick k the mirror
 steps from t(k-1) to t(k), its targets moving linearly from state k-1 to state k, then senses.
 """
@@ -18,7 +26,7 @@ import math
 
 import numpy as np
 
-from twin.gripper import Finger, GripperState
+from twin.gripper import DriveEvent, Finger, GripperState
 from twin.taxels import StreamingSensor
 from twin.world import PhysicsParams, SimWorld
 from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
@@ -54,7 +62,7 @@ class Mirror:
     def __init__(self, obj: PrismSpec | str, first: GripperState, *, x0_m: float = 0.0,
                  angle0_rad: float = 0.0, params: PhysicsParams | None = None,
                  sensor: StreamingSensor | None = None, drive: str = "current",
-                 resync: bool = False) -> None:
+                 resync: bool = False, events: list[DriveEvent] | None = None) -> None:
         self.obj = resolve_object(obj)
         width = float(first.palm_width_m)
         g = DEFAULT_GRIPPER
@@ -74,6 +82,11 @@ class Mirror:
         self.resync = resync
         self.resynced_at: int | None = None  # the tick the object was re-synced at, if any
         self.resync_shift_m = 0.0
+        #: the hardware's drive log (may grow while mirroring: a live gripper's list); the
+        #: mirror applies each event when its simulated time reaches it
+        self.events = events
+        self._next_event = 0
+        self._drives: dict[Finger, tuple[str, float, float]] = {}  # drive, goal torque, since s
         #: what the sensor model was given at the last tick: (theta_sensing, palm width,
         #: object position (3,), quaternion (4,), strip normal force) in SI units
         self.last_inputs: tuple = ()
@@ -115,11 +128,17 @@ class Mirror:
             a = min(1.0, (i * dt) / span) if n else 1.0
             theta = self.last.theta_rad + a * (state.theta_rad - self.last.theta_rad)
             width = self.last.palm_width_m + a * (state.palm_width_m - self.last.palm_width_m)
-            w.track_finger(pulling, float(theta[pulling]), float(rate_theta[pulling]))
-            if self.drive == "current":
-                w.command_finger_torque(pushing, float(state.torque_nm[pushing]))
-            else:  # both fingers to their measured angles; the rubber's compliance gives
-                w.track_finger(pushing, float(theta[pushing]), float(rate_theta[pushing]))
+            if self.events is not None and self.drive == "current":
+                self._apply_events(w.steps * dt)
+                ahead = self._changing_before(t_now)
+                for f in Finger:
+                    self._drive_finger(f, theta, rate_theta, state, f in ahead)
+            else:
+                w.track_finger(pulling, float(theta[pulling]), float(rate_theta[pulling]))
+                if self.drive == "current":
+                    w.command_finger_torque(pushing, float(state.torque_nm[pushing]))
+                else:  # both fingers to their measured angles; the rubber's compliance
+                    w.track_finger(pushing, float(theta[pushing]), float(rate_theta[pushing]))
             w.track_palm(float(width), float(rate_width))
             w.step()
         self.last = state
@@ -133,6 +152,60 @@ class Mirror:
         if self.resync and real_raw is not None and self.resynced_at is None:
             self._maybe_resync(np.asarray(real_raw, dtype=float), predicted, st)
         return predicted
+
+    #: A current-mode finger's measured current is trusted once it was read this long after
+    #: the switch into current mode, s; before, the goal torque stands in (the servo's
+    #: current loop and the bus' dead time: a few ms; assumption).
+    CURRENT_SETTLE_S = 0.010
+
+    def _apply_events(self, sim_t: float) -> None:
+        ev = self.events
+        while self._next_event < len(ev) and ev[self._next_event].time_s - self.t0 <= sim_t:
+            e = ev[self._next_event]
+            self._drives[e.finger] = (e.drive, e.torque_nm, e.time_s - self.t0)
+            self._next_event += 1
+
+    def _changing_before(self, t_now: float) -> set[Finger]:
+        """The fingers whose drive changes again before ``t_now`` (s since the start)."""
+        ev, out = self.events, set()
+        i = self._next_event
+        while i < len(ev) and ev[i].time_s - self.t0 <= t_now:
+            out.add(ev[i].finger)
+            i += 1
+        return out
+
+    def _drive_finger(self, f: Finger, theta, rate_theta, state: GripperState,
+                      changes_later: bool) -> None:
+        """Drive finger ``f`` for one physics step of the interval up to ``state``.
+
+        In current mode the measured torque of ``state`` stands for the interval only when the
+        finger was in current mode for the whole of it, from long enough before the read
+        (``CURRENT_SETTLE_S``); before a switch out of current mode within the interval, the
+        previous read's torque; just after a switch into it, the goal torque."""
+        w = self.world
+        drive, goal, since = self._drives.get(f, ("position", math.nan, 0.0))
+        other = Finger.RUBBER if f == Finger.SENSING else Finger.SENSING
+        held_since_read = since <= self.last.time_s - self.t0 - self.CURRENT_SETTLE_S
+        if drive == "position" and held_since_read and \
+                self._drives.get(other, ("position",))[0] == "off":
+            # the other joint is held by its gearbox: nothing moves, so this servo (in position
+            # mode at the last read too) keeps the load it had then (its measured torque) and
+            # the squeeze stays, as on the robot
+            w.command_finger_torque(f, float(self.last.torque_nm[f]))
+        elif drive == "position":
+            w.track_finger(f, float(theta[f]), float(rate_theta[f]))
+        elif drive == "current":
+            if changes_later:
+                torque = float(self.last.torque_nm[f])
+            elif state.time_s - self.t0 - since >= self.CURRENT_SETTLE_S or \
+                    not math.isfinite(goal):
+                torque = float(state.torque_nm[f])
+            else:
+                torque = goal
+            w.command_finger_torque(f, torque)
+        else:  # torque off: the gearbox holds the joint where it is (as the plant assumes)
+            w.command_finger_position(f, float(w.state().theta_rad[f]),
+                                      w.spec.servo.no_load_speed_rad_s)
 
     def _centre(self, raw: np.ndarray) -> float | None:
         a = self.sensor.array
@@ -234,8 +307,9 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     x0 = estimate_initial_x0(real[0] if len(real) else None, sensor.array)
     predicted = np.zeros_like(real)
     inputs = SensorInputs.empty(len(t))
+    events = record.get("drive_events")
     with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor, drive=drive,
-                resync=resync) as m:
+                resync=resync, events=list(events) if events is not None else None) as m:
         for k, st in enumerate(states):
             predicted[k] = m.step(st, pulling[phase[k]], real[k])
             inputs.set(k, *m.last_inputs)
