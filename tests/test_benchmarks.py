@@ -42,6 +42,16 @@ SMOKE = {
                          "tick_histogram_ms", "missed_deadlines", "taxel_received",
                          "taxel_expected", "object_lost", "target_p99_ms",
                          "target_missed_deadlines"}),
+    "twin_loop.py": (["--quick"], {"figure", "run", "command"}),
+}
+#: twin_loop.py prints one line per figure, each with its own target
+TWIN_LOOP_FIGURES = {
+    "tick_twin_ms": {"p50", "p90", "p99", "max", "parts", "target_p99_ms"},
+    "tick_whole_ms": {"p50", "p90", "p99", "max", "parts", "target_p99_ms"},
+    "missed_deadlines_100hz": {"missed", "by_cause", "target_missed_deadlines"},
+    "taxel_samples_45hz": {"received", "sent_while_listening", "missed", "reader_dropped",
+                           "target_missed"},
+    "replay": {"duration_s", "replay_s", "times_real_time", "target_times_real_time"},
 }
 
 
@@ -61,6 +71,11 @@ def test_benchmark_runs_and_prints_its_figures_and_target(name):
         assert fields <= set(d), fields - set(d)
         assert isinstance(d["target_met"], bool)
         assert any(k.startswith("target_") and k != "target_met" for k in d)
+    if name == "twin_loop.py":
+        by_figure = {d["figure"]: d for d in lines}
+        assert set(by_figure) == set(TWIN_LOOP_FIGURES)
+        for figure, keys in TWIN_LOOP_FIGURES.items():
+            assert keys <= set(by_figure[figure]), keys - set(by_figure[figure])
     if name == "sensor_read.py":  # the secondary figure keeps its own target
         read = lines[0]["read"]
         assert {"read_us", "python_loop_us", "target_us"} <= set(read)

@@ -14,7 +14,8 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
     /sensor_inputs/{theta_sensing, palm_width, object_pos, object_quat, strip_force}
                                  what the taxel model was given (for refitting the sensor)
     /object_pos, /object_quat    the simulated object's link frame (= sensor_inputs')
-    /tick_s            (T,)   s   the tick's own compute time (read + mirror + write)
+    /tick_s            (T,)   s   the tick's own compute time (taxel drain + mirror step; the
+                                  session write that follows it is not in it)
     /taxels/used_channels, calibration_slope, calibration_intercept
     /taxel_stream/{arrival_s, device_s, raw}   (S,), (S,), (S, C)  s, s, Pa: every taxel sample
                                  received, at the stream's own rate, as ``etroll hw run`` writes
