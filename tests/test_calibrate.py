@@ -12,6 +12,7 @@ import functools
 import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -249,6 +250,24 @@ def test_the_command_fits_reports_and_writes(session_files, tmp_path, capsys):
     assert res["fitted_on"] == [session_files["fit"]]
 
 
+def test_the_command_fits_the_contact_on_request(session_files, tmp_path, capsys):
+    """--fit-contact mirrors the session again over the friction grid: the synthetic session
+    came from a roll at the twin's own friction that does not slip, so it says "not
+    identified" and writes the twin's friction in [contact]."""
+    from etroll.cli import main
+    from twin.calibrate import load_contact
+    from urdf.spec import DEFAULT_GRIPPER
+
+    out = tmp_path / "params.toml"
+    assert main(["calibrate", session_files["fit"], "--out", str(out), "--fit-contact"]) == 0
+    assert "friction not identified" in capsys.readouterr().out
+    assert load_contact(out)["strip_friction"][0] == DEFAULT_GRIPPER.strip_friction
+    assert main(["calibrate", session_files["fit"], "--out", str(out), "--fit-contact",
+                 "--json", "--force"]) == 0
+    res = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(c))
+    assert res["contact"]["identified"] is False and len(res["contact"]["profile"]) == 7
+
+
 @pytest.mark.parametrize("args, message", [
     (["{tmp}/missing.h5"], "missing.h5: no such file"),
     (["{tmp}/text.h5"], "text.h5: not an HDF5 file"),
@@ -324,3 +343,56 @@ def test_end_to_end_against_the_emulated_plant(tmp_path):
     assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3, r.hole_offset_m
     ev = r.evaluate(holdout)
     assert ev["after"]["nrmse"] <= 0.5 * ev["before"]["nrmse"], ev
+
+
+# ------------------------------------------------------------------------------ contact
+def test_the_profile_minimum_is_found_with_its_curvature_sd():
+    """A clean quadratic in log(scale) with its minimum at 0.6: found, and its sd is the
+    Gauss-Newton one (var = 2 s^2 / SSR'') computed independently here."""
+    from twin.calibrate import CONTACT_GRID, profile_minimum
+
+    z = np.log(np.array(CONTACT_GRID))
+    a, z0, f0, n = 4.0e6, math.log(0.6), 1.0e7, 5000
+    ssr = f0 + a * (z - z0) ** 2
+    scale, sd, identified, r2 = profile_minimum(CONTACT_GRID, ssr, noise=1.0, n_samples=n)
+    assert identified and r2 > 0.999
+    assert scale == pytest.approx(0.6, rel=1e-6)
+    d2 = 2 * a / 0.6**2  # d2 SSR / d scale^2 at the minimum
+    assert sd == pytest.approx(math.sqrt(2 * (f0 / (n - 1)) / d2), rel=1e-6)
+
+
+@pytest.mark.parametrize("case", ["flat", "noise", "jumps", "edge"])
+def test_a_profile_that_does_not_tell_frictions_apart_is_not_identified(case):
+    from twin.calibrate import CONTACT_GRID, profile_minimum
+
+    z = np.log(np.array(CONTACT_GRID))
+    ssr = {"flat": np.full(z.size, 1e7),
+           "noise": 1e7 + 1e5 * (z - math.log(0.6)) ** 2,  # the trend under 3x the noise
+           "jumps": 1e7 * np.array([1.0, 1.4, 1.6, 1.8, 0.95, 1.0, 1.0]),  # measured: R^2 0.5
+           "edge": 1e7 + 1e6 * z}[case]  # falls toward an end: not bracketed
+    scale, sd, identified, _ = profile_minimum(CONTACT_GRID, ssr, noise=1e5, n_samples=5000)
+    assert not identified and scale == 1.0 and math.isnan(sd)
+
+
+def test_friction_is_not_identified_from_rolls_that_do_not_slip(tmp_path):
+    """The recorded swap run (tests/data), mirrored again at frictions from 0.25x to 2x: the
+    cylinder rolls without slip at all of them, so the fit holds the twin's friction and says
+    so; the params file's [contact] table reads back with identified = false."""
+    import tomllib
+
+    from twin.calibrate import fit_contact, load_contact
+    from twin.io import read_roll_file
+    from twin.mirror import replay
+    from urdf.spec import DEFAULT_GRIPPER
+
+    record = read_roll_file(Path(__file__).resolve().parent / "data" / "swap_run.h5")
+    sensor = fit_sensor([replay(record)])
+    contact = fit_contact([record], sensor)
+    assert not contact.identified, contact.summary()
+    assert contact.strip_friction == DEFAULT_GRIPPER.strip_friction
+    assert "not identified" in contact.summary()
+    out = sensor.save_params(tmp_path / "p.toml", contact=contact)
+    assert tomllib.loads(out.read_text())["contact"]["identified"] is False
+    got = load_contact(out)
+    assert got["rubber_friction"][0] == DEFAULT_GRIPPER.rubber_friction
+    assert math.isnan(got["rubber_friction"][1])

@@ -195,6 +195,10 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="params file to write (TOML)")
     p.add_argument("--holdout", default=None, metavar="SESSION.h5",
                    help="a session not used for fitting: the metrics before and after on it")
+    p.add_argument("--fit-contact", action="store_true",
+                   help="also fit the contact friction: mirror the sessions' joint states "
+                   "again at a range of frictions (about 10 replays per session, ~1.5 s each "
+                   "for a Table I roll) and say whether the traces tell frictions apart")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--force", action="store_true", help="replace an existing params file")
     p.set_defaults(func=cmd_calibrate)
@@ -221,16 +225,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             loaded[path] = load_session(path)
         except ValueError as e:
             raise CliError(str(e)) from None
+    contact = None
     try:
         result = fit_sensor([loaded[x] for x in args.sessions])
+        if args.fit_contact:
+            from twin.calibrate import fit_contact
+            from twin.session import as_record, read_session
+
+            records = []
+            for x in args.sessions:
+                rec = as_record(read_session(x))
+                rec["name"] = x
+                records.append(rec)
+            contact = fit_contact(records, result)
         holdout = result.evaluate(loaded[args.holdout]) if args.holdout else None
     except ValueError as e:
         raise CliError(str(e)) from None
-    written = result.save_params(args.out, force=args.force)
+    written = result.save_params(args.out, force=args.force, contact=contact)
     if args.json:
         from common.cli import clean
 
         out = result.to_dict()
+        if contact is not None:
+            out["contact"] = {"identified": contact.identified, "scale": contact.scale,
+                              "scale_sd": contact.scale_sd, "profile": contact.profile,
+                              "noise": contact.noise, "fit_r2": contact.fit_r2,
+                              **{k: v for k, (v, _) in contact.values().items()}}
         if holdout is not None:
             out["holdout"] = holdout
         out["written"] = str(written)
@@ -245,5 +265,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(json.dumps(no_nan(clean(out)), indent=2))
         return 0
     print(result.table(holdout))
+    if contact is not None:
+        print(contact.summary())
     wrote(written)
     return 0
