@@ -47,20 +47,33 @@ def load_traces(path: str | os.PathLike[str], window: str = "full") -> dict:
             "used_channels": tuple(int(c) for c in d["used_channels"]), "source": "dataset"}
 
 
-def load_roll_trace(path: str | os.PathLike[str]) -> np.ndarray:
-    """The filtered calibrated trace (1, T, 12) of a roll file written by ``etroll roll --out``."""
+def load_roll_trace(path: str | os.PathLike[str], calibration=None) -> np.ndarray:
+    """The filtered calibrated trace (1, T, 12) of a roll file written by ``etroll roll --out``
+    (or ``etroll hw run``). ``calibration`` (a :class:`twin.sensor.Calibration`, e.g. a params
+    file's, :func:`twin.calibrate.apply_params_to_unit`): calibrate the file's raw stream with
+    it instead of using the calibrated traces stored (which went through the project's unit);
+    samples before the first reading (NaN raw) count as zero, as when the file was written."""
     from twin.io import read_roll_file
 
     r = read_roll_file(path)
     if "taxels" not in r:
         raise ValueError(f"{path}: roll file has no taxel traces")
-    cal = np.asarray(r["taxels"]["calibrated"], dtype=float)
+    if calibration is None:
+        cal = np.asarray(r["taxels"]["calibrated"], dtype=float)
+    else:
+        raw = np.asarray(r["taxels"]["raw"], dtype=float)
+        if raw.ndim != 2 or raw.shape[1] != np.size(calibration.slope_pa_per_n):
+            raise ValueError(f"{path}: raw traces {raw.shape} do not fit a calibration of "
+                             f"{np.size(calibration.slope_pa_per_n)} taxels")
+        cal = calibration.apply(raw)
+        cal = np.where(np.isfinite(cal), cal, 0.0)
     return _filtered(cal, cal.shape[0])[None]
 
 
-def load_roll_files(paths, window: str = "full") -> dict:
+def load_roll_files(paths, window: str = "full", calibration=None) -> dict:
     """:func:`load_traces` for roll files (``etroll roll --out``, ``etroll hw run``): each file
-    one roll, labelled by the object named in its configuration; NaN-padded to the longest."""
+    one roll, labelled by the object named in its configuration; NaN-padded to the longest.
+    ``calibration``: as :func:`load_roll_trace`."""
     import json
 
     import h5py
@@ -69,7 +82,7 @@ def load_roll_files(paths, window: str = "full") -> dict:
         raise ValueError(f"window must be one of {WINDOWS}")
     traces, objects, rates, used = [], [], set(), set()
     for path in paths:
-        trace = load_roll_trace(path)[0]
+        trace = load_roll_trace(path, calibration)[0]
         with h5py.File(path, "r") as f:
             cfg = json.loads(f.attrs["config"])
             rates.add(float(f.attrs["rate_hz"]))

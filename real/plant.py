@@ -10,7 +10,9 @@ Plant file (every key optional; units in the names)::
 
     [plant]
     object = "cylinder"          # any built-in object (urdf.spec.ALL_OBJECTS)
-    x0_mm = 2.0                  # initial object centre along the strip from the array midpoint
+    x0_mm = 0.0                  # initial object centre along the strip from the array midpoint
+                                 # (Table I step 1: at the midpoint; a placement error here
+                                 # is, to the taxels, a hole offset: calibration absorbs it)
     angle0_deg = 0.0
     seed = 7                     # the plant's own random streams (strip, noise)
     object_friction = 1.0
@@ -59,7 +61,7 @@ class PlantParams:
     """The emulated robot's own parameters (see the module docstring)."""
 
     object: str = "cylinder"
-    x0_m: float = 0.002
+    x0_m: float = 0.0
     angle0_rad: float = 0.0
     seed: int = 7
     object_friction: float = 1.0

@@ -43,6 +43,7 @@ SMOKE = {
                          "taxel_expected", "object_lost", "target_p99_ms",
                          "target_missed_deadlines"}),
     "twin_loop.py": (["--quick"], {"figure", "run", "command"}),
+    "calibration_payoff.py": (["--quick"], set()),
 }
 #: twin_loop.py prints one line per figure, each with its own target
 TWIN_LOOP_FIGURES = {

@@ -188,3 +188,23 @@ def test_classify_checks_every_output_before_the_work(case, small_dataset, tmp_p
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("etroll classify: error: "), err
     assert sorted(tmp_path.rglob("*")) == before  # nothing created, nothing replaced
+
+
+def test_a_recording_recalibrated_with_its_own_calibration_is_the_stored_trace():
+    """learn.data's ``calibration``: the raw stream of a hardware recording through the unit's
+    calibration equals the calibrated trace stored (float32) by etroll hw run; through a
+    strip whose gains are doubled (a second Calibration, slope x2) it halves."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from learn.data import load_roll_trace
+    from twin.taxels import unit
+
+    path = Path(__file__).resolve().parent / "data" / "swap_run.h5"
+    _, cal = unit()
+    stored = load_roll_trace(path)
+    again = load_roll_trace(path, cal)
+    np.testing.assert_allclose(again, stored, rtol=1e-5, atol=1e-5)
+    doubled = replace(cal, slope_pa_per_n=cal.slope_pa_per_n * 2)
+    np.testing.assert_allclose(load_roll_trace(path, doubled), again / 2, rtol=1e-6,
+                               atol=1e-6)

@@ -311,7 +311,8 @@ def gap_profile(boundary_along_m: np.ndarray, boundary_normal_m: np.ndarray,
     g = np.where(facing[:, :, None], lines, -np.inf).max(axis=1)
     inside = (grid_m >= a.min(axis=1, keepdims=True)) & (grid_m <= a.max(axis=1, keepdims=True))
     g = np.where(inside, g, np.inf)
-    return g - g.min(axis=1, keepdims=True)
+    lowest = g.min(axis=1, keepdims=True)  # inf on a sample whose object spans no grid point
+    return np.where(np.isfinite(lowest), g - np.where(np.isfinite(lowest), lowest, 0.0), np.inf)
 
 
 def circle_gap_profile(center_along_m: np.ndarray, radius_m: float,
