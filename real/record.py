@@ -130,27 +130,12 @@ def run_hardware(config: HardwareConfig, taxel_port: str, object_name: str, proc
     return rec, error
 
 
-def write_drive_events(group, events, ds) -> None:
-    """``/hw/drive_events/{t, finger, drive, torque}``: every change of a finger's drive
-    (twin.gripper.DriveEvent; ``drive`` indexes twin.gripper.DRIVES)."""
-    from twin.gripper import DRIVES
-
-    g = group.create_group("drive_events")
-    ds(g, "t", np.array([e.time_s for e in events], dtype=float), "s", "the gripper's clock")
-    ds(g, "finger", np.array([int(e.finger) for e in events], dtype=np.int8), "1",
-       "0 sensing, 1 rubber")
-    ds(g, "drive", np.array([DRIVES.index(e.drive) for e in events], dtype=np.int8), "1",
-       "index into " + ", ".join(DRIVES))
-    ds(g, "torque", np.array([e.torque_nm for e in events], dtype=float), "N m",
-       "goal torque in current mode (nan otherwise)")
-
-
 def save_hardware_record(rec: HardwareRecord, path: str | Path, config: dict,
                          force: bool = True) -> Path:
     """Write ``rec`` atomically in the roll-file layout (module docstring)."""
     from common import __version__
     from common.files import write_hdf5_atomically
-    from twin.io import OBJECT_POSE_FRAME, ROLL_FORMAT, ROLL_FORMAT_VERSION
+    from twin.io import OBJECT_POSE_FRAME, ROLL_FORMAT, ROLL_FORMAT_VERSION, write_drive_events
     from twin.sensor import moving_average
     from twin.taxels import unit
 
@@ -206,7 +191,7 @@ def save_hardware_record(rec: HardwareRecord, path: str | Path, config: dict,
             if isinstance(v, int | float | str | bool):
                 h.attrs[f"stream_{k}"] = v
         h.attrs["missed_deadlines"] = rec.missed_deadlines
-        write_drive_events(h, rec.drive_events, ds)
+        write_drive_events(h, rec.drive_events)
         st = f.create_group("taxel_stream")
         n = len(rec.stream)
         ds(st, "arrival_s", np.array([x.arrival_time_s for x in rec.stream]), "s",

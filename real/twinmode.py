@@ -144,7 +144,8 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
                 np.full(array.params.n_taxels, np.nan)
             if mirror is None:  # the first tick: the same start as a replay of this session
                 x0 = estimate_initial_x0(real, array)
-                mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor)
+                mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor,
+                                events=gripper.drive_events if mode == "active" else None)
                 writer = writer_factory(x0)
             hand_over()
             predicted = mirror.step(state, pull, real)
@@ -185,7 +186,9 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
         hand_over()
         if mirror is not None:
             mirror.close()
-        path = writer.close(ended, reader.stats()) if writer is not None else None
+        events = gripper.drive_events if mode == "active" else None
+        path = writer.close(ended, reader.stats(), drive_events=events) \
+            if writer is not None else None
     return path, error
 
 

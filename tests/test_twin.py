@@ -86,6 +86,12 @@ def test_a_replay_reproduces_the_live_predictions(live_session, tmp_path):
     assert json.loads(res.stdout)["ticks"] == read_session(live_session)["ticks"]
     np.testing.assert_array_equal(read_session(out)["predicted_raw"],
                                   read_session(live_session)["predicted_raw"])
+    # the live twin kept the hardware's drive log (the grasp's switch into current mode) and
+    # the replay mirrored it and kept it too
+    live_events = read_session(live_session)["drive_events"]
+    assert [e.drive for e in live_events].count("current") == 1
+    assert [repr(e) for e in read_session(out)["drive_events"]] == [repr(e) for e in
+                                                                   live_events]
 
 
 def test_passive_mode_sends_no_write_instruction(tmp_path):

@@ -109,6 +109,12 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     assert s["ticks"] > 2 * sent
     rows = {r.tobytes() for r in stream["raw"]}
     assert all(r.tobytes() in rows for r in s["real_raw"])
+    # a replay of the 100 Hz session senses at its rate, so it predicts what the live twin did
+    from twin.mirror import replay
+    from twin.session import as_record
+
+    again = replay(as_record(s))
+    np.testing.assert_array_equal(again["predicted_raw"], s["predicted_raw"])
 
 
 @pytest.mark.parametrize("rate", ["0", "-45", "abc", "nan", "inf", ""])

@@ -23,6 +23,7 @@ import os
 from pathlib import Path
 
 import h5py
+import numpy as np
 
 from common.files import write_hdf5_atomically
 
@@ -36,7 +37,9 @@ OBJECT_POSE_FRAME = ("object URDF link (mesh) frame in the hand's base frame (x 
 
 
 def _ds(f: h5py.Group, name: str, data, unit: str, doc: str = "") -> None:
-    d = f.create_dataset(name, data=data, compression="gzip", compression_opts=4, shuffle=True)
+    packed = {"compression": "gzip", "compression_opts": 4, "shuffle": True} \
+        if np.size(data) else {}  # an empty dataset cannot be chunked
+    d = f.create_dataset(name, data=data, **packed)
     d.attrs["unit"] = unit
     if doc:
         d.attrs["doc"] = doc
@@ -97,6 +100,23 @@ def read_roll_file(path: str | os.PathLike[str]) -> dict:
                 v = f.attrs[key]
                 out[key] = v.item() if hasattr(v, "item") else v
     return out
+
+
+def write_drive_events(parent: h5py.Group, events) -> None:
+    """``parent/drive_events/{t, finger, drive, torque}``: every change of a finger's drive
+    (:class:`twin.gripper.DriveEvent`; ``drive`` indexes ``twin.gripper.DRIVES``)."""
+    from twin.gripper import DRIVES
+
+    g = parent.create_group("drive_events")
+    for name, data, unit, doc in (
+            ("t", np.array([e.time_s for e in events], dtype=float), "s", "the gripper's clock"),
+            ("finger", np.array([int(e.finger) for e in events], dtype=np.int8), "1",
+             "0 sensing, 1 rubber"),
+            ("drive", np.array([DRIVES.index(e.drive) for e in events], dtype=np.int8), "1",
+             "index into " + ", ".join(DRIVES)),
+            ("torque", np.array([e.torque_nm for e in events], dtype=float), "N m",
+             "goal torque in current mode (nan otherwise)")):
+        _ds(g, name, data, unit, doc)
 
 
 def read_drive_events(group: h5py.Group) -> list:

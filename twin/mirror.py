@@ -299,8 +299,9 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
                                                                 np.zeros(len(t)))[k]))
               for k in range(len(t))]
     array, calibration = unit()
-    if sensor is None:
-        sensor = StreamingSensor(obj, array, calibration, rng, with_drift=rng is not None)
+    if sensor is None:  # at the recording's own rate (a live twin may tick faster than 45 Hz)
+        sensor = StreamingSensor(obj, array, calibration, rng, with_drift=rng is not None,
+                                 rate_hz=float(record.get("rate_hz", array.params.sample_rate_hz)))
     real = np.asarray(record["taxels"]["raw"], dtype=float)
     phase = np.asarray(record["phase"], dtype=int)
     # the rule the live twin follows: what was known at the first tick (causal)
@@ -319,4 +320,5 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,
-            "phase_names": phase_names}
+            "phase_names": phase_names, **({"drive_events": list(events)} if events is not None
+                                           else {})}

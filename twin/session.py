@@ -17,6 +17,10 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
     /tick_s            (T,)   s   the tick's own compute time (taxel drain + mirror step; the
                                   session write that follows it is not in it)
     /taxels/used_channels, calibration_slope, calibration_intercept
+    /drive_events/{t, finger, drive, torque}   the hardware's drive log (twin.gripper.DriveEvent:
+                                 each finger's torque-off and torque-on in a mode), written at
+                                 the end (a session cut off by a power loss has none; its
+                                 replay then falls back on the phases' pulling finger)
     /taxel_stream/{arrival_s, device_s, raw}   (S,), (S,), (S, C)  s, s, Pa: every taxel sample
                                  received, at the stream's own rate, as ``etroll hw run`` writes
                                  it (arrival: the host's monotonic clock; device: its clock,
@@ -163,10 +167,17 @@ class SessionWriter:
             self._stream.clear()
         self.f.flush()
 
-    def close(self, ended: str = "complete", stream_stats: dict | None = None) -> Path:
+    def close(self, ended: str = "complete", stream_stats: dict | None = None,
+              drive_events=None) -> Path:
         """Flush, say how the session ended; ``stream_stats``: the taxel reader's counters
-        (:meth:`real.tactile.TaxelStreamReader.stats`), kept as attributes of /taxel_stream."""
+        (:meth:`real.tactile.TaxelStreamReader.stats`), kept as attributes of /taxel_stream;
+        ``drive_events``: the hardware's drive log (:class:`twin.gripper.DriveEvent`), kept in
+        /drive_events so that a replay of the session mirrors it as the live twin did."""
         self.flush()
+        if drive_events is not None:
+            from twin.io import write_drive_events
+
+            write_drive_events(self.f, list(drive_events))
         self.f.attrs["ended"] = ended
         for k, v in (stream_stats or {}).items():
             if isinstance(v, int | float | str | bool):
@@ -197,6 +208,10 @@ def read_session(path: str | os.PathLike[str]) -> dict:
         if "taxel_stream" in f:  # version 1: none
             out["taxel_stream_stats"] = {k: v.item() if hasattr(v, "item") else v
                                          for k, v in f["taxel_stream"].attrs.items()}
+        if "drive_events" in f:
+            from twin.io import read_drive_events
+
+            out["drive_events"] = read_drive_events(f["drive_events"])
         for k, v in f.attrs.items():
             out[k] = v.item() if hasattr(v, "item") else v
         out["config"] = json.loads(out["config"])
@@ -211,6 +226,8 @@ def as_record(session: dict) -> dict:
     rec["config"] = {"object_name": session["object"]}
     rec["phase_names"] = session["phase_names"]
     rec["rate_hz"] = session["rate_hz"]
+    if "drive_events" in session:
+        rec["drive_events"] = session["drive_events"]
     return rec
 
 
@@ -229,4 +246,4 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
         w.add(st, int(session["phase"][k]), session["real_raw"][k], session["predicted_raw"][k],
               (inp.theta_sensing_rad[k], inp.palm_width_m[k], inp.object_pos_m[k],
                inp.object_quat_xyzw[k], inp.strip_force_n[k]))
-    return w.close("complete")
+    return w.close("complete", drive_events=session.get("drive_events"))
