@@ -306,7 +306,9 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    "passive: the polling rate); unset: 45 Hz, the taxel rate")
     p.add_argument("--replay", default=None, help="mirror this recorded run instead")
     p.add_argument("--params", default=None,
-                   help="sensor parameters fitted by etroll calibrate (TOML) for the prediction")
+                   help="parameters fitted by etroll calibrate (TOML): the fitted strip for the "
+                   "prediction and, when the file has them, the [contact] frictions for the "
+                   "mirror's physics")
     p.add_argument("--out", required=True, help="session file to write (HDF5)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true")
@@ -324,14 +326,18 @@ def cmd_twin(args: argparse.Namespace) -> int:
 
 def _twin(args: argparse.Namespace) -> int:
     output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
-    args.sensor_unit = None
+    args.sensor_unit = args.physics = None
     if args.params:
-        from twin.calibrate import apply_params_to_unit
+        from twin.calibrate import apply_params_to_unit, load_contact
+        from twin.world import PhysicsParams
 
         try:
             args.sensor_unit = apply_params_to_unit(args.params)
+            contact = load_contact(args.params)
         except (ValueError, OSError) as e:
             raise CliError(str(e)) from None
+        if contact:  # the mirror's physics with the calibrated friction
+            args.physics = PhysicsParams(**{k: v for k, (v, _) in contact.items()})
     if args.rate_hz is not None and args.rate_hz <= 0:
         raise CliError("--rate-hz must be > 0")
     if args.replay:
@@ -347,6 +353,16 @@ def _twin(args: argparse.Namespace) -> int:
                                             args.duration_s > 0):
         raise CliError("--duration-s must be > 0")
     return _twin_live(args)
+
+
+def _params_config(args: argparse.Namespace) -> dict:
+    """What a session says of the parameters it was mirrored with."""
+    if not args.params:
+        return {}
+    out: dict = {"params": str(args.params)}
+    if args.physics is not None:
+        out["physics"] = {k: v for k, v in vars(args.physics).items() if v is not None}
+    return out
 
 
 def _twin_replay(args: argparse.Namespace) -> int:
@@ -372,12 +388,14 @@ def _twin_replay(args: argparse.Namespace) -> int:
             from twin.taxels import StreamingSensor
 
             obj = record["config"]["object_name"]
-            sensor = StreamingSensor(obj, *args.sensor_unit, None, with_drift=False)
-        session = replay(record, sensor=sensor)
+            sensor = StreamingSensor(obj, *args.sensor_unit, None, with_drift=False,
+                                     rate_hz=float(record["rate_hz"]))
+        session = replay(record, sensor=sensor, params=args.physics)
     except (ValueError, KeyError, OSError) as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CliError(f"{args.replay}: not a recorded run or session ({first})") from None
-    save_session(args.out, session, {"replay": str(args.replay)}, force=args.force)
+    save_session(args.out, session, {"replay": str(args.replay), **_params_config(args)},
+                 force=args.force)
     took = _time.perf_counter() - t0
     span = float(session["t"][-1] - session["t"][0]) if len(session["t"]) > 1 else 0.0
     summary = {"replayed": str(args.replay), "ticks": len(session["t"]), "duration_s": span,
@@ -413,7 +431,8 @@ def _twin_live(args: argparse.Namespace) -> int:
                              rate_hz=rate, object_name=args.object,
                              mode=f"live-{args.mode}", config={"port": args.port,
                                                                "taxel_port": args.taxel_port,
-                                                               "mode": args.mode},
+                                                               "mode": args.mode,
+                                                               **_params_config(args)},
                              phase_names=phase_names, calibration=calibration,
                              used_channels=used, x0_m=x0, force=args.force,
                              flush_every=per_second)
@@ -443,7 +462,7 @@ def _twin_live(args: argparse.Namespace) -> int:
                                procedure=procedure, palm=make_palm_controller("dynamic"),
                                duration_s=args.duration_s, taxel_baud=args.taxel_baud,
                                on_tick=on_tick, sensor_unit=args.sensor_unit,
-                               rate_hz=args.rate_hz)
+                               rate_hz=args.rate_hz, physics=args.physics)
     finally:
         if bar is not None:
             bar.close()

@@ -76,11 +76,15 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
              Callable, *, mode: str = "active", procedure=None, palm=None,
              duration_s: float | None = None, taxel_baud: int = 115200,
              on_tick: Callable[[int, dict], None] | None = None, sensor_unit=None,
+             physics=None,
              rate_hz: float | None = None) -> tuple[object, BaseException | None]:
     """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
     :class:`twin.session.SessionWriter`. ``rate_hz``: the loop's rate, Hz (active: the
     procedure is run at it; passive: the polling rate; default: the procedure's, or the taxel
-    rate passively, both 45 Hz). Returns (the closed session's path, the exception that
+    rate passively, both 45 Hz). ``sensor_unit``: (BarometerArray, Calibration) of the strip
+    to predict with (default the project's unit); ``physics``: the mirror's
+    :class:`twin.world.PhysicsParams` (e.g. a params file's calibrated friction). Returns (the
+    closed session's path, the exception that
     stopped the run or None); the torque is off (active) or untouched (passive) by then."""
     from real.tactile import TaxelStreamError, TaxelStreamLost, TaxelStreamReader
     from twin.mirror import Mirror, estimate_initial_x0, pulling_by_phase
@@ -144,7 +148,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
                 np.full(array.params.n_taxels, np.nan)
             if mirror is None:  # the first tick: the same start as a replay of this session
                 x0 = estimate_initial_x0(real, array)
-                mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor,
+                mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor, params=physics,
                                 events=gripper.drive_events if mode == "active" else None)
                 writer = writer_factory(x0)
             hand_over()

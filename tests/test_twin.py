@@ -191,3 +191,31 @@ def test_a_live_swap_run_is_mirrored_within_a_few_mm(tmp_path):
     t_truth = np.array([t for t, _, _ in truth])
     p_truth = np.array([p for _, p, _ in truth])
     assert _worst_in_plane_mm(record, device_s, t_truth, p_truth) < 3.0
+
+
+def test_twin_params_set_the_strip_and_the_mirrors_friction(tmp_path):
+    """``etroll twin --replay RUN --params P``: the prediction uses the fitted strip (equal to
+    the fit's own prediction on the same replay) and the mirror's physics the file's [contact]
+    frictions, which the session records."""
+    from twin.calibrate import fit_sensor
+    from twin.io import read_roll_file
+    from twin.mirror import replay
+    from twin.world import PhysicsParams
+
+    record = read_roll_file(SWAP_RUN)
+    fit = fit_sensor([replay(record)])
+    params = fit.save_params(tmp_path / "p.toml")
+    with params.open("a") as f:
+        f.write("\n[contact]\nstrip_friction = 0.8\nrubber_friction = 1.0\n")
+    out = tmp_path / "s.h5"
+    res = subprocess.run([*ETROLL, "twin", "--replay", str(SWAP_RUN), "--params", str(params),
+                          "--out", str(out), "--json"], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 0, res.stderr
+    s = read_session(out)
+    physics = s["config"]["physics"]
+    assert physics["strip_friction"] == 0.8 and physics["rubber_friction"] == 1.0
+    mirrored = replay(record, params=PhysicsParams(strip_friction=0.8, rubber_friction=1.0))
+    np.testing.assert_allclose(s["sensor_inputs/object_pos"], mirrored["object_pos"])
+    mirrored["name"] = "again"
+    np.testing.assert_allclose(s["predicted_raw"], fit.predict(mirrored), rtol=0, atol=1.0)
