@@ -40,11 +40,13 @@ import numpy as np
 OBJECTS = ("cylinder", "hexagon", "square")
 
 
-def record_session(work: Path, index: int, plant_seed: int, procedure, name: str
-                   ) -> tuple[Path, Path]:
+def record_session(work: Path, index: int, plant_seed: int, procedure, name: str,
+                   plant_file: str | None = None) -> tuple[Path, Path]:
     """One run on the emulated robot (hardware path) and its mirrored session."""
+    from dataclasses import replace
+
     from real.hardware import HardwareConfig
-    from real.plant import EmulatedETroll, PlantParams
+    from real.plant import EmulatedETroll, PlantParams, load_plant_file
     from real.record import config_dict, run_hardware, save_hardware_record
     from twin.controllers import make_palm_controller
     from twin.io import read_roll_file
@@ -53,7 +55,8 @@ def record_session(work: Path, index: int, plant_seed: int, procedure, name: str
 
     run, session = work / f"calibration_run_{index}.h5", work / f"session_{index}.h5"
     if not run.exists():
-        plant = PlantParams(object="cylinder", seed=plant_seed)
+        base = load_plant_file(plant_file)[0] if plant_file else PlantParams()
+        plant = replace(base, object="cylinder", x0_m=0.0, angle0_rad=0.0, seed=plant_seed)
         with EmulatedETroll(plant, HardwareConfig(), seed=1000 + index) as emu:
             rec, error = run_hardware(emu.host_config(), emu.taxel_port, "cylinder", procedure,
                                       make_palm_controller("dynamic"), procedure_name=name)
@@ -92,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                     "Jacobian sds are lower bounds, so the randomised set spreads K of them")
     ap.add_argument("--plant-seed", type=int, default=7, help="the emulated robot (as the "
                     "test rolls')")
+    ap.add_argument("--plant", default=None, help="the plant file the test rolls were recorded "
+                    "with (collect_emulated_rolls.py --plant)")
     ap.add_argument("--seed", type=int, default=0, help="training sets' seed")
     ap.add_argument("--work-dir", default=None, help="keep sessions, params and datasets here")
     ap.add_argument("--markdown", action="store_true", help="also the table in Markdown, on "
@@ -114,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     procedure, name = (PALM_STUDY, "palm-study") if args.quick else (TABLE_I, "table1")
     n_sessions = 1 if args.quick else args.sessions
-    runs, sessions = zip(*[record_session(work, i, args.plant_seed, procedure, name)
+    runs, sessions = zip(*[record_session(work, i, args.plant_seed, procedure, name, args.plant)
                            for i in range(n_sessions)], strict=True)
     fit_on = list(sessions) if args.quick else list(sessions[:-1])
     params, report = work / "params.toml", work / "calibration.json"

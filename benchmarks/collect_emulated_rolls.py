@@ -13,12 +13,13 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from real.hardware import HardwareConfig
-from real.plant import EmulatedETroll, PlantParams
+from real.plant import EmulatedETroll, PlantParams, load_plant_file
 from real.record import config_dict, run_hardware, save_hardware_record
 from twin.controllers import make_palm_controller
 from twin.procedure import PALM_STUDY, TABLE_I, draw_initial_pose
@@ -33,6 +34,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-dir", default=None, help="where the roll files go (required unless "
                     "--quick, which uses a temporary directory)")
     ap.add_argument("--plant-seed", type=int, default=7, help="which emulated robot")
+    ap.add_argument("--plant", default=None, help="a plant file (real/plant.py; its object and "
+                    "pose are replaced by each roll's, its seed by --plant-seed)")
     ap.add_argument("--seed", type=int, default=100, help="initial poses")
     ap.add_argument("--first", type=int, default=0, help="first roll index (to extend a set)")
     ap.add_argument("--quick", action="store_true", help="one palm study (smoke test)")
@@ -45,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out_dir or tmp.name)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
+    base = load_plant_file(args.plant)[0] if args.plant else PlantParams()
     procedure, name = (PALM_STUDY, "palm-study") if args.quick else (TABLE_I, "table1")
     n = 1 if args.quick else args.per_class
     done, failed, t0 = 0, 0, time.perf_counter()
@@ -54,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
             path = out / f"{obj}_{i:03d}.h5"
             if path.exists():
                 continue
-            plant = PlantParams(object=obj, x0_m=x0, angle0_rad=a0, seed=args.plant_seed)
+            plant = replace(base, object=obj, x0_m=x0, angle0_rad=a0, seed=args.plant_seed)
             with EmulatedETroll(plant, HardwareConfig(), seed=i) as emu:
                 rec, error = run_hardware(emu.host_config(), emu.taxel_port,
                                           obj, procedure, make_palm_controller("dynamic"),

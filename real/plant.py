@@ -6,6 +6,11 @@ The plant stands in for the real robot: its parameters (:class:`PlantParams`, a 
 from the twin's defaults (friction, the strip's per-taxel gains and hole offset, noise, the
 servos' command dead time), so that a twin with default parameters sees a gap to close.
 
+Between runs: when every servo's torque goes off after a run (its end, a fault, Ctrl-C), the
+operator takes the object out, sets the hand back and places the object again, held between
+the open fingers until the next grasp closes on it; so one ``etroll emulate`` serves any number
+of runs, each from the same start.
+
 Plant file (every key optional; units in the names)::
 
     [plant]
@@ -209,6 +214,7 @@ class PlantStats:
     taxel_samples: int = 0
     taxel_dropped: int = 0
     max_lag_s: float = 0.0
+    runs: int = 0  # runs ended (every torque off after some was on): the object placed again
     errors: list[str] = field(default_factory=list)
 
 
@@ -243,16 +249,9 @@ class EmulatedETroll:
     def start(self) -> tuple[str, str]:
         from real.tactile import EmulatedTaxelPort
         from twin.taxels import StreamingSensor
-        from twin.world import PhysicsParams, SimWorld
 
         p, hw = self.params, self.hardware
-        self.world = SimWorld(p.object, x0_m=p.x0_m, angle0_rad=p.angle0_rad,
-                              params=PhysicsParams(physics_hz=p.physics_hz,
-                                                   object_friction=p.object_friction,
-                                                   strip_friction=p.strip_friction,
-                                                   rubber_friction=p.rubber_friction))
-        # the operator holds the object between the open fingers until the grasp closes on it
-        self.world.hold_object()
+        self.world = self._new_world()
         array, calibration = p.strip()
         self.strip_calibration = calibration
         self.sensor = StreamingSensor(p.object, array, calibration,
@@ -287,6 +286,21 @@ class EmulatedETroll:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+    def _new_world(self):
+        """The plant at the start of a run: the hand open, the object where the plant file
+        puts it, held by the operator between the open fingers until the grasp closes on it."""
+        from twin.world import PhysicsParams, SimWorld
+
+        p = self.params
+        world = SimWorld(p.object, x0_m=p.x0_m, angle0_rad=p.angle0_rad,
+                         params=PhysicsParams(physics_hz=p.physics_hz,
+                                              object_friction=p.object_friction,
+                                              strip_friction=p.strip_friction,
+                                              rubber_friction=p.rubber_friction))
+        world.hold_object()
+        self._grasp_began = None
+        return world
 
     def host_config(self, **kw: Any) -> HardwareConfig:
         """The host's configuration for this emulator: its servo port and mapping, with the
@@ -325,6 +339,8 @@ class EmulatedETroll:
         t0 = time.monotonic()
         next_taxel = 0.0
         vanish_at = self.servo_faults.vanish_at_s
+        was_powered = False
+        world_k0 = 0  # the plant step the present world started at
         k = 0
         while not self._stop.is_set():
             target = t0 + k * dt
@@ -338,6 +354,18 @@ class EmulatedETroll:
                     self.stats.late_steps += 1
             sim_t = k * dt
             goals = {i: self.bus.servo(i).goals() for i in self.hardware.ids}
+            powered = any(g.torque_enabled for g in goals.values())
+            if was_powered and not powered:
+                # a run ended (every torque off): the operator takes the object out, sets the
+                # hand back and places the object again for the next run (a new plant world at
+                # the plant file's pose; the servos report its joints before any host reads)
+                self.world.close()
+                self.world = self._new_world()
+                queue.clear()
+                applied = None
+                self.stats.runs += 1
+                world_k0 = k
+            was_powered = powered
             queue.append((sim_t + p.dead_time_s, goals))
             while queue and queue[0][0] <= sim_t + 1e-12:
                 applied = queue.popleft()[1]
@@ -345,7 +373,7 @@ class EmulatedETroll:
                 self._apply(applied)
                 if self.world.object_held:
                     self._maybe_release(applied, sim_t)
-            self.world.advance((k + 1) * dt)
+            self.world.advance((k + 1 - world_k0) * dt)
             k += 1
             self.stats.steps = k
             self._publish()

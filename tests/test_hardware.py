@@ -117,6 +117,25 @@ def test_hw_run_of_the_palm_study_gives_a_roll_file_learn_accepts(emulator, tmp_
     assert not any(s["torque"] for s in ping(emulator.servo_port)["servos"])
 
 
+def test_one_emulator_serves_run_after_run_from_the_same_start(emulator, tmp_path):
+    """When a run ends (every torque off), the emulated operator sets the hand back and places
+    the object again: a second run on the same emulator starts where the first did and
+    completes (before, the object was left loose in the open hand and the next run jammed)."""
+    starts = []
+    for i in range(2):
+        out = tmp_path / f"run{i}.h5"
+        res = run("hw", "run", "--port", emulator.servo_port, "--taxel-port",
+                  emulator.taxel_port, "--latency-timer-ms", "16", "--object", "cylinder",
+                  "--procedure", "palm-study", "--out", str(out), "--no-progress", "--json")
+        assert res.returncode == 0, res.stderr
+        assert json.loads(res.stdout)["ended"] == "complete"
+        with h5py.File(out) as f:
+            starts.append((f["theta"][0], f["palm_width"][0], np.nanmax(f["taxels/calibrated"])))
+    np.testing.assert_allclose(starts[1][0], starts[0][0], atol=np.radians(0.2))
+    assert starts[1][1] == pytest.approx(starts[0][1], abs=0.5e-3)
+    assert starts[1][2] == pytest.approx(starts[0][2], rel=0.2)  # the roll felt the same
+
+
 def _in_process_run(faults: str, tmp_path, seed: int = 0):
     """A palm study against an in-process emulator with ``faults``; returns the record, the
     error, and each emulated servo's Torque Enable after the run."""
