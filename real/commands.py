@@ -26,8 +26,22 @@ def _port_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--baud", type=int, default=57600, help="servo bus baud rate")
     p.add_argument("--ids", type=int, nargs=3, default=[1, 2, 3],
                    metavar=("SENSING", "RUBBER", "PALM"), help="servo IDs")
-    p.add_argument("--latency-timer-ms", type=int, default=1,
-                   help="the SDK's LATENCY_TIMER (16 for an FTDI adapter left at its default)")
+    p.add_argument("--latency-timer-ms", type=int, default=None,
+                   help="the SDK's LATENCY_TIMER, ms (default 1, a low-latency USB adapter; "
+                   "16 for an FTDI adapter left at its default, and on a pseudo-terminal: "
+                   "an emulator on this machine, whose replies come late under load)")
+
+
+def latency_timer_for(port: str | None, given: int | None) -> int:
+    """The LATENCY_TIMER to use: the one given, else 16 ms on a pseudo-terminal (no USB
+    adapter there: an emulator, e.g. etroll emulate, that shares this machine's cores and
+    answers late when they are busy; 1 ms lost its replies under load) and 1 ms otherwise."""
+    if given is not None:
+        return given
+    import os
+
+    real_path = os.path.realpath(port) if port else ""
+    return 16 if real_path.startswith("/dev/pts/") else 1
 
 
 def _hardware_config(args: argparse.Namespace):
@@ -36,7 +50,8 @@ def _hardware_config(args: argparse.Namespace):
     try:
         return HardwareConfig(port=args.port, baud=args.baud, sensing_id=args.ids[0],
                               rubber_id=args.ids[1], palm_id=args.ids[2],
-                              latency_timer_ms=args.latency_timer_ms)
+                              latency_timer_ms=latency_timer_for(args.port,
+                                                                 args.latency_timer_ms))
     except ValueError as e:
         raise CliError(str(e)) from None
 

@@ -147,7 +147,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
             real = np.asarray(sample.pressures_pa) if sample is not None else \
                 np.full(array.params.n_taxels, np.nan)
             if mirror is None:  # the first tick: the same start as a replay of this session
-                x0 = estimate_initial_x0(real, array)
+                x0 = estimate_initial_x0(real, array, baselines_known=sensor_unit is not None)
                 mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor, params=physics,
                                 events=gripper.drive_events if mode == "active" else None)
                 writer = writer_factory(x0)

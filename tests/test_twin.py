@@ -219,3 +219,20 @@ def test_twin_params_set_the_strip_and_the_mirrors_friction(tmp_path):
     np.testing.assert_allclose(s["sensor_inputs/object_pos"], mirrored["object_pos"])
     mirrored["name"] = "again"
     np.testing.assert_allclose(s["predicted_raw"], fit.predict(mirrored), rtol=0, atol=1.0)
+
+
+def test_the_first_tick_places_the_object_only_with_the_strips_own_baselines():
+    """A strip at rest whose baselines sit 120 Pa above the unit's (a barometer reads absolute
+    pressure: off by hundreds of Pa per chip and with the weather) is no contact: x0 stays at
+    the midpoint. With the strip's baselines known (a params file), a taxel 400 Pa above its
+    own baseline at the first tick places the object at that taxel."""
+    from twin.mirror import estimate_initial_x0
+
+    array, _ = unit()
+    at_rest = array.baselines_pa + 120.0
+    assert estimate_initial_x0(at_rest, array) == 0.0
+    assert estimate_initial_x0(at_rest, array, baselines_known=True) != 0.0  # the old rule
+    pressed = array.baselines_pa.copy()
+    pressed[3] += 400.0
+    assert estimate_initial_x0(pressed, array, baselines_known=True) == array.centers_m[3]
+    assert estimate_initial_x0(pressed, array) == 0.0

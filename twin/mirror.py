@@ -32,12 +32,17 @@ from twin.world import PhysicsParams, SimWorld
 from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
 
 
-def estimate_initial_x0(first_raw_pa: np.ndarray | None, array) -> float:
+def estimate_initial_x0(first_raw_pa: np.ndarray | None, array,
+                        baselines_known: bool = False) -> float:
     """The object's initial position along the strip from its midpoint, m: eq. (4) with the
-    fingers perpendicular puts the contact at l_mid (x0 = 0); the first taxel contact refines it
-    to the centre of the taxel that reads most above its baseline, when one clearly does
-    (more than 50 Pa above baseline: ten times the noise, assumption)."""
-    if first_raw_pa is None:
+    fingers perpendicular puts the contact at l_mid (x0 = 0, Table I step 1). When the strip's
+    own baselines are known (``baselines_known``: a params file fitted them) and the first tick
+    already shows a clear contact (a taxel more than 50 Pa above its baseline: ten times the
+    noise, assumption), the centre of that taxel instead. With the project's unit's baselines
+    the test means nothing: a real barometer's baseline is its absolute pressure, off the
+    unit's by hundreds of pascals (per chip, and with the weather), so a strip at rest would
+    pass for a contact (measured: an emulated session started 26 mm off this way)."""
+    if first_raw_pa is None or not baselines_known:
         return 0.0
     excess = np.asarray(first_raw_pa, dtype=float) - array.baselines_pa
     if not np.isfinite(excess).any() or np.nanmax(excess) < 50.0:
@@ -275,10 +280,13 @@ def pulling_by_phase(phase_names) -> list[Finger]:
 
 def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingSensor | None
            = None, rng: np.random.Generator | None = None, drive: str = "current",
-           resync: bool = False) -> dict:
+           resync: bool = False, baselines_known: bool | None = None) -> dict:
     """Mirror a recorded run (:func:`twin.io.read_roll_file` of an ``etroll hw run`` file):
     the predicted raw taxel readings at every tick, the simulated object pose, and the
-    measured (real) readings beside them. Noise-free unless ``rng`` is given."""
+    measured (real) readings beside them. Noise-free unless ``rng`` is given.
+    ``baselines_known``: whether ``sensor``'s strip baselines are the real strip's (default:
+    when a sensor is given, as ``etroll twin --params`` does; see
+    :func:`estimate_initial_x0`)."""
     import json
 
     from twin.taxels import unit
@@ -298,6 +306,8 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
                            palm_width_rate_m_s=float(record.get("palm_width_rate",
                                                                 np.zeros(len(t)))[k]))
               for k in range(len(t))]
+    if baselines_known is None:  # a given sensor is a fitted strip (etroll twin --params)
+        baselines_known = sensor is not None
     array, calibration = unit()
     if sensor is None:  # at the recording's own rate (a live twin may tick faster than 45 Hz)
         sensor = StreamingSensor(obj, array, calibration, rng, with_drift=rng is not None,
@@ -305,7 +315,8 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     real = np.asarray(record["taxels"]["raw"], dtype=float)
     phase = np.asarray(record["phase"], dtype=int)
     # the rule the live twin follows: what was known at the first tick (causal)
-    x0 = estimate_initial_x0(real[0] if len(real) else None, sensor.array)
+    x0 = estimate_initial_x0(real[0] if len(real) else None, sensor.array,
+                             baselines_known=baselines_known)
     predicted = np.zeros_like(real)
     inputs = SensorInputs.empty(len(t))
     events = record.get("drive_events")
