@@ -33,6 +33,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -129,12 +130,25 @@ def main(argv: list[str] | None = None) -> int:
                                    str(params), "--fit-contact", "--json", "--force"]))
     cal = json.loads(report.read_text())
     held = cal.get("holdout", {})
+    from real.plant import PlantParams, load_plant_file
+    from twin.taxels import unit
+
+    plant = load_plant_file(args.plant)[0] if args.plant else PlantParams()
+    plant = replace(plant, seed=args.plant_seed)
+    twin_unit = unit()[0]
+    true_gains = plant.strip()[0].gains / twin_unit.gains
+    fitted = np.asarray(cal["gains"])
+    used = list(twin_unit.params.used_channels)
+    gain_err = float(np.max(np.abs(fitted[used] / true_gains[used] - 1)))
     nb = held.get("before", {}).get("nrmse", cal["before"]["combined"]["nrmse"])
     na = held.get("after", {}).get("nrmse", cal["after"]["combined"]["nrmse"])
     print(json.dumps({
         "figure": "calibration", "sessions_fitted": len(fit_on),
         "hole_offset_mm": cal["hole_offset_mm"], "hole_offset_mm_sd": cal["hole_offset_mm_sd"],
-        "plant_hole_offset_mm": 0.9, "twin_hole_offset_mm": 0.6, "gains": cal["gains"],
+        "plant_hole_offset_mm": plant.hole_offset_m * 1e3,
+        "twin_hole_offset_mm": twin_unit.params.layout.hole_offset_m * 1e3,
+        "gains": cal["gains"], "plant_gains": [round(float(g), 4) for g in true_gains],
+        "gain_error_max_used": round(gain_err, 4),
         "nrmse_before": nb, "nrmse_after": na, "on": "holdout" if held else "fit",
         "contact_identified": cal["contact"]["identified"],
         "target_nrmse_after_over_before": 0.5, "target_met": bool(na <= 0.5 * nb)}))
