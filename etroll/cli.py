@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for pkg in COMMAND_PACKAGES:
         importlib.import_module(f"{pkg}.commands").register(sub)
+    importlib.import_module("etroll.reproduce").register(sub)  # every package's work, end to end
     return parser
 
 
