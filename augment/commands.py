@@ -11,9 +11,13 @@ from common.cli import (
     Parser,
     nonneg_float,
     nonneg_int,
+    output_dir,
+    output_path,
     plural,
     positive_int,
     print_summary,
+    warn,
+    wrote,
 )
 
 
@@ -54,6 +58,12 @@ def _add_augment(sub: argparse._SubParsersAction) -> None:
                    "calibrated values exactly)")
     p.add_argument("--shard-size", type=positive_int, default=None,
                    help="rolls per shard (default: from the roll count)")
+    p.add_argument("--snapshots", type=positive_int, default=None, metavar="K",
+                   help="also keep the snapshot strips of the first K rolls for visual checks, "
+                   "in <out stem>_snapshots/roll_00000.png ... (replaced when run again): each "
+                   "roll run again with the frame hook through the generator's own roll "
+                   "function and checked against the stored one; the dataset is the same "
+                   "with and without")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_augment)
@@ -69,9 +79,33 @@ def cmd_augment(args: argparse.Namespace) -> int:
         cfg = build_config(args.config, per_class=args.per_class, seed=args.seed,
                            objects=tuple(args.objects) if args.objects else None,
                            params=args.params, params_spread=args.params_spread)
+    except ConfigError as e:
+        raise CliError(str(e)) from None
+    if args.snapshots is not None:  # checked before the work, like every output
+        from augment.generate import snapshot_dir, snapshot_name
+
+        if args.snapshots > cfg.n_rolls:
+            raise CliError(f"--snapshots {args.snapshots}: the dataset has "
+                           f"{plural(cfg.n_rolls, 'roll')}")
+        output_dir(str(snapshot_dir(args.out)),
+                   tuple(snapshot_name(i) for i in range(args.snapshots)))
+    try:
         summary = generate(cfg, args.out, workers=args.workers, backend=args.backend,
                            ray_address=args.ray_address, progress=not args.no_progress,
                            shard_size=args.shard_size)
+        if args.snapshots is not None:
+            from augment.dataset import DatasetError
+            from augment.generate import write_snapshots
+
+            try:
+                snaps = write_snapshots(args.out, args.snapshots)
+            except DatasetError as e:
+                raise CliError(str(e)) from None
+            summary["snapshots"] = snaps
+            if snaps["differ"]:
+                warn("etroll augment", f"re-run for its snapshot, roll(s) "
+                     f"{', '.join(map(str, snaps['differ']))} differ from the stored ones "
+                     "(written by another etroll version?); the strips show the re-runs")
     except (ConfigError, GeneratorError) as e:
         raise CliError(str(e)) from None
     except Interrupted as e:  # Ctrl-C or SIGTERM: one line, the finished shards kept
@@ -84,13 +118,18 @@ def cmd_augment(args: argparse.Namespace) -> int:
               f"({summary['generated']} generated, {summary['resumed']} already there) in "
               f"{summary['seconds']} s with "
               f"{plural(summary['workers'], summary['backend'] + ' worker')}")
+        if "snapshots" in summary:
+            snaps = summary["snapshots"]
+            print(f"snapshot strips of the first {plural(len(snaps['files']), 'roll')} "
+                  f"(rendered by {snaps['renderer']}): written to {snaps['dir']}")
         print(f"written to {summary['out']}")
     return 0
 
 
 def _add_dataset(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("dataset", help="inspect a dataset (info, check)",
-                       description="Summarise or verify a dataset written by etroll augment.")
+    p = sub.add_parser("dataset", help="inspect a dataset (info, check, show)",
+                       description="Summarise, verify or draw a dataset written by etroll "
+                       "augment.")
     dsub = p.add_subparsers(dest="action", metavar="ACTION", parser_class=Parser)
     dsub.required = True
     pi = dsub.add_parser("info", help="summarise a dataset")
@@ -100,6 +139,25 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
     pc = dsub.add_parser("check", help="verify a dataset; exit 1 and say what is wrong")
     pc.add_argument("file")
     pc.set_defaults(func=cmd_dataset_check)
+    from twin.render import RENDERER_CHOICES
+
+    ps = dsub.add_parser("show", help="draw one stored roll (its traces; --frames: its strip)",
+                         description="Draw roll I of a dataset from its stored arrays: the "
+                         "temporal heatmap of the calibrated taxel readings (moving average "
+                         "20, as the paper's Fig. 10) over the whole roll with the Table I "
+                         "steps marked, two channels' traces, the finger angles and the palm "
+                         "width. --frames runs the roll again from the dataset's stored "
+                         "parameters, with the frame hook, and draws its snapshot strip.")
+    ps.add_argument("file")
+    ps.add_argument("--index", type=nonneg_int, required=True, help="roll number (0-based)")
+    ps.add_argument("--out", required=True, help="PNG to write: the roll's traces")
+    ps.add_argument("--frames", default=None, metavar="STRIP.png",
+                    help="also run the roll again and write its snapshot strip (frames at the "
+                    "start and the end of each Table I step) to this PNG")
+    ps.add_argument("--renderer", choices=list(RENDERER_CHOICES), default="auto",
+                    help="for --frames (see etroll snapshot --help)")
+    ps.add_argument("--force", action="store_true", help="replace existing output files")
+    ps.set_defaults(func=cmd_dataset_show)
 
 
 def cmd_dataset_info(args: argparse.Namespace) -> int:
@@ -124,3 +182,64 @@ def cmd_dataset_check(args: argparse.Namespace) -> int:
         prefix = "" if line.startswith(str(args.file)) else f"{args.file}: "
         sys.stderr.write(f"{prefix}{line}\n")
     return 1
+
+
+def cmd_dataset_show(args: argparse.Namespace) -> int:
+    import os
+
+    from augment.dataset import DatasetError
+    from augment.generate import STATUS_FAILED, snapshot_stored_roll, stored_roll
+
+    output_path(args.out, force=args.force, suffixes=(".png",))
+    output_path(args.frames, force=args.force, suffixes=(".png",))
+    if args.frames and os.path.realpath(args.frames) == os.path.realpath(args.out):
+        raise CliError("--out and --frames name the same file")
+    if not os.path.isfile(args.file):
+        raise CliError(f"{args.file}: no such file" if not os.path.exists(args.file) else
+                       f"{args.file}: not a regular file")
+    try:
+        row = stored_roll(args.file, args.index)
+    except DatasetError as e:
+        raise CliError(str(e)) from None
+    status = int(row["status"])
+    if status < 0:
+        raise CliError(f"{args.file}: roll {args.index} is missing (its shard is not written); "
+                       "rerun the same etroll augment command to resume")
+    if status == STATUS_FAILED:
+        raise CliError(f"{args.file}: roll {args.index} failed in the simulation (object "
+                       "lost): nothing stored to draw")
+    import math
+
+    import numpy as np
+
+    from twin.plots import stored_roll_figure
+    from twin.sensor import BarometerParams
+
+    n = int(row["length"])
+    names = row["label_names"]
+    label = int(row["label"])
+    obj = names[label] if 0 <= label < len(names) else "?"
+    angle = math.degrees(float(row["angle0_rad"]))
+    title = (f"{os.path.basename(args.file)} roll {args.index}: {obj}, x0 "
+             f"{float(row['x0_m']) * 1e3:+.1f} mm, angle {angle:.0f} deg, "
+             f"{row['config'].get('palm', 'dynamic')} palm, seed {row['config']['seed']}"
+             + (" (truncated)" if status == 2 else ""))
+    t = np.arange(n) / row["rate_hz"]
+    stored_roll_figure(t, np.asarray(row["calibrated"][:n], float), row["used_channels"],
+                       np.asarray(row["phase"][:n]), row["phase_names"],
+                       np.asarray(row["theta"][:n], float),
+                       np.asarray(row["palm_width"][:n], float), title, args.out,
+                       filter_window=BarometerParams().filter_window, force=args.force)
+    wrote(args.out)
+    if args.frames:
+        try:
+            res = snapshot_stored_roll(args.file, args.index, args.frames,
+                                       renderer=args.renderer, force=args.force)
+        except DatasetError as e:
+            raise CliError(str(e)) from None
+        if not res["matches_stored"]:
+            warn("etroll dataset show", f"roll {args.index} run again differs from the stored "
+                 f"one in {', '.join(res['differs'])} (written by another etroll version?); "
+                 "the strip shows the re-run")
+        wrote(args.frames)
+    return 0

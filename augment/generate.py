@@ -94,10 +94,12 @@ class ShardAborted(Exception):
 
 
 # ------------------------------------------------------------------ one roll, one shard
-def simulate_roll(cfg: AugmentConfig, index: int, samples: int) -> dict[str, np.ndarray]:
+def simulate_roll(cfg: AugmentConfig, index: int, samples: int, on_tick=None,
+                  on_finish=None) -> dict[str, np.ndarray]:
     """Roll ``index`` of the dataset: every array padded to ``samples`` rows. The roll runs and
     is sensed by the same functions as ``etroll roll`` (twin.roll.run_roll, twin.taxels.
-    sense_roll), from the same random streams (twin.seeds.roll_streams)."""
+    sense_roll), from the same random streams (twin.seeds.roll_streams); ``on_tick`` and
+    ``on_finish`` are run_roll's frame hooks (snapshots: :func:`write_snapshots`)."""
     from twin.procedure import ProcedureError
     from twin.roll import run_roll
     from twin.taxels import sense_roll
@@ -113,7 +115,7 @@ def simulate_roll(cfg: AugmentConfig, index: int, samples: int) -> dict[str, np.
     out["taxel_baseline_pa"] = array.baselines_pa
     out["taxel_hole_m"] = array.holes_m
     try:
-        roll = run_roll(s.roll_config(cfg))
+        roll = run_roll(s.roll_config(cfg), on_tick=on_tick, on_finish=on_finish)
     except ProcedureError:
         out["status"] = np.int8(STATUS_FAILED)
         return out
@@ -192,6 +194,108 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: i
     samples = arrays["raw"].shape[1]
     _shard_writer(path, digest, start, stop, samples,
                   lambda: ({k: v[j] for k, v in arrays.items()} for j in range(stop - start)))
+
+
+# ------------------------------------------------------------------ snapshots (--snapshots K)
+def snapshot_dir(out: str | os.PathLike[str]) -> Path:
+    """Where ``etroll augment --snapshots`` puts a dataset's strips: ``<stem>_snapshots/``
+    beside it."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}_snapshots")
+
+
+def snapshot_name(index: int) -> str:
+    return f"roll_{index:05d}.png"
+
+
+def stored_roll(path: str | os.PathLike[str], index: int,
+                fields: Iterable[str] | None = None) -> dict:
+    """Roll ``index`` as the dataset at ``path`` stores it (the fields of
+    augment.dataset.ROLL_FIELDS, default all), read from its verified shard, with the
+    dataset's ``config``, ``rate_hz``, ``used_channels``, ``phase_names`` and
+    ``label_names``. Raises augment.dataset.DatasetError (one line)."""
+    import json
+
+    from augment.dataset import DatasetError, _open, _refuse_bad, _scan
+
+    by_name = {f.name: f for f in ROLL_FIELDS}
+    names = list(by_name) if fields is None else list(fields)
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise DatasetError(f"unknown fields {unknown}; choose from {', '.join(by_name)}")
+    with _open(path) as f:
+        n = int(f.attrs["n_rolls"])
+        if not 0 <= index < n:
+            raise DatasetError(f"{path}: no roll {index}; the dataset has rolls 0-{n - 1}")
+        sh = _scan(f, path)
+        _refuse_bad(path, sh)
+        shard = next(((s, p) for s, e, p in sh.good if s <= index < e), None)
+        if shard is None:
+            raise DatasetError(f"{path}: roll {index} is in a shard that is not finished; "
+                               "rerun the same etroll augment command to resume")
+        try:
+            with h5py.File(shard[1], "r") as g:
+                out = {name: g[name][index - shard[0]] for name in names}
+        except (OSError, KeyError) as err:
+            raise DatasetError(f"{path}: shard {shard[1].name} is unreadable "
+                               f"({type(err).__name__}: {err})") from None
+        out.update(config=json.loads(f.attrs["config"]), rate_hz=float(f.attrs["rate_hz"]),
+                   used_channels=tuple(int(c) for c in f.attrs["used_channels"]),
+                   phase_names=tuple(json.loads(f.attrs["phase_names"])),
+                   label_names=[x.decode() if isinstance(x, bytes) else str(x)
+                                for x in f["label_names"][:]],
+                   samples=int(f.attrs["samples"]))
+    return out
+
+
+def snapshot_stored_roll(path: str | os.PathLike[str], index: int,
+                         strip: str | os.PathLike[str], renderer: str = "auto",
+                         width: int = 480, height: int = 360, force: bool = True) -> dict:
+    """Run roll ``index`` of the dataset at ``path`` again, with the frame hook, through
+    :func:`simulate_roll` (the function that made its stored row, from the dataset's own
+    config), write its snapshot strip to ``strip``, and compare the re-run's arrays with the
+    stored ones. Returns ``{"index", "matches_stored", "differs", "renderer", "status"}``
+    (``differs``: the fields that are not identical; another etroll version, say)."""
+    from twin.snapshots import FrameRecorder, write_strip
+
+    stored = stored_roll(path, index)
+    cfg = AugmentConfig.from_dict(stored["config"])
+    rec = FrameRecorder(width=width, height=height, renderer=renderer)
+    with rec:
+        row = simulate_roll(cfg, index, stored["samples"], on_tick=rec.on_tick,
+                            on_finish=rec.on_finish)
+    differs = [f.name for f in ROLL_FIELDS
+               if not np.array_equal(np.asarray(row[f.name]), np.asarray(stored[f.name]),
+                                     equal_nan=np.asarray(row[f.name]).dtype.kind == "f")]
+    s = sample_roll(cfg, index)
+    c = s.roll_config(cfg)
+    status = {STATUS_OK: "ok", STATUS_FAILED: "failed (object lost)",
+              STATUS_TRUNCATED: "truncated"}.get(int(row["status"]), "?")
+    what = (f"{Path(path).name} roll {index}: {c.object_name}, x0 {c.x0_m * 1e3:+.1f} mm, angle "
+            f"{math.degrees(c.angle0_rad):.0f}°, {c.palm} palm, seed {cfg.seed}"
+            + ("" if status == "ok" else f", {status}"))
+    n = max(int(row["length"]), 1)
+    if rec.frames:
+        write_strip(rec.frames, np.nan_to_num(row["calibrated"][:n]), strip, what=what,
+                    force=force, metadata={"etroll:dataset": str(path),
+                                           "etroll:index": str(index),
+                                           "etroll:matches_stored": str(not differs)})
+    return {"index": index, "matches_stored": not differs, "differs": differs,
+            "renderer": rec.renderer, "status": status, "frames": len(rec.frames)}
+
+
+def write_snapshots(out: str | os.PathLike[str], count: int, renderer: str = "auto") -> dict:
+    """The snapshot strips of the first ``count`` rolls of the dataset at ``out``, in
+    :func:`snapshot_dir` (replaced: they follow from the dataset), each roll run again with
+    the frame hook through :func:`simulate_roll` and checked against its stored row
+    (:func:`snapshot_stored_roll`). The dataset itself is not touched."""
+    d = snapshot_dir(out)
+    d.mkdir(exist_ok=True)
+    results = [snapshot_stored_roll(out, i, d / snapshot_name(i), renderer=renderer)
+               for i in range(count)]
+    return {"dir": str(d), "files": [str(d / snapshot_name(r["index"])) for r in results],
+            "differ": [r["index"] for r in results if not r["matches_stored"]],
+            "renderer": results[0]["renderer"] if results else None}
 
 
 # A pool worker's state: the queue it reports finished rolls to, and whether it was told to stop.

@@ -44,6 +44,8 @@ SMOKE = {
                          "target_missed_deadlines"}),
     "twin_loop.py": (["--quick"], {"figure", "run", "command"}),
     "calibration_payoff.py": (["--quick"], set()),
+    "snapshot_overhead.py": (["--repeat", "1"], {"roll_s", "roll_with_frames_s", "ratio",
+                                                 "frames", "renderer", "same_arrays"}),
 }
 #: twin_loop.py prints one line per figure, each with its own target
 TWIN_LOOP_FIGURES = {

@@ -152,34 +152,142 @@ def cmd_palm_study(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- snapshot
+def _size(text: str) -> tuple[int, int]:
+    """An argparse type: WxH in pixels."""
+    import re
+
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"expected WxH in pixels, e.g. 720x300, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
 def _add_snapshot(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("snapshot", help="render frames of a roll (headless TinyRenderer)",
-                       description="Run a Table I roll in DIRECT mode and render the hand at "
-                       "the given times into one PNG.")
+    from twin.render import RENDERER_CHOICES
+
+    p = sub.add_parser("snapshot", help="render frames or an animation of a roll (headless)",
+                       description="Run a Table I roll in DIRECT mode (the same roll as etroll "
+                       "roll: frames never change it) and render the hand: a strip of frames "
+                       "(--out), by default at the start and at the end of each Table I step "
+                       "as in the paper's Fig. 5, and/or the whole roll as an animation with "
+                       "the taxel heatmap growing beside it (--gif). Each frame shows every "
+                       "taxel's calibrated reading as a colour bar along the sensing finger, "
+                       "the contact points, the time, phase, palm width and finger angles.")
     _add_pose_args(p)
     p.set_defaults(object="hexagon")
-    p.add_argument("--times", type=finite_float, nargs="+", default=[0.5, 9.0, 17.0, 25.0, 33.0],
-                   help="seconds from the start of the procedure")
-    p.add_argument("--width", type=whole_number(16), default=480, help="frame width, pixels")
-    p.add_argument("--height", type=whole_number(16), default=360, help="frame height, pixels")
-    p.add_argument("--out", required=True, help="PNG to write")
+    p.add_argument("--times", type=finite_float, nargs="+", default=None,
+                   help="frame times, seconds from the start of the procedure (default: the "
+                   "start and the end of each Table I step)")
+    p.add_argument("--width", type=whole_number(16), default=None,
+                   help="strip frame width, pixels (default 480)")
+    p.add_argument("--height", type=whole_number(16), default=None,
+                   help="strip frame height, pixels (default 360)")
+    p.add_argument("--out", default=None, help="PNG to write: the strip of frames")
+    p.add_argument("--gif", default=None, metavar="ANIMATION",
+                   help="write the whole roll as an animation: .gif, or .mp4 with "
+                   "imageio-ffmpeg installed (pip install 'etroll-twin[anim]')")
+    p.add_argument("--fps", type=finite_float, default=None,
+                   help="animation frames per second (default 10; at most 45, the roll's "
+                   "sample rate); a frame every SPEED/FPS s of roll time")
+    p.add_argument("--speed", type=finite_float, default=None,
+                   help="roll seconds per second of animation (default 1: the roll in real "
+                   "time; a GIF rounds each frame's delay to 0.01 s, the printed speed-up says "
+                   "by how much)")
+    p.add_argument("--size", type=_size, default=None, metavar="WxH",
+                   help="animation size in pixels, hand and heatmap side by side "
+                   "(default 720x300)")
+    p.add_argument("--renderer", choices=list(RENDERER_CHOICES), default="auto",
+                   help="auto: EGL where hardware rendering is on offer, else TinyRenderer; "
+                   "tiny: TinyRenderer; egl: EGL whenever its plugin loads (a software "
+                   "rasteriser too), else TinyRenderer")
     p.set_defaults(func=cmd_snapshot)
 
 
 def cmd_snapshot(args: argparse.Namespace) -> int:
-    if any(t < 0 for t in args.times):
+    import os
+    from pathlib import Path
+
+    if args.times is not None and any(t < 0 for t in args.times):
         raise CliError("--times must be >= 0")
+    if not args.out and not args.gif:
+        raise CliError("nothing to write: give --out FRAMES.png, --gif ANIMATION.gif, or both")
+    if not args.gif:
+        for flag in ("fps", "speed", "size"):
+            if getattr(args, flag) is not None:
+                raise CliError(f"--{flag} is for the animation: it needs --gif")
+    if not args.out:
+        for flag in ("times", "width", "height"):
+            if getattr(args, flag) is not None:
+                raise CliError(f"--{flag} is for the strip of frames: it needs --out (the "
+                               "animation's size is --size)")
+    width = 480 if args.width is None else args.width
+    height = 360 if args.height is None else args.height
+    fps = 10.0 if args.fps is None else args.fps
+    speed = 1.0 if args.speed is None else args.speed
+    size = args.size or (720, 300)
+    from twin.snapshots import MAX_FPS, MP4_MISSING, AnimationLayout, mp4_available
+
+    layout = None
+    if args.gif:
+        if not 0 < fps <= MAX_FPS:
+            raise CliError(f"--fps must be > 0 and at most {MAX_FPS:g} (the roll's sample "
+                           f"rate), got {fps:g}")
+        if speed <= 0:
+            raise CliError(f"--speed must be > 0, got {speed:g}")
+        if fps / speed > MAX_FPS:
+            raise CliError(f"--fps / --speed is {fps / speed:g} frames per roll second, more "
+                           f"than the roll's {MAX_FPS:g} samples a second")
+        try:
+            layout = AnimationLayout.of(*size)
+        except ValueError as e:
+            raise CliError(f"--size {size[0]}x{size[1]}: {e}") from None
+        if size[0] > 4096 or size[1] > 4096:
+            raise CliError(f"--size {size[0]}x{size[1]}: at most 4096 pixels a side")
+        fmt = Path(args.gif).suffix.lower()
+        if fmt == ".mp4":
+            if not mp4_available():
+                raise CliError(MP4_MISSING)
+            if size[0] % 2 or size[1] % 2:
+                raise CliError(f"--size {size[0]}x{size[1]}: an MP4 (H.264, yuv420p) needs "
+                               "an even width and height")
     config = _config(args)
     output_path(args.out, force=args.force, suffixes=(".png",))
-    from twin.plots import frames_figure
-    from twin.render import roll_frames
+    output_path(args.gif, force=args.force, suffixes=(".gif", ".mp4"))
+    if args.out and args.gif and os.path.realpath(args.out) == os.path.realpath(args.gif):
+        raise CliError("--out and --gif name the same file")
+    from twin.snapshots import (
+        animation_images,
+        playback,
+        roll_title,
+        snapshot_roll,
+        write_animation,
+        write_strip,
+    )
 
-    frames = roll_frames(config, args.times, width=args.width, height=args.height)
-    frames_figure([(f"{args.object} t = {t:.1f} s", img) for t, img in frames], args.out,
-                  columns=min(5, len(frames)), force=args.force,
-                  caption="seen from -y, the rolling plane: left, the sensing finger (the "
-                  "taxel strip, dark); right, the rubber finger (red pad)")
-    wrote(args.out)
+    every_s = speed / fps if args.gif else None
+    anim_size = (layout.hand_width, layout.render_height) if layout else None
+    result = snapshot_roll(config, args.times if args.out else [], width=width,
+                           height=height, every_s=every_s, animation_size=anim_size,
+                           renderer=args.renderer)
+    roll, traces, rec = result.roll, result.traces, result.recorder
+    if args.out:
+        write_strip(rec.frames, traces.calibrated_n, args.out, what=roll_title(config),
+                    force=args.force)
+        wrote(args.out)
+    if args.gif:
+        fmt = Path(args.gif).suffix.lower().lstrip(".")
+        play = playback(fps, speed, fmt)
+        comment = (f"etroll snapshot: {roll_title(config)}; rendered by {rec.renderer}; "
+                   f"{len(rec.animation)} frames, one every {play['roll_s_per_frame']:.3g} s "
+                   f"of roll time shown for {play['shown_s_per_frame']:.3g} s: "
+                   f"{play['speed_up']:g}x real time")
+        n = write_animation(animation_images(rec.animation, traces.calibrated_n, roll.t_s,
+                                             roll.phase, layout, roll.phase_names),
+                            args.gif, fps, force=args.force, comment=comment)
+        print(f"animation: {n} frames of {size[0]}x{size[1]}, {play['speed_up']:g}x real time "
+              f"({roll.duration_s:.1f} s of roll in {n * play['shown_s_per_frame']:.1f} s), "
+              f"rendered by {rec.renderer}")
+        wrote(args.gif)
     return 0
 
 
