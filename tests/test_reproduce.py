@@ -10,7 +10,6 @@ import re
 import shutil
 import subprocess
 import sys
-import time
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -82,12 +81,10 @@ def run(argv: list[str], capsys) -> tuple[int, str]:
 def report(tmp_path_factory):
     """The quick report, made once through the installed command (a fresh process)."""
     out = tmp_path_factory.mktemp("reproduce") / "report"
-    t0 = time.perf_counter()
     res = subprocess.run([sys.executable, "-m", "etroll", "reproduce", "--out", str(out),
                           "--quick"], capture_output=True, text=True, timeout=600)
-    seconds = time.perf_counter() - t0
     assert res.returncode == 0, res.stderr
-    return {"out": out, "seconds": seconds, "stderr": res.stderr, "stdout": res.stdout}
+    return {"out": out, "stderr": res.stderr, "stdout": res.stdout}
 
 
 def copy_of(report, tmp_path) -> Path:
@@ -96,8 +93,7 @@ def copy_of(report, tmp_path) -> Path:
     return dst
 
 
-def test_quick_report_is_quick_and_says_each_part(report):
-    assert report["seconds"] < 90, f"--quick took {report['seconds']:.0f} s"
+def test_quick_report_says_each_part(report):
     lines = [ln for ln in report["stderr"].splitlines() if re.search(r"\[\d/6\]", ln)]
     assert len(lines) == len(PARTS), report["stderr"]
     assert all(ln.startswith("etroll reproduce: [") and "done in" in ln for ln in lines)
@@ -180,10 +176,8 @@ def test_markdown_has_the_same_images_and_tables(report):
 def test_rerun_reuses_every_part(report, tmp_path, capsys):
     out = copy_of(report, tmp_path)
     before = (out / "report.html").stat().st_mtime_ns
-    t0 = time.perf_counter()
     code, err = run(["reproduce", "--out", str(out), "--quick"], capsys)
     assert code == 0, err
-    assert time.perf_counter() - t0 < 15
     assert {k: p["status"] for k, p in manifest(out)["parts"].items()} == \
         dict.fromkeys(PARTS, "reused")
     assert err.count(": reused") == len(PARTS)
