@@ -412,23 +412,6 @@ def run(argv: list[str], capsys) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
-def test_our_optimiser_reaches_scipys_optimum():
-    """The Levenberg-Marquardt on the normal equations (the default, several times faster on
-    tall problems) and scipy.optimize.least_squares find the same minimum."""
-    rec = read_recording(EXAMPLE)
-    ours = fit_recording(rec, optimizer="lm")
-    theirs = fit_recording(rec, optimizer="scipy")
-    for name, f in ours.families.items():
-        g = theirs.families[name]
-        assert f.ssr == pytest.approx(g.ssr, rel=1e-6), name
-        assert np.allclose(f.centres_mm, g.centres_mm, atol=1e-4)
-        assert f.fwhm_mm == pytest.approx(g.fwhm_mm, rel=1e-4)
-        assert np.allclose(f.gains, g.gains, rtol=1e-4)
-    assert ours.twin.ssr == pytest.approx(theirs.twin.ssr, rel=1e-6)
-    with pytest.raises(ValueError, match="unknown optimizer"):
-        fit_recording(rec, optimizer="newton")
-
-
 def test_the_example_recording_is_small_and_valid():
     assert EXAMPLE.stat().st_size < 300_000
     rec = read_recording(EXAMPLE)

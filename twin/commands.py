@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_palm_study(sub)
     _add_snapshot(sub)
     _add_calibrate(sub)
+    from twin.sensorfit import register as register_sensor
+
+    register_sensor(sub)
 
 
 def _add_pose_args(p: argparse.ArgumentParser) -> None:

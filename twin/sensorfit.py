@@ -17,13 +17,12 @@ twin are documented in ``docs/sensor_fit.md``; in short:
   :data:`FAMILIES` of full width at half maximum ``w``, and the twin's first-order relaxation
   (fraction ``r``, time constant ``tau``);
 * the fit (:func:`fit_recording`): baselines, noise, quantum and saturation from the data
-  directly; then, per kernel family, bounded least squares (Levenberg-Marquardt on the normal
-  equations, or scipy.optimize.least_squares: :data:`OPTIMIZERS`) over the centres, the width,
-  the shape, the dip and the relaxation, with each taxel's baseline, drift and gain solved in
-  closed form inside (variable projection), residuals weighted by each taxel's noise; the
-  families compared by BIC; one more fit with the twin's own kernel (a Gaussian with its fixed
-  2 % dip) gives the width, centres, gains and baselines written to ``[sensor]`` (with the
-  selected family's relaxation). Uncertainties: one sd from the Jacobian of all residuals with
+  directly; then, per kernel family, bounded least squares (scipy.optimize.least_squares) over the
+  centres, the width, the shape, the dip and the relaxation, with each taxel's baseline, drift and
+  gain solved in closed form inside (variable projection), residuals weighted by each taxel's
+  noise; the families compared by BIC; one more fit with the twin's own kernel (a Gaussian with
+  its fixed 2 % dip) gives the width, centres, gains and baselines written to ``[sensor]`` (with
+  the selected family's relaxation). Uncertainties: one sd from the Jacobian of all residuals with
   respect to all parameters at the optimum (lower bounds: they assume independent residuals).
 
 Units: positions in the recording m, reported in mm; forces N; pressures Pa; time s.
@@ -46,9 +45,6 @@ from twin.sensor import BarometerParams
 #: Kernel families: today's Gaussian, and two heavier-tailed (or, for gen_gaussian with
 #: beta > 2, flatter) ones. Each has the twin's far-field dip (a wider copy subtracted).
 FAMILIES = ("gaussian", "student_t", "gen_gaussian")
-#: The optimisers (:meth:`_Model.solve`): our Levenberg-Marquardt on the normal equations, or
-#: scipy.optimize.least_squares.
-OPTIMIZERS = ("lm", "scipy")
 #: What each family's shape parameter is.
 SHAPE_NAMES = {"gaussian": None, "student_t": "nu", "gen_gaussian": "beta"}
 #: The columns a recording has (units in the names).
@@ -756,22 +752,6 @@ class _Model:
             js[:, j - self.n] = diff(dt, h[j])
         return dc, js
 
-    def normal(self, jac: tuple[np.ndarray, np.ndarray], r: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """``J^T J`` and ``J^T r`` from the compact Jacobian (:meth:`jacobian`)."""
-        dc, js = jac
-        n, p = self.n, self.n + js.shape[1]
-        a, g = np.zeros((p, p)), np.zeros(p)
-        for i in range(n):
-            sl = slice(self.offsets[i], self.offsets[i + 1])
-            d = dc[sl]
-            a[i, i] = d @ d
-            a[i, n:] = a[n:, i] = js[sl].T @ d
-            g[i] = d @ r[sl]
-        a[n:, n:] = js.T @ js
-        g[n:] = js.T @ r
-        return a, g
-
     # .................................................................. solving
     def start(self, prev: dict | None) -> np.ndarray:
         p = self.prep
@@ -793,17 +773,11 @@ class _Model:
         out[:, self.n:] = js
         return out
 
-    def solve(self, theta0: np.ndarray, optimizer: str = "lm") -> tuple[np.ndarray, dict]:
-        """Bounded least squares from ``theta0``: ``"lm"`` :func:`_levenberg_marquardt` (on
-        the normal equations), ``"scipy"`` scipy.optimize.least_squares (trf, the dense
-        Jacobian factorised at every step: the same optimum, some times slower)."""
+    def solve(self, theta0: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Bounded least squares from ``theta0``: scipy.optimize.least_squares (trf), with the
+        model's own finite-difference Jacobian (:meth:`jacobian`: every centre's column in one
+        evaluation, since each centre moves only its own taxel's rows)."""
         lo, hi, sc = self.bounds()
-        if optimizer == "lm":
-            return _levenberg_marquardt(self.residuals,
-                                        lambda th, r: self.normal(self.jacobian(th, r0=r), r),
-                                        theta0, lo, hi, sc)
-        if optimizer != "scipy":
-            raise ValueError(f"unknown optimizer {optimizer!r}; expected one of {OPTIMIZERS}")
         from scipy.optimize import least_squares
 
         th0 = np.clip(theta0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
@@ -816,67 +790,6 @@ class _Model:
 
     def cost(self, theta: np.ndarray) -> float:
         return float(np.sum(self.residuals(theta) ** 2))
-
-
-def _levenberg_marquardt(fun, normal, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                         scale: np.ndarray, max_iter: int = 100, rtol: float = 1e-7
-                         ) -> tuple[np.ndarray, dict]:
-    """Minimise ``|fun(x)|^2`` within [lo, hi] (``normal(x, fun(x))``: ``J^T J, J^T r``):
-    Levenberg-Marquardt on the normal equations
-    (``J^T J``, P x P, formed once per Jacobian: the residual vector is tall, 10^4-10^6 rows,
-    so ``J`` itself is never factorised), Marquardt's diagonal scaling and Nielsen's damping
-    update, bounds by projection with the parameters pinned on a bound (gradient pushing out)
-    left out of the step. Stops when two steps in a row lower the cost by less than ``rtol``
-    relatively, or the step (in ``scale`` units) is below 1e-9."""
-    x = np.clip(np.asarray(x0, dtype=float), lo, hi)
-    r = fun(x)
-    cost = float(r @ r)
-    lam, nu, small, nfev, njev, it = 1e-3, 2.0, 0, 1, 0, 0
-    message = "maximum number of iterations"
-    for it in range(1, max_iter + 1):  # noqa: B007 (reported)
-        a, g = normal(x, r)
-        njev += 1
-        pinned = ((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0))
-        free = ~pinned
-        if not free.any():
-            message = "converged: every parameter on a bound"
-            break
-        af, gf = a[np.ix_(free, free)], g[free]
-        d = np.maximum(np.diag(af), 1e-12 * max(float(np.max(np.diag(af))), 1e-300))
-        accepted = False
-        while lam < 1e14:
-            try:
-                step = -np.linalg.solve(af + lam * np.diag(d), gf)
-            except np.linalg.LinAlgError:
-                lam, nu = lam * nu, nu * 2.0
-                continue
-            xn = x.copy()
-            xn[free] = np.clip(x[free] + step, lo[free], hi[free])
-            dx = (xn - x)[free]
-            predicted = -(2.0 * gf @ dx + dx @ af @ dx)
-            rn = fun(xn)
-            nfev += 1
-            cn = float(rn @ rn)
-            if cn < cost or (cn == cost and predicted <= 0):
-                rho = (cost - cn) / predicted if predicted > 0 else 1.0
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-                accepted = True
-                break
-            lam, nu = lam * nu, nu * 2.0
-        if not accepted:
-            message = "converged: no step lowers the cost (the residuals' precision)"
-            break
-        gain = (cost - cn) / max(cost, 1e-300)
-        moved = float(np.max(np.abs(xn - x) / scale))
-        x, r, cost = xn, rn, cn
-        lam = max(lam, 1e-12)
-        small = small + 1 if gain < rtol else 0
-        if small >= 2 or moved < 1e-9:
-            message = "converged: the cost no longer falls"
-            break
-    return x, {"success": message.startswith("converged"), "message": message,
-               "nfev": nfev, "njev": njev, "nit": it, "cost": cost}
 
 
 def _try_starts(model: _Model, theta: np.ndarray, name: str, values) -> np.ndarray:
@@ -947,7 +860,7 @@ class FamilyFit:
 
 
 def _fit_family(prep: _Prepared, family: str, prev: dict | None = None,
-                fixed: dict[str, float] | None = None, optimizer: str = "lm"
+                fixed: dict[str, float] | None = None
                 ) -> tuple[FamilyFit, dict, _Model]:
     model = _Model(prep, family, fixed or {})
     theta = model.start(prev)
@@ -957,7 +870,7 @@ def _fit_family(prep: _Prepared, family: str, prev: dict | None = None,
         theta = _try_starts(model, theta, "shape", (1.0, 0.4, 0.125, 0.02, 0.0))  # 1 / nu
     if family == "gen_gaussian":
         theta = _try_starts(model, theta, "shape", (1.0, 1.5, 2.0, 3.0))
-    theta, sol = model.solve(theta, optimizer)
+    theta, sol = model.solve(theta)
     u = model.basis(theta)
     beta = model.linear(u)
     res = model.residual_matrix(u, beta)
@@ -970,7 +883,8 @@ def _fit_family(prep: _Prepared, family: str, prev: dict | None = None,
     # uncertainties: the whole Jacobian (nonlinear at fixed linear, linear analytic)
     dc, js = jac = model.jacobian(theta, beta)
     jtj = np.zeros((k, k))
-    jtj[:theta.size, :theta.size] = model.normal(jac, r_vec)[0]
+    dense = model.dense(jac)
+    jtj[:theta.size, :theta.size] = dense.T @ dense
     n_sh = js.shape[1]
     for i in range(model.n):
         a, b = model.offsets[i], model.offsets[i + 1]
@@ -1451,14 +1365,11 @@ def _holds(prep: _Prepared, min_s: float = 1.0) -> list[tuple[int, int]]:
 
 def fit_recording(rec: Recording | str | os.PathLike[str], *,
                   families: tuple[str, ...] = FAMILIES,
-                  packages_mm: list[float] | None = None, optimizer: str = "lm") -> SensorFit:
+                  packages_mm: list[float] | None = None) -> SensorFit:
     """Fit the strip of a probe recording (a :class:`Recording` or a path). ``packages_mm``:
     the package centres in the recording's x frame, mm (one per taxel, or taxel 0's alone with
     the others at the fitted pitch), overriding the recording's metadata; they locate the hole
-    offsets. ``optimizer``: one of :data:`OPTIMIZERS` (:meth:`_Model.solve`). Raises
-    ValueError (one line) for a recording the fit cannot use."""
-    if optimizer not in OPTIMIZERS:
-        raise ValueError(f"unknown optimizer {optimizer!r}; expected one of {OPTIMIZERS}")
+    offsets. Raises ValueError (one line) for a recording the fit cannot use."""
     if not isinstance(rec, Recording):
         rec = read_recording(rec)
     families = tuple(families)
@@ -1470,15 +1381,14 @@ def fit_recording(rec: Recording | str | os.PathLike[str], *,
     prep = _prepare(rec)
     fits: dict[str, FamilyFit] = {}
     models: dict[str, _Model] = {}
-    g_fit, g_state, models["gaussian"] = _fit_family(prep, "gaussian", optimizer=optimizer)
+    g_fit, g_state, models["gaussian"] = _fit_family(prep, "gaussian")
     fits["gaussian"] = g_fit
     for fam in families:
         if fam == "gaussian":
             continue
-        fits[fam], _, models[fam] = _fit_family(prep, fam, prev=g_state, optimizer=optimizer)
+        fits[fam], _, models[fam] = _fit_family(prep, fam, prev=g_state)
     twin_fit, _, models["twin"] = _fit_family(prep, "gaussian", prev=g_state,
-                                               fixed={"dip": TWIN.dip_fraction},
-                                               optimizer=optimizer)
+                                               fixed={"dip": TWIN.dip_fraction})
     best = min(fits, key=lambda k: fits[k].bic)
     live = prep.live
     idx = np.array(live, dtype=float)
@@ -1825,9 +1735,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "offsets (default: the recording's packages_mm metadata)")
     f.add_argument("--families", nargs="+", choices=list(FAMILIES), default=list(FAMILIES),
                    help="kernel families to compare (the Gaussian always)")
-    f.add_argument("--optimizer", choices=list(OPTIMIZERS), default="lm",
-                   help="lm: Levenberg-Marquardt on the normal equations (fast); scipy: "
-                   "scipy.optimize.least_squares (the same optimum, slower)")
     f.add_argument("--json", action="store_true", help="print the result as JSON")
     f.add_argument("--force", action="store_true", help="replace existing output files")
     f.set_defaults(func=cmd_sensor_fit)
@@ -1875,8 +1782,7 @@ def cmd_sensor_fit(args: argparse.Namespace) -> int:
     packages = _packages_arg(args.packages_mm)
     try:
         rec = read_recording(args.recording)
-        result = fit_recording(rec, families=tuple(args.families), packages_mm=packages,
-                               optimizer=args.optimizer)
+        result = fit_recording(rec, families=tuple(args.families), packages_mm=packages)
     except ValueError as e:
         raise CliError(str(e).splitlines()[0]) from None
     written = [result.save_params(args.out, force=args.force)]
