@@ -43,7 +43,11 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     def stopped(self):
         if gate["open"]:
             gate["open"] = False
-            time.sleep(0.2)  # the reader thread takes what is already on the line
+            # the reader thread takes what is already on the line (a fixed 0.2 s was not
+            # enough on a loaded 2-core machine: one sample was still on the line)
+            deadline = time.monotonic() + 10.0
+            while self.stats()["samples"] < len(sent_us) and time.monotonic() < deadline:
+                time.sleep(0.02)
         stop(self)
 
     monkeypatch.setattr(real.tactile, "_open_serial", opened)
