@@ -271,7 +271,7 @@ def test_the_command_fits_the_contact_on_request(session_files, tmp_path, capsys
 @pytest.mark.parametrize("args, message", [
     (["{tmp}/missing.h5"], "missing.h5: no such file"),
     (["{tmp}/text.h5"], "text.h5: not an HDF5 file"),
-    (["{tmp}/roll.h5"], "roll.h5: not an E-TRoll twin session"),
+    (["{tmp}/roll.h5"], "roll.h5: a recorded run, not a twin session: mirror it first"),
     (["{fit}", "--holdout", "{fit}"], "is also a fitting session"),
     (["{fit}", "--holdout", "{tmp}/missing.h5"], "missing.h5: no such file"),
     (["{fit}", "--out", "{tmp}/p.txt"], "unsupported format .txt"),

@@ -100,7 +100,18 @@ def load_session(path: str | os.PathLike[str]) -> dict:
     except (OSError, KeyError) as e:
         raise ValueError(f"{path}: not a readable twin session ({e})") from None
     except ValueError as e:
-        raise ValueError(str(e).splitlines()[0]) from None
+        msg = str(e).splitlines()[0]
+        try:
+            import h5py
+
+            with h5py.File(path, "r") as f:
+                if f.attrs.get("format") == "etroll-roll":
+                    msg = (f"{path}: a recorded run, not a twin session: mirror it first "
+                           f"(etroll twin --replay {path} --out SESSION.h5) and calibrate on "
+                           "the session")
+        except OSError:
+            pass
+        raise ValueError(msg) from None
     names = ("theta_sensing", "palm_width", "object_pos", "object_quat", "strip_force")
     missing = [n for n in names if f"sensor_inputs/{n}" not in s]
     if missing:
