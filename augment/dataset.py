@@ -3,8 +3,10 @@
 ``FILE.h5`` (what the user opens) holds, at these paths, virtual datasets over the finished
 shards in ``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
 
-    /raw            (N, S, C) float32  Pa   chip output (NaN past a roll's length)
-    /calibrated     (N, S, C) float32  N    through the unit's calibration
+    /raw_counts     (N, S, C) int32    the chip output in counts of its quantum (attrs
+                                       quantum_pa; -1 past a roll's length): raw Pa = counts x
+                                       quantum_pa, the calibrated traces (raw - intercept) /
+                                       slope, both computed on read (:data:`DERIVED`)
     /length         (N,)      int32         samples in each roll
     /label          (N,)      int16         index into /label_names
     /status         (N,)      int8          0 ok, 1 failed (object lost), 2 truncated, -1 missing
@@ -19,9 +21,10 @@ shards in ``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
                     unit, or the calibrated strip of a dataset made with params (config)
     attrs: format, version, package_version, digest, config (JSON), n_rolls, samples,
            rate_hz, shard_size, n_shards, shards, finished_shards, complete, used_channels,
-           phase_names
+           phase_names, quantum_pa
 
-Format version 2 (version 1 files are refused: regenerate them):
+Format version 3 (raw as integer counts, calibrated computed on read; versions 1 and 2 are
+refused: regenerate them):
 
 * Shard ``k`` holds rolls ``k * shard_size`` .. ``min((k + 1) * shard_size, N) - 1`` and is
   named ``shard-<start>-<stop>-<digest>.h5`` (start, stop: 9+ digits; digest: the dataset's
@@ -46,11 +49,12 @@ Reading it takes plain h5py::
 
     import h5py
     with h5py.File("rolls.h5") as f:
-        raw = f["raw"][:]                  # (N, S, 12)
+        counts = f["raw_counts"][:]        # (N, S, 12); raw Pa = counts * attrs quantum_pa
         length, label = f["length"][:], f["label"][:]
         names = [n.decode() for n in f["label_names"][:]]
 
-or, verifying every shard first, ``augment.dataset.load("rolls.h5", fields=("raw", ...))``.
+or, verifying every shard first (and with ``raw``/``calibrated`` computed),
+``augment.dataset.load("rolls.h5", fields=("raw", ...))``.
 See docs/dataset.md for every dataset and attribute.
 """
 
@@ -70,7 +74,7 @@ import numpy as np
 
 DATASET_FORMAT = "etroll-dataset"
 SHARD_FORMAT = "etroll-dataset-shard"
-DATASET_VERSION = 2
+DATASET_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -84,9 +88,13 @@ class Field:
 
 
 _F32NAN = np.float32(np.nan)
+#: ``raw_counts``' fill: no sample (past a roll's length; a count is never negative: the chip's
+#: floor is 30 kPa).
+COUNT_FILL = np.int32(-1)
 ROLL_FIELDS: tuple[Field, ...] = (
-    Field("raw", ("S", "C"), np.float32, _F32NAN, "Pa"),
-    Field("calibrated", ("S", "C"), np.float32, _F32NAN, "N"),
+    # the chip's output as the integer count of its quantum it is (lossless: raw = counts x
+    # attrs["quantum_pa"], the same float64 the sensor model computed)
+    Field("raw_counts", ("S", "C"), np.int32, COUNT_FILL, "quantum"),
     Field("length", (), np.int32, 0, "samples"),
     Field("label", (), np.int16, -1, "1"),
     Field("status", (), np.int8, -1, "1"),
@@ -111,6 +119,32 @@ ROLL_FIELDS: tuple[Field, ...] = (
     Field("max_slip_mm", (), np.float64, np.nan, "mm", "params"),
     Field("object_mass_kg", (), np.float64, np.nan, "kg", "params"),
 )
+
+
+#: Fields computed on read from the stored ones (:func:`load`, ``stored_roll``): ``raw`` (S, C)
+#: float64 Pa = raw_counts x quantum (NaN past a roll's length), exactly the sensor model's
+#: output; ``calibrated`` (S, C) float32 N = (raw - intercept) / slope with the dataset's
+#: /calibration, as the generator computed it.
+DERIVED = {"raw": ("S", "C"), "calibrated": ("S", "C")}
+
+
+def derive(stored: dict, names, quantum_pa: float, slope, intercept) -> dict:
+    """The :data:`DERIVED` fields ``names`` from stored ``raw_counts`` (any leading shape)."""
+    out = {}
+    counts = np.asarray(stored["raw_counts"])
+    raw = np.where(counts == COUNT_FILL, np.nan, counts.astype(np.float64))
+    raw *= quantum_pa  # the sensor model's own last operation: the same float64 values
+    if "raw" in names:
+        out["raw"] = raw
+    if "calibrated" in names:
+        out["calibrated"] = ((raw - np.asarray(intercept)) / np.asarray(slope)).astype(
+            np.float32)
+    return out
+
+
+def to_counts(raw_pa: np.ndarray, quantum_pa: float) -> np.ndarray:
+    """The chip's output (Pa, a whole number of quanta) as int32 counts; exact."""
+    return np.rint(np.asarray(raw_pa, dtype=np.float64) / quantum_pa).astype(np.int32)
 
 
 def taxel_params():
@@ -216,6 +250,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
         f.attrs["finished_shards"] = len(spans)
         f.attrs["complete"] = complete
         f.attrs["used_channels"] = np.asarray(taxel_params().used_channels)
+        f.attrs["quantum_pa"] = taxel_params().quantum_pa
         f.attrs["object_pose_frame"] = OBJECT_POSE_FRAME
         f.attrs["phase_names"] = json.dumps([p.name for p in TABLE_I.phases])
         f.attrs["doc"] = __doc__
@@ -439,11 +474,12 @@ def check(path: str | os.PathLike[str]) -> list[str]:
                 with h5py.File(shard, "r") as g:
                     for fld in ROLL_FIELDS:
                         g[fld.name][...]  # reads every chunk: catches truncation/corruption
-                    status, length, raw = g["status"][:], g["length"][:], g["raw"]
+                    status, length, raw = g["status"][:], g["length"][:], g["raw_counts"]
                     for i in np.flatnonzero(status == 0)[:4]:  # spot check rows
                         row = raw[i, : length[i] + 1]
-                        if np.isnan(row[: length[i]]).any() or (
-                                length[i] < row.shape[0] and not np.isnan(row[length[i]]).all()):
+                        empty = row == COUNT_FILL
+                        if empty[: length[i]].any() or (
+                                length[i] < row.shape[0] and not empty[length[i]].all()):
                             problems.append(f"shard {shard.name}: roll {start + i}: raw trace does "
                                             "not match its length")
                             break
@@ -456,23 +492,34 @@ def check(path: str | os.PathLike[str]) -> list[str]:
 
 def load(path: str | os.PathLike[str], fields: tuple[str, ...] = ("calibrated", "length",
                                                                   "label", "status")) -> dict:
-    """Arrays of a dataset as numpy (rows of missing shards: fill values, status -1), plus label
+    """Arrays of a dataset as numpy (rows of missing shards: fill values, status -1; the
+    :data:`DERIVED` ``raw`` and ``calibrated`` computed from ``raw_counts``), plus label
     names, the config, ``complete`` and ``missing_rolls``. Reads the verified shards directly;
     raises :class:`DatasetError` for a foreign, incomplete or unreadable shard."""
     by_name = {fl.name: fl for fl in ROLL_FIELDS}
-    unknown = [name for name in fields if name not in by_name]
+    unknown = [name for name in fields if name not in by_name and name not in DERIVED]
     if unknown:
-        raise DatasetError(f"unknown fields {unknown}; choose from {', '.join(by_name)}")
+        raise DatasetError(f"unknown fields {unknown}; choose from "
+                           f"{', '.join([*by_name, *DERIVED])}")
+    derived = [name for name in fields if name in DERIVED]
+    stored = [name for name in fields if name in by_name]
+    if derived and "raw_counts" not in stored:
+        stored.append("raw_counts")
     with _open(path) as f:
         sh = _scan(f, path)
         _refuse_bad(path, sh)
         out: dict[str, Any] = {}
-        for name in fields:
+        for name in stored:
             ds = f[_path(by_name[name])]
             out[name] = np.full(ds.shape, by_name[name].fill, dtype=ds.dtype)
         for s, e, shard in sh.good:
-            for name, v in _read_shard(path, shard, list(fields)).items():
+            for name, v in _read_shard(path, shard, stored).items():
                 out[name][s:e] = v
+        if derived:
+            out.update(derive(out, derived, float(f.attrs["quantum_pa"]),
+                              f["calibration/slope"][()], f["calibration/intercept"][()]))
+            if "raw_counts" not in fields:
+                del out["raw_counts"]
         out["label_names"] = [n.decode() if isinstance(n, bytes) else str(n)
                               for n in f["label_names"][:]]
         out["config"] = json.loads(f.attrs["config"])

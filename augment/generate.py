@@ -53,6 +53,7 @@ from augment.dataset import (
     shard_files,
     shard_name,
     shard_span,
+    to_counts,
     verify_shard,
     write_master,
 )
@@ -123,8 +124,7 @@ def simulate_roll(cfg: AugmentConfig, index: int, samples: int, on_tick=None,
     n = min(roll.samples, samples)
     out["status"] = np.int8(STATUS_OK if roll.samples <= samples else STATUS_TRUNCATED)
     out["length"] = np.int32(n)
-    out["raw"][:n] = tr.raw_pa[:n]
-    out["calibrated"][:n] = tr.calibrated_n[:n]
+    out["raw_counts"][:n] = to_counts(tr.raw_pa[:n], array.params.quantum_pa)
     out["phase"][:n] = roll.phase[:n]
     out["theta"][:n] = roll.theta_rad[:n]
     out["palm_width"][:n] = roll.palm_width_m[:n]
@@ -191,7 +191,7 @@ def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
 def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: int,
                 stop: int) -> None:
     """Write a shard computed elsewhere (stacked arrays)."""
-    samples = arrays["raw"].shape[1]
+    samples = arrays["raw_counts"].shape[1]
     _shard_writer(path, digest, start, stop, samples,
                   lambda: ({k: v[j] for k, v in arrays.items()} for j in range(stop - start)))
 
@@ -216,13 +216,18 @@ def stored_roll(path: str | os.PathLike[str], index: int,
     ``label_names``. Raises augment.dataset.DatasetError (one line)."""
     import json
 
-    from augment.dataset import DatasetError, _open, _refuse_bad, _scan
+    from augment.dataset import DERIVED, DatasetError, _open, _refuse_bad, _scan, derive
 
     by_name = {f.name: f for f in ROLL_FIELDS}
-    names = list(by_name) if fields is None else list(fields)
-    unknown = [n for n in names if n not in by_name]
+    names = [*by_name, *DERIVED] if fields is None else list(fields)
+    unknown = [n for n in names if n not in by_name and n not in DERIVED]
     if unknown:
-        raise DatasetError(f"unknown fields {unknown}; choose from {', '.join(by_name)}")
+        raise DatasetError(f"unknown fields {unknown}; choose from "
+                           f"{', '.join([*by_name, *DERIVED])}")
+    derived = [n for n in names if n in DERIVED]
+    stored = [n for n in names if n in by_name]
+    if derived and "raw_counts" not in stored:
+        stored.append("raw_counts")
     with _open(path) as f:
         n = int(f.attrs["n_rolls"])
         if not 0 <= index < n:
@@ -235,10 +240,15 @@ def stored_roll(path: str | os.PathLike[str], index: int,
                                "rerun the same etroll augment command to resume")
         try:
             with h5py.File(shard[1], "r") as g:
-                out = {name: g[name][index - shard[0]] for name in names}
+                out = {name: g[name][index - shard[0]] for name in stored}
         except (OSError, KeyError) as err:
             raise DatasetError(f"{path}: shard {shard[1].name} is unreadable "
                                f"({type(err).__name__}: {err})") from None
+        if derived:
+            out.update(derive(out, derived, float(f.attrs["quantum_pa"]),
+                              f["calibration/slope"][()], f["calibration/intercept"][()]))
+            if "raw_counts" not in names:
+                del out["raw_counts"]
         out.update(config=json.loads(f.attrs["config"]), rate_hz=float(f.attrs["rate_hz"]),
                    used_channels=tuple(int(c) for c in f.attrs["used_channels"]),
                    phase_names=tuple(json.loads(f.attrs["phase_names"])),
@@ -276,7 +286,7 @@ def snapshot_stored_roll(path: str | os.PathLike[str], index: int,
             + ("" if status == "ok" else f", {status}"))
     n = max(int(row["length"]), 1)
     if rec.frames:
-        write_strip(rec.frames, np.nan_to_num(row["calibrated"][:n]), strip, what=what,
+        write_strip(rec.frames, np.nan_to_num(stored["calibrated"][:n]), strip, what=what,
                     force=force, metadata={"etroll:dataset": str(path),
                                            "etroll:index": str(index),
                                            "etroll:matches_stored": str(not differs)})

@@ -20,7 +20,7 @@ from augment.config import ConfigError, Range, build_config, sample_roll
 from augment.dataset import DatasetError, check, info, load, shard_dir
 from augment.generate import GeneratorError, exclusive, generate, simulate_roll
 
-FIELDS = ("raw", "calibrated", "length", "label", "status", "theta", "palm_width",
+FIELDS = ("raw_counts", "length", "label", "status", "theta", "palm_width",
           "object_pos", "params/x0_m", "params/angle0_rad", "params/taxel_gain")
 SMALL = {"per_class": 2, "seed": 11}
 
@@ -54,11 +54,13 @@ def test_default_config_is_the_papers_90_rolls():
 
 def test_dataset_is_self_describing_and_plain_h5py_readable(one_worker):
     with h5py.File(one_worker, "r") as f:
-        raw = f["raw"][:]
+        counts = f["raw_counts"][:]
+        raw = np.where(counts < 0, np.nan, counts * f.attrs["quantum_pa"])  # as docs/dataset.md
         length, label = f["length"][:], f["label"][:]
         names = [n.decode() for n in f["label_names"][:]]
-        assert raw.shape[0] == 6 and raw.shape[2] == 12 and raw.dtype == np.float32
-        assert f["raw"].attrs["unit"] == "Pa" and f["params/x0_m"].attrs["unit"] == "m"
+        assert counts.shape[0] == 6 and counts.shape[2] == 12 and counts.dtype == np.int32
+        assert f["raw_counts"].attrs["unit"] == "quantum" and f.attrs["quantum_pa"] == 0.16
+        assert f["params/x0_m"].attrs["unit"] == "m"
         assert f["calibration/slope"].shape == (12,)
         assert f.attrs["complete"] and "seed" in f.attrs["config"]
     assert names == ["cylinder", "hexagon", "square"]
@@ -66,6 +68,8 @@ def test_dataset_is_self_describing_and_plain_h5py_readable(one_worker):
     assert np.all((1450 <= length) & (length <= 1550))
     for i, n in enumerate(length):
         assert not np.isnan(raw[i, :n]).any() and np.isnan(raw[i, n:]).all()
+    # the barometers' absolute readings, about an atmosphere
+    assert 9.0e4 < np.nanmedian(raw) < 1.1e5
     assert check(one_worker) == []
     assert info(one_worker)["classes"] == {"cylinder": 2, "hexagon": 2, "square": 2}
 
@@ -84,8 +88,28 @@ def test_one_index_alone_reproduces_its_row(one_worker):
     cfg = build_config(**SMALL)
     row = simulate_roll(cfg, 4, samples=h5py.File(one_worker, "r").attrs["samples"])
     with h5py.File(one_worker, "r") as f:
-        np.testing.assert_array_equal(row["raw"], f["raw"][4])
+        np.testing.assert_array_equal(row["raw_counts"], f["raw_counts"][4])
         assert row["label"] == f["label"][4]
+
+
+def test_raw_and_calibrated_read_back_exactly_what_the_sensor_model_computed(one_worker):
+    """The dataset stores the chip's output as integer counts of its quantum and no calibrated
+    traces; reading gives back the sensor model's own float64 raw, bit for bit, and the
+    calibrated traces it computed from them (a second path: the roll sensed again here)."""
+    from augment.config import roll_sensor
+    from twin.roll import run_roll
+    from twin.taxels import sense_roll
+
+    cfg = build_config(**SMALL)
+    d = load(one_worker, fields=("raw", "calibrated", "length"))
+    s = sample_roll(cfg, 4)
+    array, calibration = roll_sensor(cfg, s)
+    tr = sense_roll(run_roll(s.roll_config(cfg)), array, calibration)
+    n = int(d["length"][4])
+    assert d["raw"].dtype == np.float64
+    np.testing.assert_array_equal(d["raw"][4][:n], tr.raw_pa[:n])
+    np.testing.assert_array_equal(d["calibrated"][4][:n], tr.calibrated_n[:n].astype(np.float32))
+    assert np.isnan(d["raw"][4][n:]).all() and np.isnan(d["calibrated"][4][n:]).all()
 
 
 @pytest.mark.parametrize("sig, workers", [(signal.SIGKILL, "1"), (signal.SIGTERM, "2")])
@@ -352,3 +376,22 @@ def test_bad_config_values_are_one_clear_error(body, tmp_path):
     cfg.write_text(body + "\n")
     with pytest.raises(ConfigError):
         build_config(str(cfg))
+
+
+def test_a_dataset_of_an_older_format_is_refused_in_one_line(one_worker, tmp_path, capsys):
+    """Format 2 stored float32 raw and calibrated traces; this etroll reads format 3 only and
+    says to regenerate (the master's version attribute is what it checks)."""
+    import shutil
+
+    from etroll.cli import main
+
+    old = tmp_path / "old.h5"
+    shutil.copy(one_worker, old)
+    shutil.copytree(shard_dir(one_worker), shard_dir(old))
+    with h5py.File(old, "a") as f:
+        f.attrs["version"] = 2
+    with pytest.raises(DatasetError, match="format version 2, this etroll reads version 3"):
+        load(old)
+    assert main(["dataset", "info", str(old)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "regenerate it with etroll augment" in err[0]

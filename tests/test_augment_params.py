@@ -154,7 +154,8 @@ def test_a_hole_offset_moves_the_peak_times(tmp_path):
     for name, r in out.items():
         n = int(r["length"])
         sel = np.flatnonzero(r["phase"][:n] == phase)
-        w = np.clip(r["raw"][:n][sel][:, 2:9] - base.baselines_pa[2:9], 0, None)
+        raw = r["raw_counts"][:n] * base.params.quantum_pa
+        w = np.clip(raw[sel][:, 2:9] - base.baselines_pa[2:9], 0, None)
         t[name] = (w * sel[:, None]).sum(0) / w.sum(0)  # response-weighted time, samples
     shift = t["base"] - t["tip"]
     assert np.all(shift > 10), shift
@@ -193,7 +194,7 @@ def test_a_dataset_reproduces_without_its_params_file(default_and_double, tmp_pa
     cfg_dict["params"] = {**cfg_dict["params"], "file": str(tmp_path / "gone.toml")}
     row = simulate_roll(AugmentConfig.from_dict(cfg_dict), 1, max_samples())
     n = int(d["length"][1])
-    np.testing.assert_array_equal(row["raw"][:n], d["raw"][1][:n])
+    np.testing.assert_array_equal(row["raw_counts"][:n] * 0.16, d["raw"][1][:n])
 
 
 def test_contact_frictions_apply_unless_the_config_sets_them(files, tmp_path):
@@ -230,7 +231,7 @@ def test_etroll_roll_with_params_equals_the_same_index_of_etroll_augment(files, 
     r = read_roll_file(roll_file)
     n = int(d["length"][1])
     assert r["taxels"]["raw"].shape[0] == n
-    np.testing.assert_array_equal(d["raw"][1][:n], r["taxels"]["raw"].astype(np.float32))
+    np.testing.assert_array_equal(d["raw"][1][:n], r["taxels"]["raw"])  # float64, exactly
     assert r["config"]["physics"]["strip_friction"] == 0.8 == d["strip_friction"][1]
     assert r["config"]["physics"]["rubber_friction"] == 1.3 == d["rubber_friction"][1]
     # the frictions changed the roll: not the default dataset's row
@@ -238,7 +239,7 @@ def test_etroll_roll_with_params_equals_the_same_index_of_etroll_augment(files, 
     assert main([*roll, "--seed", str(SEED), "--out", str(plain)]) == 0
     other = read_roll_file(plain)["taxels"]["raw"]
     m = min(other.shape[0], n)
-    assert not np.array_equal(other[:m].astype(np.float32), d["raw"][1][:m])
+    assert not np.array_equal(other[:m], d["raw"][1][:m])
     # the dataset says it was made with calibrated params
     capsys.readouterr()
     assert main(["dataset", "info", str(ds), "--json"]) == 0

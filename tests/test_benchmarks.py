@@ -44,6 +44,8 @@ SMOKE = {
                          "target_missed_deadlines"}),
     "twin_loop.py": (["--quick"], {"figure", "run", "command"}),
     "calibration_payoff.py": (["--quick"], set()),
+    "dataset_bytes.py": (["--per-class", "1", "--workers", "1"],
+                         {"rolls", "kb_per_roll", "kb_per_roll_by_dataset"}),
     "snapshot_overhead.py": (["--repeat", "1"], {"roll_s", "roll_with_frames_s", "ratio",
                                                  "frames", "renderer", "same_arrays"}),
 }

@@ -73,7 +73,7 @@ def test_dataset_layout_follows_the_sensor_not_a_constant():
     from augment.dataset import ROLL_FIELDS, field_shape, taxel_params
 
     p = taxel_params()
-    raw = next(f for f in ROLL_FIELDS if f.name == "raw")
+    raw = next(f for f in ROLL_FIELDS if f.name == "raw_counts")
     assert field_shape(raw, 2, 100) == (2, 100, p.n_taxels)
     assert field_shape(raw, 2, 100, n_taxels=16) == (2, 100, 16)
     from twin.sensor import BarometerParams
