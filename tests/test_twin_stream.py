@@ -24,8 +24,8 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     """The emulator sends only while the twin's reader has its port open (before, pyserial's
     open flushes the input; after, nobody listens): a gate around its writes, opened once the
     port is open and closed when the reader is stopped (after letting it read what was sent).
-    A sample the gate holds back counts as dropped by the emulator, so ``taxel_samples -
-    taxel_dropped`` is what it sent to the twin; the session must hold each of them."""
+    The gate's own record of what it let through is what the emulator sent to the twin; the
+    session must hold each of them."""
     from real.twinmode import run_twin
     from twin.controllers import make_palm_controller
     from twin.procedure import PALM_STUDY
@@ -99,8 +99,11 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     assert error is None
     s = read_session(path)
     stream = s["taxel_stream"]
-    sent = emu.stats.taxel_samples - emu.stats.taxel_dropped
-    assert sent == len(sent_us) > 300  # a palm study: ~10 s of 45 Hz
+    # what the gate let through is what the emulator sent to the twin (the plant's own counter
+    # also counts a sample it may write before the gate is installed, the port not yet open)
+    sent = len(sent_us)
+    assert sent > 300  # a palm study: ~10 s of 45 Hz
+    assert 0 <= emu.stats.taxel_samples - emu.stats.taxel_dropped - sent <= 1
     assert len(stream["device_s"]) == sent  # every sample the emulator sent, none missed
     np.testing.assert_array_equal(np.round(stream["device_s"] * 1e6).astype(int), sent_us)
     assert stream["raw"].shape == (sent, 12) and np.isfinite(stream["raw"]).all()
