@@ -142,6 +142,21 @@ def derive(stored: dict, names, quantum_pa: float, slope, intercept) -> dict:
     return out
 
 
+def split_fields(names) -> tuple[list[str], list[str]]:
+    """(the stored fields to read, the :data:`DERIVED` ones to compute) for requested
+    ``names``; DatasetError for a name that is neither."""
+    known = [f.name for f in ROLL_FIELDS]
+    unknown = [n for n in names if n not in known and n not in DERIVED]
+    if unknown:
+        raise DatasetError(f"unknown fields {unknown}; choose from "
+                           f"{', '.join([*known, *DERIVED])}")
+    derived = [n for n in names if n in DERIVED]
+    stored = [n for n in names if n in known]
+    if derived and "raw_counts" not in stored:
+        stored.append("raw_counts")
+    return stored, derived
+
+
 def to_counts(raw_pa: np.ndarray, quantum_pa: float) -> np.ndarray:
     """The chip's output (Pa, a whole number of quanta) as int32 counts; exact."""
     return np.rint(np.asarray(raw_pa, dtype=np.float64) / quantum_pa).astype(np.int32)
@@ -497,14 +512,7 @@ def load(path: str | os.PathLike[str], fields: tuple[str, ...] = ("calibrated", 
     names, the config, ``complete`` and ``missing_rolls``. Reads the verified shards directly;
     raises :class:`DatasetError` for a foreign, incomplete or unreadable shard."""
     by_name = {fl.name: fl for fl in ROLL_FIELDS}
-    unknown = [name for name in fields if name not in by_name and name not in DERIVED]
-    if unknown:
-        raise DatasetError(f"unknown fields {unknown}; choose from "
-                           f"{', '.join([*by_name, *DERIVED])}")
-    derived = [name for name in fields if name in DERIVED]
-    stored = [name for name in fields if name in by_name]
-    if derived and "raw_counts" not in stored:
-        stored.append("raw_counts")
+    stored, derived = split_fields(fields)
     with _open(path) as f:
         sh = _scan(f, path)
         _refuse_bad(path, sh)

@@ -216,18 +216,18 @@ def stored_roll(path: str | os.PathLike[str], index: int,
     ``label_names``. Raises augment.dataset.DatasetError (one line)."""
     import json
 
-    from augment.dataset import DERIVED, DatasetError, _open, _refuse_bad, _scan, derive
+    from augment.dataset import (
+        DERIVED,
+        DatasetError,
+        _open,
+        _refuse_bad,
+        _scan,
+        derive,
+        split_fields,
+    )
 
-    by_name = {f.name: f for f in ROLL_FIELDS}
-    names = [*by_name, *DERIVED] if fields is None else list(fields)
-    unknown = [n for n in names if n not in by_name and n not in DERIVED]
-    if unknown:
-        raise DatasetError(f"unknown fields {unknown}; choose from "
-                           f"{', '.join([*by_name, *DERIVED])}")
-    derived = [n for n in names if n in DERIVED]
-    stored = [n for n in names if n in by_name]
-    if derived and "raw_counts" not in stored:
-        stored.append("raw_counts")
+    names = [*(f.name for f in ROLL_FIELDS), *DERIVED] if fields is None else list(fields)
+    stored, derived = split_fields(names)
     with _open(path) as f:
         n = int(f.attrs["n_rolls"])
         if not 0 <= index < n:
