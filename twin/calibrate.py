@@ -56,9 +56,9 @@ Contact (:func:`fit_contact`): the sessions' joint states are mirrored again wit
 frictions scaled over a grid, the real traces compared with the fitted sensor's prediction,
 and a quadratic in log(scale) fitted to that profile. The mirror position-drives the pulling
 finger and the palm, so friction shows only through slip, and rolls that do not slip do not
-identify it: the profile is then flat or jumps about at the contact solver's level (measured
-on emulated Table I rolls: a roll's mirrored object moves by < 0.3 mm between friction 0.3 and
-2.5), and the fit says "not identified" and holds the twin's values.
+identify it: the profile is then flat or jumps about at the contact solver's level (as on the
+emulated rolls of tests/test_calibrate.py), and the fit says "not identified" and holds the
+twin's values.
 """
 
 from __future__ import annotations
