@@ -11,10 +11,12 @@ shards in ``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
     /label          (N,)      int16         index into /label_names
     /status         (N,)      int8          0 ok, 1 failed (object lost), 2 truncated, -1 missing
     /phase          (N, S)    int8          Table I step of each sample (attrs phase_names)
-    /theta          (N, S, 2) float32  rad  finger angles [sensing, rubber]
-    /palm_width     (N, S)    float32  m
-    /object_pos     (N, S, 3) float32  m
-    /object_quat    (N, S, 4) float32       x, y, z, w
+    /theta          (N, S, 2) int32    rad  finger angles [sensing, rubber], packed 1e-4
+    /palm_width     (N, S)    int32    m    packed 1e-5
+    /object_pos     (N, S, 3) int32    m    packed 1e-5
+    /object_quat    (N, S, 4) int32         x, y, z, w, packed 1e-4
+                    (packed: value = stored x attrs scale_factor, attrs _FillValue past a
+                    roll's length; read as float32 through this module: :func:`unpack`)
     /params/<name>  (N,) or (N, C)          every sampled parameter (units in attrs)
     /label_names    (K,)      str
     /calibration/{slope,intercept,r_squared}  (C,)  the unit's fit (Pa/N, Pa, 1): the project's
@@ -23,8 +25,8 @@ shards in ``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
            rate_hz, shard_size, n_shards, shards, finished_shards, complete, used_channels,
            phase_names, quantum_pa
 
-Format version 3 (raw as integer counts, calibrated computed on read; versions 1 and 2 are
-refused: regenerate them):
+Format version 4 (raw as integer counts, calibrated computed on read, poses packed to stated
+steps, HDF5 1.10 file format; versions 1 to 3 are refused: regenerate them):
 
 * Shard ``k`` holds rolls ``k * shard_size`` .. ``min((k + 1) * shard_size, N) - 1`` and is
   named ``shard-<start>-<stop>-<digest>.h5`` (start, stop: 9+ digits; digest: the dataset's
@@ -74,7 +76,7 @@ import numpy as np
 
 DATASET_FORMAT = "etroll-dataset"
 SHARD_FORMAT = "etroll-dataset-shard"
-DATASET_VERSION = 3
+DATASET_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -85,9 +87,28 @@ class Field:
     fill: Any
     unit: str
     group: str = ""  # "params" for sampled parameters
+    #: packed fields: stored as int32 multiples of ``scale`` (in ``unit``), attrs
+    #: ``scale_factor`` and ``_FillValue`` (netCDF-CF packing, which xarray and MATLAB's ncread
+    #: decode); read through this module as float32 ``value = stored x scale``, NaN for the fill
+    scale: float | None = None
+
+    @property
+    def packed(self) -> bool:
+        return self.scale is not None
+
+    @property
+    def logical_dtype(self) -> Any:
+        """The dtype a roll holds in memory and :func:`load` returns."""
+        return np.float32 if self.packed else self.dtype
+
+    @property
+    def logical_fill(self) -> Any:
+        return _F32NAN if self.packed else self.fill
 
 
 _F32NAN = np.float32(np.nan)
+#: packed fields' fill (no sample): the most negative int32, never a packed value here
+PACK_FILL = np.int32(np.iinfo(np.int32).min)
 #: ``raw_counts``' fill: no sample (past a roll's length; a count is never negative: the chip's
 #: floor is 30 kPa).
 COUNT_FILL = np.int32(-1)
@@ -99,10 +120,14 @@ ROLL_FIELDS: tuple[Field, ...] = (
     Field("label", (), np.int16, -1, "1"),
     Field("status", (), np.int8, -1, "1"),
     Field("phase", ("S",), np.int8, -1, "1"),
-    Field("theta", ("S", 2), np.float32, _F32NAN, "rad"),
-    Field("palm_width", ("S",), np.float32, _F32NAN, "m"),
-    Field("object_pos", ("S", 3), np.float32, _F32NAN, "m"),
-    Field("object_quat", ("S", 4), np.float32, _F32NAN, "1"),
+    # poses packed to stated steps (docs/dataset.md, "Precision"): finger angles to 1e-4 rad
+    # (15x finer than the XM430's 0.088 deg encoder step, 1.5e-3 rad, datasheet); palm width
+    # and object position to 10 um (50x finer than the 0.5 mm slip band); quaternion
+    # components to 1e-4 (an orientation within ~2e-4 rad, 0.01 deg)
+    Field("theta", ("S", 2), np.int32, PACK_FILL, "rad", scale=1e-4),
+    Field("palm_width", ("S",), np.int32, PACK_FILL, "m", scale=1e-5),
+    Field("object_pos", ("S", 3), np.int32, PACK_FILL, "m", scale=1e-5),
+    Field("object_quat", ("S", 4), np.int32, PACK_FILL, "1", scale=1e-4),
     Field("x0_m", (), np.float64, np.nan, "m", "params"),
     Field("angle0_rad", (), np.float64, np.nan, "rad", "params"),
     Field("object_friction", (), np.float64, np.nan, "1", "params"),
@@ -155,6 +180,34 @@ def split_fields(names) -> tuple[list[str], list[str]]:
     if derived and "raw_counts" not in stored:
         stored.append("raw_counts")
     return stored, derived
+
+
+def pack(fld: Field, values: np.ndarray) -> np.ndarray:
+    """A packed field's in-memory values (NaN: no sample) as the int32 it stores."""
+    v = np.asarray(values, dtype=np.float64)
+    q = np.rint(np.nan_to_num(v / fld.scale, nan=0.0))
+    if np.abs(q).max(initial=0) >= np.iinfo(np.int32).max:
+        raise DatasetError(f"{fld.name}: value {np.nanmax(np.abs(v))} {fld.unit} too large to "
+                           f"pack in steps of {fld.scale}")
+    return np.where(np.isnan(v), PACK_FILL, q).astype(np.int32)
+
+
+def unpack(fld: Field, stored: np.ndarray) -> np.ndarray:
+    """A packed field as read from a file: float32 ``stored x scale``, NaN for the fill."""
+    stored = np.asarray(stored)
+    out = (stored.astype(np.float64) * fld.scale).astype(np.float32)
+    out[stored == PACK_FILL] = np.nan
+    return out
+
+
+def field_attrs(ds: h5py.Dataset, fld: Field) -> None:
+    """A stored dataset's attributes: its unit, and for a packed field the CF packing."""
+    ds.attrs["unit"] = fld.unit
+    if fld.packed:
+        ds.attrs["scale_factor"] = np.float64(fld.scale)
+        ds.attrs["add_offset"] = np.float64(0.0)
+        ds.attrs["_FillValue"] = PACK_FILL
+        ds.attrs["units"] = fld.unit
 
 
 def to_counts(raw_pa: np.ndarray, quantum_pa: float) -> np.ndarray:
@@ -276,7 +329,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
                 layout[s:e] = h5py.VirtualSource(f"{rel}/{shard_name(digest, s, e)}", fld.name,
                                                  shape=(e - s, *shape[1:]))
             ds = f.create_virtual_dataset(_path(fld), layout, fillvalue=fld.fill)
-            ds.attrs["unit"] = fld.unit
+            field_attrs(ds, fld)
         names = [c.name for c in cfg.classes]
         f.create_dataset("label_names", data=np.array(names, dtype=h5py.string_dtype()))
         g = f.create_group("calibration")
@@ -286,7 +339,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
         g["intercept"].attrs["unit"] = "Pa"
         g.attrs["masses_kg"] = np.asarray(cal.masses_kg)
 
-    write_hdf5_atomically(out, fill)
+    write_hdf5_atomically(out, fill, libver=("v110", "latest"))  # VDS need 1.10 anyway
 
 
 # ------------------------------------------------------------------ reading
@@ -518,11 +571,11 @@ def load(path: str | os.PathLike[str], fields: tuple[str, ...] = ("calibrated", 
         _refuse_bad(path, sh)
         out: dict[str, Any] = {}
         for name in stored:
-            ds = f[_path(by_name[name])]
-            out[name] = np.full(ds.shape, by_name[name].fill, dtype=ds.dtype)
+            fld = by_name[name]
+            out[name] = np.full(f[_path(fld)].shape, fld.logical_fill, dtype=fld.logical_dtype)
         for s, e, shard in sh.good:
             for name, v in _read_shard(path, shard, stored).items():
-                out[name][s:e] = v
+                out[name][s:e] = unpack(by_name[name], v) if by_name[name].packed else v
         if derived:
             out.update(derive(out, derived, float(f.attrs["quantum_pa"]),
                               f["calibration/slope"][()], f["calibration/intercept"][()]))

@@ -46,9 +46,11 @@ from augment.dataset import (
     DATASET_VERSION,
     ROLL_FIELDS,
     SHARD_FORMAT,
+    field_attrs,
     field_shape,
     max_samples,
     n_shards,
+    pack,
     shard_dir,
     shard_files,
     shard_name,
@@ -146,8 +148,8 @@ def _builtin() -> set[str]:
 
 def empty_roll(samples: int, n_taxels: int) -> dict[str, np.ndarray]:
     """One roll's arrays filled with their fill values (see augment.dataset.ROLL_FIELDS)."""
-    return {f.name: np.full(field_shape(f, 1, samples, n_taxels)[1:], f.fill, dtype=f.dtype)
-            for f in ROLL_FIELDS}
+    return {f.name: np.full(field_shape(f, 1, samples, n_taxels)[1:], f.logical_fill,
+                            dtype=f.logical_dtype) for f in ROLL_FIELDS}
 
 
 def compute_shard(cfg_dict: dict, start: int, stop: int, samples: int) -> dict[str, np.ndarray]:
@@ -179,13 +181,16 @@ def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
                           shuffle=True)
             dsets[fld.name] = f.create_dataset(fld.name, shape=shape, dtype=fld.dtype,
                                                fillvalue=fld.fill, **kw)
-            dsets[fld.name].attrs["unit"] = fld.unit
+            field_attrs(dsets[fld.name], fld)
+        packed = {fld.name: fld for fld in ROLL_FIELDS if fld.packed}
         for j, row in enumerate(rows()):
             for name, ds in dsets.items():
-                ds[j] = row[name]
+                ds[j] = pack(packed[name], row[name]) if name in packed else row[name]
         f.attrs["complete"] = True
 
-    write_hdf5_atomically(path, fill)
+    # HDF5 1.10's object headers and chunk indexes: a shard's metadata ~16 KB instead of ~42
+    # (benchmarks/dataset_bytes.py); read by HDF5 >= 1.10 (2016), h5py, h5dump, MATLAB R2021a+
+    write_hdf5_atomically(path, fill, libver=("v110", "latest"))
 
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: int,
@@ -224,6 +229,7 @@ def stored_roll(path: str | os.PathLike[str], index: int,
         _scan,
         derive,
         split_fields,
+        unpack,
     )
 
     names = [*(f.name for f in ROLL_FIELDS), *DERIVED] if fields is None else list(fields)
@@ -241,6 +247,9 @@ def stored_roll(path: str | os.PathLike[str], index: int,
         try:
             with h5py.File(shard[1], "r") as g:
                 out = {name: g[name][index - shard[0]] for name in stored}
+            for fld in ROLL_FIELDS:
+                if fld.packed and fld.name in out:
+                    out[fld.name] = unpack(fld, out[fld.name])
         except (OSError, KeyError) as err:
             raise DatasetError(f"{path}: shard {shard[1].name} is unreadable "
                                f"({type(err).__name__}: {err})") from None
@@ -274,9 +283,13 @@ def snapshot_stored_roll(path: str | os.PathLike[str], index: int,
     with rec:
         row = simulate_roll(cfg, index, stored["samples"], on_tick=rec.on_tick,
                             on_finish=rec.on_finish)
+    def as_stored(f, v):  # packed fields compare as the integers the file holds
+        return pack(f, v) if f.packed else np.asarray(v)
+
     differs = [f.name for f in ROLL_FIELDS
-               if not np.array_equal(np.asarray(row[f.name]), np.asarray(stored[f.name]),
-                                     equal_nan=np.asarray(row[f.name]).dtype.kind == "f")]
+               if not np.array_equal(as_stored(f, row[f.name]), as_stored(f, stored[f.name]),
+                                     equal_nan=np.asarray(row[f.name]).dtype.kind == "f"
+                                     and not f.packed)]
     s = sample_roll(cfg, index)
     c = s.roll_config(cfg)
     status = {STATUS_OK: "ok", STATUS_FAILED: "failed (object lost)",

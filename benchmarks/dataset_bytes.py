@@ -19,7 +19,8 @@ import h5py
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--per-class", type=int, default=30)
-    ap.add_argument("--shard-size", type=int, default=256)
+    ap.add_argument("--shard-size", type=int, default=None,
+                    help="rolls per shard (default: the generator's own choice)")
     ap.add_argument("--workers", type=int, default=None)
     args = ap.parse_args(argv)
     from augment.config import build_config

@@ -128,12 +128,13 @@ def write_atomically(path: str | os.PathLike[str], fill: Callable[[str], Any], *
 
 
 def write_hdf5_atomically(path: str | os.PathLike[str], fill: Callable[[Any], None], *,
-                          force: bool = True) -> Path:
-    """:func:`write_atomically` for an HDF5 file: ``fill(h5py.File)``."""
+                          force: bool = True, libver: Any = None) -> Path:
+    """:func:`write_atomically` for an HDF5 file: ``fill(h5py.File)`` (``libver``: h5py's file
+    format bounds, default the most compatible)."""
     import h5py
 
     def _fill(tmp: str) -> None:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", libver=libver) as f:
             fill(f)
 
     return write_atomically(path, _fill, force=force)

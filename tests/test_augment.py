@@ -112,6 +112,49 @@ def test_raw_and_calibrated_read_back_exactly_what_the_sensor_model_computed(one
     assert np.isnan(d["raw"][4][n:]).all() and np.isnan(d["calibrated"][4][n:]).all()
 
 
+def test_poses_read_back_within_their_stated_step(one_worker):
+    """Finger angles, palm width and object pose are stored as int32 multiples of a stated step
+    (CF packing: scale_factor, _FillValue): read back, each is the roll's own value (the roll
+    run again here) to within half a step, NaN past the roll's length; plain h5py sees the
+    integers and the attributes that decode them."""
+    from augment.dataset import ROLL_FIELDS
+    from twin.roll import run_roll
+
+    cfg = build_config(**SMALL)
+    d = load(one_worker, fields=("theta", "palm_width", "object_pos", "object_quat", "length"))
+    roll = run_roll(sample_roll(cfg, 4).roll_config(cfg))
+    n = int(d["length"][4])
+    steps = {f.name: f.scale for f in ROLL_FIELDS if f.packed}
+    assert steps == {"theta": 1e-4, "palm_width": 1e-5, "object_pos": 1e-5, "object_quat": 1e-4}
+    for name, truth in (("theta", roll.theta_rad), ("palm_width", roll.palm_width_m),
+                        ("object_pos", roll.object_pos_m), ("object_quat", roll.object_quat_xyzw)):
+        err = np.abs(d[name][4][:n].astype(np.float64) - truth[:n])
+        f32 = np.abs(truth[:n]) * np.finfo(np.float32).eps  # decoded as float32
+        assert (err <= 0.5 * steps[name] + f32).all(), name
+        assert err.max() > 0, name  # really packed, not stored whole
+        assert np.isnan(d[name][4][n:]).all(), name
+    with h5py.File(one_worker, "r") as f:
+        ds = f["object_pos"]
+        assert ds.dtype == np.int32 and ds.attrs["units"] == "m"
+        decoded = ds[4, :n] * ds.attrs["scale_factor"] + ds.attrs["add_offset"]
+        np.testing.assert_allclose(decoded, roll.object_pos_m[:n], atol=0.5e-5 * 1.001)
+        assert (ds[4, n:] == ds.attrs["_FillValue"]).all()
+
+
+@pytest.mark.skipif(shutil.which("h5dump") is None, reason="needs hdf5-tools (.ci/run installs it)")
+def test_h5dump_reads_the_master_and_its_packing(one_worker):
+    """The HDF5 command-line tools read the master's virtual datasets without our code: the
+    packed object position and the attributes that decode it."""
+    out = subprocess.run(["h5dump", "-d", "/object_pos", "-s", "4,0,0", "-c", "1,1,3",
+                          str(one_worker)], capture_output=True, text=True, check=True,
+                         cwd="/").stdout
+    with h5py.File(one_worker, "r") as f:
+        first = f["object_pos"][4, 0]
+    values = re.search(r"\(4,0,0\): (-?\d+), (-?\d+), (-?\d+)", out)
+    assert values and [int(v) for v in values.groups()] == first.tolist(), out
+    assert 'ATTRIBUTE "scale_factor"' in out and "1e-05" in out, out
+
+
 @pytest.mark.parametrize("sig, workers", [(signal.SIGKILL, "1"), (signal.SIGTERM, "2")])
 def test_resume_after_sigkill_or_sigterm_equals_uninterrupted(one_worker, tmp_path, sig,
                                                               workers):
@@ -379,8 +422,9 @@ def test_bad_config_values_are_one_clear_error(body, tmp_path):
 
 
 def test_a_dataset_of_an_older_format_is_refused_in_one_line(one_worker, tmp_path, capsys):
-    """Format 2 stored float32 raw and calibrated traces; this etroll reads format 3 only and
-    says to regenerate (the master's version attribute is what it checks)."""
+    """Format 3 stored float32 poses (format 2 also float32 raw and calibrated traces); this
+    etroll reads format 4 only and says to regenerate (the master's version attribute is what
+    it checks)."""
     import shutil
 
     from etroll.cli import main
@@ -389,8 +433,8 @@ def test_a_dataset_of_an_older_format_is_refused_in_one_line(one_worker, tmp_pat
     shutil.copy(one_worker, old)
     shutil.copytree(shard_dir(one_worker), shard_dir(old))
     with h5py.File(old, "a") as f:
-        f.attrs["version"] = 2
-    with pytest.raises(DatasetError, match="format version 2, this etroll reads version 3"):
+        f.attrs["version"] = 3
+    with pytest.raises(DatasetError, match="format version 3, this etroll reads version 4"):
         load(old)
     assert main(["dataset", "info", str(old)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
