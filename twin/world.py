@@ -40,6 +40,13 @@ class PhysicsParams:
     # the square slipped 4 mm; at 150 the profile holds (p99 5.7 deg/s cylinder and hexagon,
     # 6.7 square) and slip stays <= 0.5 mm, for about the same cost per roll.
     solver_iterations: int = 150
+    # How far apart a contact point's two surfaces may move before PyBullet drops it from the
+    # contact manifold. PyBullet's default, 0.02 m, keeps a rolled prism's lifted-off corners in
+    # the solver for up to 20 mm of separation, every step; 2 mm is still ~100x a step's motion
+    # (the object moves < 0.02 mm a step at 240 Hz). Measured (benchmarks/world_choices.py
+    # --contact-breaking): ~20 % less CPU a roll over the three objects, slip unchanged or
+    # smaller (square 0.59 -> 0.36 mm), rotations within 2.2 deg.
+    contact_breaking_threshold_m: float = 0.002
     object_friction: float | None = None  # None: the object's PrismSpec.friction
     strip_friction: float | None = None  # None: GripperSpec.strip_friction
     rubber_friction: float | None = None  # None: GripperSpec.rubber_friction
@@ -97,6 +104,7 @@ class SimWorld:
         # setPhysicsEngineParameter survives resetSimulation: set every parameter each time.
         pb.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=p.solver_iterations,
                                      numSubSteps=0, deterministicOverlappingPairs=1,
+                                     contactBreakingThreshold=p.contact_breaking_threshold_m,
                                      physicsClientId=c)
         pb.setGravity(0, 0, -p.gravity_m_s2, physicsClientId=c)
         self.hand = pb.loadURDF(str(urdf.path("etroll.urdf")), useFixedBase=True,
