@@ -68,6 +68,7 @@ def main() -> None:
             line = {"iterations": it, "contact_breaking_m": breaking, "rolls": len(rows),
                     "cpu_s": round(cpu[breaking], 2),
                     "max_slip_mm": max(r["max_slip_mm"] for r in rows),
+                    "target_max_slip_mm": TARGET_MAX_SLIP_MM,
                     "target_met": all(r["target_met"] for r in rows)}
             if 0.02 in cpu and breaking != 0.02:
                 line["cpu_vs_pybullet_default"] = round(cpu[breaking] / cpu[0.02], 3)
