@@ -1,0 +1,20 @@
+"""Datasets of rolls: the generator (:mod:`augment.generate`), the layout and whole-dataset
+reading (:mod:`augment.dataset`), and streaming at scale (:func:`open_dataset`,
+:mod:`augment.reader`). Imported lazily: ``import augment`` loads nothing else."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from augment.reader import Dataset, Selection, open_dataset
+
+__all__ = ["Dataset", "Selection", "open_dataset"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        from augment import reader
+
+        return getattr(reader, name)
+    raise AttributeError(f"module 'augment' has no attribute {name!r}")
