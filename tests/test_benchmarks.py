@@ -45,6 +45,8 @@ SMOKE = {
                          "target_missed_deadlines"}),
     "twin_loop.py": (["--quick"], {"figure", "run", "command"}),
     "calibration_payoff.py": (["--quick"], set()),
+    "augment_startup.py": (["--rolls", "30", "3000", "--window", "10", "--workers", "1"],
+                           {"rolls_requested", "target_met"}),
     "dataset_bytes.py": (["--per-class", "1", "--workers", "1"],
                          {"rolls", "kb_per_roll", "kb_per_roll_by_dataset"}),
     "snapshot_overhead.py": (["--repeat", "1"], {"roll_s", "roll_with_frames_s", "ratio",
