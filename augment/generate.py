@@ -644,17 +644,35 @@ def _ray_session(address: str | None, workers: int) -> Iterator[object]:
 
 
 def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> None:
-    task = ray.remote(num_cpus=1)(compute_shard)
+    """Shards as Ray tasks; each returns its arrays and the driver writes the shard (the
+    cluster needs no shared disk). A task whose worker process or node dies is run again, up to
+    ``retries`` times (a roll follows from (seed, index), so a rerun gives the same arrays; the
+    driver writes a shard once, when its task's result arrives); an error raised by the
+    simulation itself is not retried."""
+    retries = 3
+    task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=False)(compute_shard)
     cfg_dict = ray.put(plan.cfg.to_dict())
     in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", workers or 1)))
     digest = plan.cfg.digest()
+    lost = (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
+            ray.exceptions.LocalRayletDiedError, ray.exceptions.ObjectLostError,
+            ray.exceptions.OutOfMemoryError)
+
+    def result(ref) -> dict:
+        try:
+            return ray.get(ref)
+        except lost as e:
+            line = (str(e).strip().splitlines() or [""])[0]
+            raise GeneratorError(f"a Ray task was lost and not recovered ({type(e).__name__}:"
+                                 f" {line}); the finished shards are kept: rerun the same "
+                                 "command to resume") from None
 
     def write(k: int, arrays: dict) -> None:
         write_shard(plan.path(k), arrays, digest, *plan.span(k))
         on_done(k)
 
     _bounded(plan.todo, in_flight, lambda k: task.remote(cfg_dict, *plan.span(k), plan.samples),
-             ray.get, lambda pending: ray.wait(pending, num_returns=1)[0], write)
+             result, lambda pending: ray.wait(pending, num_returns=1)[0], write)
 
 
 # ------------------------------------------------------------------ the generator
