@@ -263,21 +263,19 @@ class Run:
     stderr: str
     seconds: float
     tasks: dict[int, int]  # worker pid that ran a compute_shard task -> its raylet's pid
-    killed: list[int]
 
 
 def run_generator(c: LoopbackCluster, out: Path, shard_size: int,
-                  kill: Callable[[int, float], bool] | None = None) -> Run:
-    """``etroll augment --backend ray --ray-address`` against the cluster, in a subprocess;
-    every 20 ms the cluster's raylets' children are looked at, and ``kill(pid, running_s)``
-    (if given) decides whether a worker running a task is SIGKILLed."""
+                  on_task: Callable[[int, int, float], None] | None = None) -> Run:
+    """``etroll augment --backend ray --ray-address`` against the cluster, in a subprocess.
+    Every 20 ms the children of the cluster's raylets are looked at; ``on_task(pid, raylet,
+    running_s)`` is called for each worker process running a task."""
     raylets = c.raylets
     cmd = [sys.executable, "-m", "etroll", "augment", *CLI_CONFIG, "--shard-size",
            str(shard_size), "--backend", "ray", "--ray-address", c.address, "--out", str(out),
            "--no-progress"]
     tasks: dict[int, int] = {}
     first_seen: dict[int, float] = {}
-    killed: list[int] = []
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -287,10 +285,8 @@ def run_generator(c: LoopbackCluster, out: Path, shard_size: int,
                 if ppid in raylets and _title(pid).startswith(TASK):
                     tasks.setdefault(pid, ppid)
                     first_seen.setdefault(pid, time.monotonic())
-                    if (kill is not None and pid not in killed
-                            and kill(pid, time.monotonic() - first_seen[pid])):
-                        os.kill(pid, signal.SIGKILL)  # a worker of this cluster's raylet
-                        killed.append(pid)
+                    if on_task is not None:
+                        on_task(pid, ppid, time.monotonic() - first_seen[pid])
             c.note_processes()
             time.sleep(0.02)
         err = proc.communicate(timeout=30)[1]
@@ -298,7 +294,18 @@ def run_generator(c: LoopbackCluster, out: Path, shard_size: int,
         if proc.poll() is None:
             proc.kill()
         proc.wait()
-    return Run(proc.returncode, err, time.monotonic() - t0, tasks, killed)
+    return Run(proc.returncode, err, time.monotonic() - t0, tasks)
+
+
+def killer(when: Callable[[int, float], bool], killed: list[int]):
+    """An ``on_task`` that SIGKILLs a task's worker process (a child of one of this cluster's
+    raylets, by its pid) when ``when(pid, running_s)``, each at most once."""
+    def on_task(pid: int, raylet: int, running_s: float) -> None:
+        if pid not in killed and when(pid, running_s):
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    return on_task
 
 
 # ------------------------------------------------------------------ tests
@@ -329,16 +336,10 @@ def test_generator_on_the_cluster_equals_a_local_run_on_both_nodes(cluster, loca
 
 def test_a_worker_killed_mid_task_is_retried_to_the_same_data(cluster, local, tmp_path):
     out = tmp_path / "killed.h5"
-    chosen: list[int] = []
-
-    def kill_one(pid: int, running_s: float) -> bool:  # the first worker 0.5 s into a task
-        if chosen or running_s < 0.5:
-            return False
-        chosen.append(pid)
-        return True
-
-    run = run_generator(cluster, out, shard_size=2, kill=kill_one)
-    assert run.killed == chosen and len(chosen) == 1
+    killed: list[int] = []  # the first worker 0.5 s into a task
+    run = run_generator(cluster, out, shard_size=2,
+                        on_task=killer(lambda pid, s: not killed and s > 0.5, killed))
+    assert len(killed) == 1
     assert run.returncode == 0, run.stderr
     assert check(out) == []
     assert_bit_for_bit(dataset(out), local)
@@ -348,15 +349,40 @@ def test_a_task_lost_on_every_attempt_stops_in_one_line_and_resumes(cluster, loc
     """One shard, so one task: its four attempts (max_retries=3) are all killed, the driver
     stops with one line and exit 2, and the same command then makes the same data."""
     out = tmp_path / "lost.h5"
-    run = run_generator(cluster, out, shard_size=6, kill=lambda pid, running_s: True)
+    killed: list[int] = []
+    run = run_generator(cluster, out, shard_size=6, on_task=killer(lambda pid, s: True, killed))
     assert run.returncode == 2, run.stderr
-    assert len(run.killed) == 4, run.killed
+    assert len(killed) == 4, killed
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "rerun the same command to resume" in lines[0], run.stderr
     print(f"every attempt killed: exit {run.returncode} in {run.seconds:.1f} s: {lines[0]}")
     again = run_generator(cluster, out, shard_size=6)
     assert again.returncode == 0, again.stderr
     assert_bit_for_bit(dataset(out), local)
+
+
+def test_a_node_lost_mid_run_has_its_tasks_rerun_on_the_other(cluster, local, tmp_path):
+    """The second node is removed (its raylet and workers killed, by the cluster's handle)
+    while it runs a task: its tasks run again on the head node, to the same data."""
+    out = tmp_path / "node.h5"
+    (node,) = cluster.cluster.worker_nodes
+    raylet = node.all_processes["raylet"][0].process.pid
+    lost: list[float] = []
+
+    def on_task(pid: int, ppid: int, running_s: float) -> None:
+        if ppid == raylet and running_s > 0.5 and not lost:
+            cluster.note_processes()
+            cluster.cluster.remove_node(node, allow_graceful=False)
+            lost.append(running_s)
+
+    run = run_generator(cluster, out, shard_size=1, on_task=on_task)
+    assert lost, "no task ran on the second node"
+    assert run.returncode == 0, run.stderr
+    assert check(out) == []
+    assert_bit_for_bit(dataset(out), local)
+    assert len(cluster.cluster.global_state.node_table()) == 2
+    assert [n["Alive"] for n in cluster.cluster.global_state.node_table()].count(True) == 1
+    print(f"a node lost mid-run: 6 rolls in {run.seconds:.1f} s")
 
 
 def test_the_cluster_stops_by_its_handle_and_leaves_no_process(cluster):
