@@ -56,6 +56,12 @@ SMOKE = {
                          {"rolls", "kb_per_roll", "kb_per_roll_by_dataset"}),
     "snapshot_overhead.py": (["--repeat", "1"], {"roll_s", "roll_with_frames_s", "ratio",
                                                  "frames", "renderer", "same_arrays"}),
+    "reader_throughput.py": (["--per-class", "1", "--objects", "cylinder", "hexagon",
+                              "--shard-size", "1", "--workers", "1", "--batch-sizes", "1", "2",
+                              "--repeat", "1"],
+                             {"rolls", "load_rolls_per_s", "reader_rolls_per_s",
+                              "ratio_to_load", "getitem_rolls_per_s", "peak_mb_calibrated",
+                              "target_ratio_to_load"}),
 }
 #: twin_loop.py prints one line per figure, each with its own target
 TWIN_LOOP_FIGURES = {
