@@ -1,4 +1,5 @@
-"""The learning commands: ``etroll classify`` (Table III) and ``etroll predict``."""
+"""The learning commands: ``etroll features`` (Table II features stored beside a dataset),
+``etroll classify`` (Table III), ``etroll predict`` and ``etroll compare``."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from common.cli import (
     output_dir,
     output_path,
     plural,
+    positive_int,
     warn,
     whole_number,
     wrote,
@@ -24,9 +26,59 @@ CLASSIFY_OUTPUTS = ("confusion.png", "peaks.png", "results.json")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    _add_features(sub)
     _add_classify(sub)
     _add_predict(sub)
     _add_compare(sub)
+
+
+def _add_features(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("features", help="compute a dataset's Table II features once and store "
+                       "them beside it",
+                       description="Compute the Table II peak features of every roll of a "
+                       "dataset, exactly as etroll classify computes them for the same options, "
+                       "on all local cores, shard by shard, and store them in DATASET.h5."
+                       "features/ (one file per dataset shard, named by the dataset digest, the "
+                       "roll range and a digest of the options and the feature code). etroll "
+                       "classify then uses them instead of loading the traces. A rerun computes "
+                       "only the missing files (resume after an interruption).")
+    p.add_argument("dataset", metavar="DATASET.h5", help="a complete etroll augment dataset")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="parallel workers (default: all cores)")
+    p.add_argument("--method", choices=["paper", "improved"], default="paper",
+                   help="peak detector")
+    p.add_argument("--single-roll", action="store_true",
+                   help="one rolling motion only (one peak per taxel, 40 features)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_features)
+
+
+def cmd_features(args: argparse.Namespace) -> int:
+    import sys
+
+    from learn.store import FeaturesError, Interrupted, compute_features
+
+    try:
+        summary = compute_features(args.dataset, workers=args.workers, method=args.method,
+                                   window="single" if args.single_roll else "full",
+                                   progress=not args.no_progress)
+    except FeaturesError as e:
+        raise CliError(str(e)) from None
+    except Interrupted as e:  # Ctrl-C or SIGTERM: one line, the finished files kept
+        sys.stderr.write(f"etroll features: {e}\n")
+        return e.exit_code
+    if args.json:
+        print(json.dumps(clean(summary), indent=2))
+        return 0
+    rate = f" ({summary['rolls_per_s']:g} rolls/s)" if summary["rolls_per_s"] else ""
+    print(f"{summary['dataset']}: {plural(summary['rolls'], 'roll')}, "
+          f"{plural(summary['n_features'], 'feature')} ({summary['method']} detector, "
+          f"{summary['window']} window): {summary['computed_rolls']} computed, "
+          f"{summary['reused_rolls']} already stored, in {summary['seconds']:g} s with "
+          f"{plural(summary['workers'], 'worker')}{rate}")
+    wrote(summary["dir"])
+    return 0
 
 
 def _add_classify(sub: argparse._SubParsersAction) -> None:
@@ -51,12 +103,14 @@ def _add_classify(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_classify)
 
 
-def _dataset_status(path: str, used: int, prog: str) -> None:
+def _dataset_status(path: str, used: int, prog: str, status: np.ndarray | None = None) -> None:
     """Warn (stderr) when a dataset's rolls are not all usable: how many are used, and why
-    the others are not."""
-    from augment.dataset import load
+    the others are not (``status``: the rolls' statuses if known, e.g. from stored features;
+    otherwise read from the dataset)."""
+    if status is None:
+        from augment.dataset import load
 
-    status = load(path, fields=("status",))["status"]
+        status = load(path, fields=("status",))["status"]
     if used == status.size:
         return
     why = [f"{int((status == code).sum())} {word}" for code, word in
@@ -65,22 +119,47 @@ def _dataset_status(path: str, used: int, prog: str) -> None:
          f" ({', '.join(why)})")
 
 
+def _stored_features(paths: list[str], method: str, window: str) -> tuple[dict | None, str]:
+    """The features ``etroll features`` stored for this one dataset and these options, if
+    complete (else None and why; a path that is not a dataset is left to the trace loader,
+    which says what is wrong with it)."""
+    if len(paths) != 1:
+        return None, ""
+    from learn.store import FeaturesError, load_stored
+
+    try:
+        return load_stored(paths[0], method, window)
+    except FeaturesError:
+        return None, ""
+
+
 def cmd_classify(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from augment.dataset import DatasetError
     from learn.data import load_any
-    from learn.features import PeakFeatures, detector_stats
+    from learn.features import counts_stats, detector_stats
     from learn.models import PAPER_PCA_COMPONENTS, PAPER_TABLE_III, check_folds, evaluate
+    from learn.store import peak_features_for, stored_traces
 
     # every output is checked before the work, and nothing is created until it is done
     output_dir(args.out, CLASSIFY_OUTPUTS, force=args.force)
     output_path(args.save_model, force=args.force, suffixes=(".skops",))
-    try:
-        data = load_any(args.dataset, "single" if args.single_roll else "full")
-    except (DatasetError, ValueError, OSError) as e:
-        raise CliError(str(e)) from None
-    X, y, names = data["X"], data["y"], data["label_names"]
+    window = "single" if args.single_roll else "full"
+    # stored features (etroll features) when complete for these options: no trace is loaded
+    stored, why_not = _stored_features(args.dataset, args.method, window)
+    X = None
+    if stored is not None:
+        y, names, rate, used = (stored["y"], stored["label_names"], stored["rate_hz"],
+                                stored["used_channels"])
+        source = "dataset"
+    else:
+        try:
+            data = load_any(args.dataset, window)
+        except (DatasetError, ValueError, OSError) as e:
+            raise CliError(str(e)) from None
+        X, y, names = data["X"], data["y"], data["label_names"]
+        rate, used, source = data["rate_hz"], data["used_channels"], data["source"]
     counts = np.bincount(y, minlength=len(names))
     try:
         check_folds(y, args.cv, args.seed)
@@ -88,21 +167,35 @@ def cmd_classify(args: argparse.Namespace) -> int:
         raise CliError(f"--cv {args.cv}: {e} (usable rolls: "
                        f"{', '.join(f'{c} {n}' for n, c in zip(names, counts, strict=True))})"
                        ) from None
-    if data["source"] == "dataset":
-        _dataset_status(args.dataset[0], len(y), "etroll classify")
-    feats = PeakFeatures(fs=data["rate_hz"], channels=data["used_channels"], method=args.method,
-                         n_peaks=1 if args.single_roll else 2)
-    res = evaluate(X, y, cv=args.cv, seed=args.seed, features=feats)
+    if source == "dataset":
+        _dataset_status(args.dataset[0], len(y), "etroll classify",
+                        None if stored is None else stored["status"])
+    feats = peak_features_for(rate, used, args.method, window)
+    if stored is not None:
+        res = evaluate(stored["F"], y, cv=args.cv, seed=args.seed, features=feats,
+                       precomputed=True)
+        detector = counts_stats(stored["peak_counts"])
+    else:
+        res = evaluate(X, y, cv=args.cv, seed=args.seed, features=feats)
+        detector = detector_stats(X, fs=rate, method=args.method, channels=used)
+
+    def traces(rows: list[int]) -> np.ndarray:
+        """The filtered traces of these usable rolls: only they are read, from stored ones."""
+        if X is not None:
+            return X[rows]
+        return stored_traces(args.dataset[0], [int(stored["index"][i]) for i in rows], window)
+
     best = max(res["models"], key=res["models"].get)
     summary = {"models": res["models"],
                "pca_components": res["pca_components"],
                "pca_components_per_fold": res["pca_components_per_fold"],
                "n_features": res["n_features"], "best": best, "rolls": int(len(y)),
-               "classes": names, "method": args.method,
-               "window": "single" if args.single_roll else "full",
-               "detector": detector_stats(X, fs=data["rate_hz"], method=args.method,
-                                          channels=data["used_channels"]),
-               "paper": {"models": PAPER_TABLE_III, "pca_components": PAPER_PCA_COMPONENTS}}
+               "classes": names, "method": args.method, "window": window,
+               "detector": detector,
+               "paper": {"models": PAPER_TABLE_III, "pca_components": PAPER_PCA_COMPONENTS},
+               "features_source": "traces" if stored is None else "stored"}
+    if stored is not None:
+        summary["features_dir"] = stored["dir"]
     written: list[str] = []
     if args.out is not None:
         from common.files import write_text_atomically
@@ -115,17 +208,21 @@ def cmd_classify(args: argparse.Namespace) -> int:
                          f"{best}: {res['models'][best]:.1%} ({args.cv}-fold)",
                          out_dir / "confusion.png", force=args.force)
         firsts = [int(np.flatnonzero(y == k)[0]) for k in present]
-        peaks_figure([X[i] for i in firsts], [names[y[i]] for i in firsts],
+        peaks_figure(list(traces(firsts)), [names[y[i]] for i in firsts],
                      out_dir / "peaks.png", method=args.method, force=args.force,
-                     fs=data["rate_hz"], used=data["used_channels"])
+                     fs=rate, used=used)
         summary["confusion_matrix"] = res["confusion"][best].tolist()
         write_text_atomically(out_dir / "results.json", json.dumps(clean(summary), indent=2),
                               force=args.force)
         written += [str(out_dir / name) for name in CLASSIFY_OUTPUTS]
     if args.save_model:
-        from learn.models import make_pipelines, save_model
+        from learn.models import make_pipelines, save_model, with_features
 
-        model = make_pipelines(args.seed, feats, n_train=len(y))[best].fit(X, y)
+        if X is not None:
+            model = make_pipelines(args.seed, feats, n_train=len(y))[best].fit(X, y)
+        else:  # fitted on the stored rows; the (stateless) feature step in front takes traces
+            head = make_pipelines(args.seed, "passthrough", n_train=len(y))[best]
+            model = with_features(head.fit(stored["F"], y), feats.fit(traces([0])))
         try:
             save_model(model, args.save_model, names, force=args.force)
         except OSError as e:  # checked before the work; only a race gets here
@@ -135,6 +232,12 @@ def cmd_classify(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(clean(summary), indent=2))
         return 0
+    if stored is not None:
+        print(f"features: stored ({Path(stored['dir']).name})")
+    else:
+        # a features directory without these options' complete set says so
+        note = f" ({why_not}: etroll features stores them)" if "holds" in why_not else ""
+        print(f"features: computed from the traces{note}")
     print(f"{plural(len(y), 'roll')}, "
           f"{', '.join(f'{c} {n}' for n, c in zip(names, counts, strict=True))}; "
           f"{plural(res['n_features'], 'feature')}, PCA kept "

@@ -15,13 +15,33 @@ from twin.sensor import moving_average
 #: question): step 3, the 88 deg roll that sweeps the object once across the whole array.
 WINDOWS = ("full", "single")
 SINGLE_ROLL_PHASE = "roll_ccw_88"
+#: The paper's moving-average filter, in samples (Fig. 10).
+FILTER_SAMPLES = 20
 
 
-def _filtered(cal: np.ndarray, n: int, window: int = 20) -> np.ndarray:
+def _filtered(cal: np.ndarray, n: int, window: int = FILTER_SAMPLES) -> np.ndarray:
     out = np.full(cal.shape, np.nan)
     if n > 0:
         out[:n] = moving_average(cal[:n], window)
     return out
+
+
+def filtered_traces(calibrated: np.ndarray, length: np.ndarray, phase: np.ndarray,
+                    phase_names: list[str] | tuple[str, ...], window: str = "full",
+                    rows: np.ndarray | None = None) -> np.ndarray:
+    """The rolls ``rows`` (default all) of a dataset's calibrated traces (n, S, C), each
+    filtered over its own ``length`` samples and NaN past it: (len(rows), S, C) float64.
+    ``window="single"`` keeps only the samples of one rolling motion (NaN elsewhere), found by
+    ``phase`` (n, S) and the dataset's ``phase_names``. The one place a dataset's traces
+    become classifier input (:func:`load_traces`, :mod:`learn.store`)."""
+    if window not in WINDOWS:
+        raise ValueError(f"window must be one of {WINDOWS}")
+    rows = np.arange(len(length)) if rows is None else np.asarray(rows)
+    X = np.stack([_filtered(calibrated[i], int(length[i])) for i in rows])
+    if window == "single":
+        keep = np.asarray(phase)[rows] == list(phase_names).index(SINGLE_ROLL_PHASE)
+        X[~keep] = np.nan
+    return X
 
 
 def load_traces(path: str | os.PathLike[str], window: str = "full") -> dict:
@@ -38,10 +58,7 @@ def load_traces(path: str | os.PathLike[str], window: str = "full") -> dict:
         raise ValueError(f"{path}: no finished rolls to learn from")
     with h5py.File(path, "r") as f:
         phase_names = json.loads(f.attrs["phase_names"])
-    X = np.stack([_filtered(d["calibrated"][i], int(d["length"][i])) for i in ok])
-    if window == "single":
-        keep = d["phase"][ok] == phase_names.index(SINGLE_ROLL_PHASE)
-        X[~keep] = np.nan
+    X = filtered_traces(d["calibrated"], d["length"], d["phase"], phase_names, window, ok)
     return {"X": X, "y": d["label"][ok].astype(int), "label_names": d["label_names"],
             "index": ok, "rate_hz": d["rate_hz"],
             "used_channels": tuple(int(c) for c in d["used_channels"]), "source": "dataset"}

@@ -172,11 +172,24 @@ def peak_features(trace: ArrayLike, fs: float = PAPER_RATE_HZ, n_peaks: int = 2,
     return out
 
 
+def peak_counts(X: ArrayLike, fs: float = PAPER_RATE_HZ, method: str = "paper",
+                channels: tuple[int, ...] = PAPER_CHANNELS) -> np.ndarray:
+    """How many peaks the detector finds in each channel of each trace of X (n, T, C):
+    (n, len(channels)) int."""
+    return np.array([[len(detect_peaks(x[:, c], fs, method)) for c in channels] for x in X],
+                    dtype=int).reshape(len(X), len(channels))
+
+
 def detector_stats(X: ArrayLike, fs: float = PAPER_RATE_HZ, method: str = "paper",
                    channels: tuple[int, ...] = PAPER_CHANNELS) -> dict[str, float]:
     """How a detector sees a set of traces (n, T, C): mean peaks per channel, the fraction of
     channels with more than two peaks (which the 2-peak vector must drop) and with none."""
-    counts = np.array([[len(detect_peaks(x[:, c], fs, method)) for c in channels] for x in X])
+    return counts_stats(peak_counts(X, fs, method, channels))
+
+
+def counts_stats(counts: ArrayLike) -> dict[str, float]:
+    """:func:`detector_stats` from the :func:`peak_counts` of a set of traces."""
+    counts = np.asarray(counts)
     return {"peaks_per_channel": round(float(counts.mean()), 3),
             "channels_over_2_peaks": round(float((counts > 2).mean()), 4),
             "channels_without_peak": round(float((counts == 0).mean()), 4)}

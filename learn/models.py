@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from sklearn.base import clone
@@ -65,15 +65,19 @@ def _models(seed: int, knn_k: int = 10) -> dict[str, object]:
     }
 
 
-def make_pipelines(seed: int = 0, features: PeakFeatures | None = None,
+def make_pipelines(seed: int = 0, features: PeakFeatures | Literal["passthrough"] | None = None,
                    variance: float = 0.95, n_train: int | None = None) -> dict[str, Pipeline]:
     """The Table III models, each features -> scaler -> PCA(95 %) -> model. ``n_train``: the
-    smallest training set they will see (KNN's 10 neighbours are capped to it)."""
+    smallest training set they will see (KNN's 10 neighbours are capped to it).
+    ``features="passthrough"``: the pipelines take feature rows computed beforehand (a
+    features file, :mod:`learn.store`) instead of traces; :func:`with_features` puts the
+    feature step back in front of such a fitted pipeline."""
     knn_k = 10 if n_train is None else max(1, min(10, n_train))
     from sklearn.decomposition import PCA
 
-    feats = features or PeakFeatures()
-    return {name: Pipeline([("features", clone(feats)), ("scale", StandardScaler()),
+    feats = ("passthrough" if isinstance(features, str) and features == "passthrough"
+             else clone(features or PeakFeatures()))
+    return {name: Pipeline([("features", feats), ("scale", StandardScaler()),
                             ("pca", PCA(n_components=variance, svd_solver="full")),
                             ("model", model)])
             for name, model in _models(seed, knn_k).items()}
@@ -104,20 +108,37 @@ def check_folds(y: np.ndarray, cv: int, seed: int = 0) -> int:
     return n_train
 
 
+def with_features(model: Pipeline, features: PeakFeatures) -> Pipeline:
+    """A pipeline fitted on feature rows (``make_pipelines(features="passthrough")``) with the
+    feature step ``features`` (fitted) in front, so that it takes traces. The same model as
+    the whole pipeline fitted on the traces: PeakFeatures is stateless (its ``fit`` only
+    checks the input), so the later steps see the same rows either way."""
+    if model.steps[0][0] != "features":
+        raise ValueError("expected a Table III pipeline (its first step named 'features')")
+    return Pipeline([("features", features), *model.steps[1:]])
+
+
 def evaluate(X: np.ndarray, y: np.ndarray, cv: int = 3, seed: int = 0,
-             features: PeakFeatures | None = None) -> dict[str, Any]:
+             features: PeakFeatures | None = None, precomputed: bool = False) -> dict[str, Any]:
     """Stratified ``cv``-fold cross-validated accuracy of every model (features computed once
     and shared: the feature step is stateless, so this equals running each full pipeline).
+    ``precomputed``: X is already the feature matrix (n, F) that ``features`` makes of the
+    traces (a features file, :mod:`learn.store`); the results are those of the traces.
     Raises ValueError when the folds cannot train every model (see :func:`check_folds`)."""
     y = np.asarray(y)
     if len(X) != y.size:
-        raise ValueError(f"{len(X)} traces but {y.size} labels")
+        raise ValueError(f"{len(X)} {'feature rows' if precomputed else 'traces'} but {y.size} "
+                         "labels")
     n_train = check_folds(y, cv, seed)
-    feats = (features or PeakFeatures()).fit(X)
-    F = feats.transform(X)
+    if precomputed:
+        F = np.asarray(X, dtype=float)
+        if F.ndim != 2:
+            raise ValueError(f"precomputed features must be (n_rolls, n_features), got {F.shape}")
+    else:
+        F = (features or PeakFeatures()).fit(X).transform(X)
     folds = StratifiedKFold(n_splits=cv, shuffle=True, random_state=seed)
     results: dict[str, Any] = {"models": {}, "confusion": {}, "predictions": {}}
-    for name, pipe in make_pipelines(seed, feats, n_train=n_train).items():
+    for name, pipe in make_pipelines(seed, "passthrough", n_train=n_train).items():
         head = Pipeline(pipe.steps[1:])  # scaler, PCA, model on the shared features
         pred = cross_val_predict(head, F, y, cv=folds)
         results["models"][name] = float(accuracy_score(y, pred))

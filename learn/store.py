@@ -1,0 +1,551 @@
+"""Table II features computed once per dataset and stored beside it (``etroll features``).
+
+``rolls.h5`` gets a directory ``rolls.h5.features/`` with one HDF5 file per dataset shard::
+
+    features-<start>-<stop>-<dataset digest>-<options digest>.h5
+
+holding, for rolls ``start``..``stop``-1, the feature rows that ``etroll classify`` would
+compute for the same options (``features``, (n, F) float64, NaN for a roll without a trace),
+the detector's peak counts per channel (``peak_counts``, (n, channels) int16, -1 without a
+trace), ``label``, ``status`` and ``feature_names``. The options digest covers everything the
+rows depend on: the :class:`learn.features.PeakFeatures` parameters (method, peaks per
+channel, channels, sample rate, thresholds), the analysis window, the moving-average length and
+the feature code itself (:func:`code_digest`: the sources that turn stored counts into rows and
+the numpy and scipy versions), so a name can only match rows computed the same way from the
+same dataset. A file is written under a temporary name, fsynced and renamed (whole or absent);
+a rerun computes only the shards whose file is missing or does not verify.
+
+Layout and use: docs/dataset.md, "Features (``etroll features``)".
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import re
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from learn.features import PeakFeatures
+
+FEATURES_FORMAT = "etroll-features-shard"
+FEATURES_VERSION = 1
+#: no peak count: a roll without a trace (failed)
+NO_COUNT = np.int16(-1)
+
+_NAME_RE = re.compile(r"^features-(\d+)-(\d+)-([0-9a-f]+)-([0-9a-f]+)\.h5$")
+
+
+class FeaturesError(ValueError):
+    """A refusal the user must act on (not a dataset, incomplete, an unusable output)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the run; the finished files are kept."""
+
+    def __init__(self, signum: int, stored: int, total: int, where: Path) -> None:
+        super().__init__(signum, stored, total, where)
+        self.signum, self.stored, self.total, self.where = signum, stored, total, where
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+    def __str__(self) -> str:
+        name = "terminated (SIGTERM)" if self.signum == signal.SIGTERM else "interrupted"
+        return (f"{name}: {self.stored} of {self.total} shards' features stored in "
+                f"{self.where}; rerun the same command to resume")
+
+
+# ------------------------------------------------------------------ names and options
+def features_dir(dataset: str | os.PathLike[str]) -> Path:
+    """The directory of a dataset's stored features: ``<dataset>.features`` beside it."""
+    p = Path(dataset)
+    return p.with_name(p.name + ".features")
+
+
+def features_name(dataset_digest: str, start: int, stop: int, options_digest: str) -> str:
+    """The file name of the features of rolls ``start``..``stop``-1."""
+    return f"features-{start:09d}-{stop:09d}-{dataset_digest}-{options_digest}.h5"
+
+
+def peak_features_for(rate_hz: float, used_channels: tuple[int, ...], method: str = "paper",
+                      window: str = "full") -> PeakFeatures:
+    """The feature step ``etroll classify`` uses for a dataset sampled at ``rate_hz`` with
+    ``used_channels``: one peak per channel for the single-roll window, two otherwise."""
+    return PeakFeatures(fs=float(rate_hz), channels=tuple(int(c) for c in used_channels),
+                        method=method, n_peaks=1 if window == "single" else 2)
+
+
+_CODE: dict[str, str] = {}
+
+
+def code_digest() -> str:
+    """The digest of the code that turns a dataset's stored counts into feature rows: the
+    calibration on read (augment.dataset.derive), the filter and window (learn.data), the
+    moving average (twin.sensor), all of learn/features.py, this module's per-roll function,
+    and the numpy and scipy versions (the filter and the peak search are theirs)."""
+    if not _CODE:
+        import inspect
+
+        import scipy
+
+        from augment.dataset import derive
+        from learn import data, features
+        from twin.sensor import moving_average
+
+        h = hashlib.sha256()
+        h.update(Path(features.__file__).read_bytes())
+        for fn in (derive, data._filtered, data.filtered_traces, moving_average, roll_features):
+            h.update(inspect.getsource(fn).encode())
+        h.update(f"numpy {np.__version__} scipy {scipy.__version__}".encode())
+        _CODE["digest"] = h.hexdigest()[:16]
+    return _CODE["digest"]
+
+
+def feature_options(feats: PeakFeatures, window: str) -> dict[str, Any]:
+    """Everything a stored feature row depends on besides the dataset (JSON-ready)."""
+    from learn.data import FILTER_SAMPLES, WINDOWS
+
+    if window not in WINDOWS:
+        raise FeaturesError(f"window must be one of {WINDOWS}, got {window!r}")
+    params = feats.get_params()
+    params["channels"] = [int(c) for c in params["channels"]]
+    return {"peak_features": params, "window": window, "filter_samples": FILTER_SAMPLES,
+            "code": code_digest(), "features_version": FEATURES_VERSION}
+
+
+def options_digest(options: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(options, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------ one roll, one shard
+def roll_features(counts: np.ndarray, length: int, phase: np.ndarray, quantum_pa: float,
+                  slope: np.ndarray, intercept: np.ndarray, phase_names: list[str],
+                  feats: PeakFeatures, window: str) -> tuple[np.ndarray, np.ndarray]:
+    """The feature row (F,) and peak counts (channels,) of one roll from its stored
+    ``raw_counts`` (S, C): calibrated as :func:`augment.dataset.load` does, filtered and
+    windowed by :func:`learn.data.filtered_traces`, then ``feats.transform`` and
+    :func:`learn.features.peak_counts`: the classify pipeline's own steps, so the row is the
+    pipeline's bit for bit."""
+    from augment.dataset import derive
+    from learn.data import filtered_traces
+    from learn.features import peak_counts
+
+    cal = derive({"raw_counts": counts[None]}, ("calibrated",), quantum_pa, slope,
+                 intercept)["calibrated"]
+    X = filtered_traces(cal, np.array([length]), phase[None], phase_names, window)
+    return (feats.transform(X)[0],
+            peak_counts(X, feats.fs, feats.method, tuple(feats.channels))[0])
+
+
+@dataclass(frozen=True)
+class _Task:
+    """One features file to compute: plain data (a worker may be a fresh interpreter)."""
+
+    dataset: str
+    shard: str
+    out: str
+    dataset_digest: str
+    start: int
+    stop: int
+    options: dict
+
+
+def compute_shard_file(task: _Task, report: Callable[[], None] | None = None) -> int:
+    """Compute the features of one dataset shard, roll by roll (memory: one roll's trace), and
+    write its features file atomically. Returns the roll count."""
+    from common import __version__
+    from common.files import write_hdf5_atomically
+    from learn.features import feature_names
+
+    opts = task.options
+    feats = PeakFeatures(**{**opts["peak_features"],
+                            "channels": tuple(opts["peak_features"]["channels"])})
+    with h5py.File(task.dataset, "r") as m:
+        quantum = float(m.attrs["quantum_pa"])
+        slope, intercept = m["calibration/slope"][()], m["calibration/intercept"][()]
+        phase_names = json.loads(m.attrs["phase_names"])
+    names = feature_names(tuple(feats.channels), feats.n_peaks)
+    n = task.stop - task.start
+    F = np.full((n, len(names)), np.nan)
+    counts = np.full((n, len(feats.channels)), NO_COUNT, dtype=np.int16)
+    with h5py.File(task.shard, "r") as g:
+        status, length, label = g["status"][:], g["length"][:], g["label"][:]
+        raw, phase = g["raw_counts"], g["phase"]
+        for j in range(n):
+            if status[j] in (0, 2) and length[j] > 0:  # ok or truncated: it has a trace
+                F[j], counts[j] = roll_features(raw[j], int(length[j]), phase[j], quantum,
+                                                slope, intercept, phase_names, feats,
+                                                opts["window"])
+            if report is not None:
+                report()
+
+    def fill(f: h5py.File) -> None:
+        f.attrs["format"] = FEATURES_FORMAT
+        f.attrs["version"] = FEATURES_VERSION
+        f.attrs["dataset_digest"] = task.dataset_digest
+        f.attrs["options_digest"] = options_digest(opts)
+        f.attrs["options"] = json.dumps(opts, sort_keys=True)
+        f.attrs["start"], f.attrs["stop"] = task.start, task.stop
+        f.attrs["package_version"] = __version__
+        f["features"] = F
+        f["features"].attrs["unit"] = "see feature_names: N, s, s, %"
+        f["peak_counts"] = counts
+        f["label"], f["status"] = label, status
+        f["feature_names"] = np.array(names, dtype=h5py.string_dtype())
+        f.attrs["complete"] = True
+
+    write_hdf5_atomically(task.out, fill, libver=("v110", "latest"))
+    return n
+
+
+def verify_features(path: Path, dataset_digest: str, opts_digest: str, start: int,
+                    stop: int) -> str | None:
+    """Why the file at ``path`` is not the features of rolls ``start``..``stop``-1 of dataset
+    ``dataset_digest`` for the options ``opts_digest`` (None: it is, complete)."""
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != FEATURES_FORMAT:
+                return "is not an E-TRoll features file"
+            if int(f.attrs.get("version", -1)) != FEATURES_VERSION:
+                return f"has features format version {f.attrs.get('version')}"
+            if f.attrs.get("dataset_digest") != dataset_digest:
+                return "belongs to another dataset"
+            if f.attrs.get("options_digest") != opts_digest:
+                return "was computed with other options"
+            if (int(f.attrs.get("start", -1)), int(f.attrs.get("stop", -1))) != (start, stop):
+                return "holds other rolls"
+            if not f.attrs.get("complete"):
+                return "is incomplete"
+            if f["features"].shape[0] != stop - start or f["status"].shape[0] != stop - start:
+                return "has the wrong number of rows"
+    except (OSError, KeyError) as err:
+        return f"is unreadable ({type(err).__name__})"
+    return None
+
+
+# ------------------------------------------------------------------ the dataset side
+@dataclass(frozen=True)
+class _Dataset:
+    path: Path
+    digest: str
+    n: int
+    size: int
+    rate_hz: float
+    used_channels: tuple[int, ...]
+    label_names: list[str]
+
+    def spans(self) -> Iterator[tuple[int, int, int]]:
+        from augment.dataset import n_shards, shard_span
+
+        for k in range(n_shards(self.n, self.size)):
+            yield (k, *shard_span(k, self.n, self.size))
+
+
+def _dataset(path: str | os.PathLike[str]) -> _Dataset:
+    """A dataset's identity from its master file; FeaturesError (one line) if it is not one."""
+    from augment.dataset import DATASET_FORMAT, DATASET_VERSION
+
+    p = Path(path)
+    if not p.exists():
+        raise FeaturesError(f"{p}: no such file")
+    if not p.is_file():
+        raise FeaturesError(f"{p} is not a regular file (a dataset is the master file of "
+                            "etroll augment)")
+    try:
+        with h5py.File(p, "r") as f:
+            kind = f.attrs.get("format")
+            if kind != DATASET_FORMAT:
+                what = "a roll file" if kind == "etroll-roll" else "not an E-TRoll dataset"
+                raise FeaturesError(f"{p}: {what}; features are stored for etroll augment "
+                                    "datasets")
+            if int(f.attrs.get("version", -1)) != DATASET_VERSION:
+                raise FeaturesError(f"{p}: dataset format version {f.attrs.get('version')}, "
+                                    f"this etroll reads version {DATASET_VERSION}; regenerate "
+                                    "it with etroll augment")
+            return _Dataset(p, str(f.attrs["digest"]), int(f.attrs["n_rolls"]),
+                            int(f.attrs["shard_size"]), float(f.attrs["rate_hz"]),
+                            tuple(int(c) for c in f.attrs["used_channels"]),
+                            [x.decode() if isinstance(x, bytes) else str(x)
+                             for x in f["label_names"][:]])
+    except OSError:
+        raise FeaturesError(f"{p}: not an HDF5 file (truncated or foreign)") from None
+
+
+def _options(ds: _Dataset, method: str, window: str) -> tuple[PeakFeatures, dict, str]:
+    from learn.features import METHODS
+
+    if method not in METHODS:
+        raise FeaturesError(f"unknown peak method {method!r}; choose from {', '.join(METHODS)}")
+    feats = peak_features_for(ds.rate_hz, ds.used_channels, method, window)
+    opts = feature_options(feats, window)
+    return feats, opts, options_digest(opts)
+
+
+def _present(ds: _Dataset, where: Path, opts_digest: str) -> dict[int, Path]:
+    """The verified features files of ``ds`` for ``opts_digest`` in ``where``, by shard."""
+    found: dict[int, Path] = {}
+    spans = {start: (k, stop) for k, start, stop in ds.spans()}
+    try:
+        entries = list(os.scandir(where))
+    except (FileNotFoundError, NotADirectoryError):
+        return found
+    for entry in entries:
+        m = _NAME_RE.match(entry.name)
+        if not m or m.group(3) != ds.digest or m.group(4) != opts_digest:
+            continue
+        start, stop = int(m.group(1)), int(m.group(2))
+        if spans.get(start, (None, None))[1] != stop:
+            continue
+        if verify_features(Path(entry.path), ds.digest, opts_digest, start, stop) is None:
+            found[spans[start][0]] = Path(entry.path)
+    return found
+
+
+def _check_dir(where: Path, names: list[str]) -> None:
+    """The features directory may be created or written: not a symlink, a device or a file;
+    its parent (or it) writable. Nothing is created."""
+    from common.files import OutputError, check_output_dir
+
+    if where.is_symlink():
+        raise FeaturesError(f"{where} is a symlink; refusing to write features through it "
+                            "(remove it, or move the dataset)")
+    if where.exists() and not where.is_dir():
+        raise FeaturesError(f"{where} exists and is not a directory (a file, device or fifo); "
+                            "refusing to replace it")
+    try:
+        check_output_dir(where, names)
+    except OutputError as e:
+        raise FeaturesError(str(e)) from None
+
+
+@contextmanager
+def _exclusive(where: Path) -> Iterator[None]:
+    """One ``etroll features`` at a time per directory (flock: released by the kernel when the
+    holder dies, SIGKILL included). The lock file ``.lock`` stays in the directory."""
+    fd = os.open(where / ".lock", os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            other = os.read(fd, 64).decode(errors="replace").strip() or "?"
+            raise FeaturesError(f"another etroll features (pid {other}) is writing {where}; "
+                                "wait for it") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        yield
+    finally:
+        os.close(fd)
+
+
+# ------------------------------------------------------------------ the pool
+def _worker_init(driver_pid: int) -> None:
+    """Pool worker start-up: SIGINT and SIGTERM are the driver's (a worker finishes its file);
+    a worker whose driver died (SIGKILL) exits within a second instead of waiting for ever."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    threading.Thread(target=_watch_driver, args=(driver_pid,), daemon=True,
+                     name="driver-watch").start()
+
+
+def _watch_driver(pid: int) -> None:
+    while True:
+        time.sleep(0.5)
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            os._exit(1)  # a temporary file may stay: the next run removes it
+        except PermissionError:
+            pass
+
+
+class _SigTerm(KeyboardInterrupt):
+    pass
+
+
+def _raise_sigterm(signum, frame) -> None:
+    raise _SigTerm()
+
+
+def _context():
+    import multiprocessing as mp
+
+    # forkserver: workers fork from a clean server that imported this module once, and inherit
+    # no open HDF5 file or thread of the driver; spawn where there is no forkserver
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["learn.store"])
+        return ctx
+    return mp.get_context("spawn")
+
+
+def _run_pool(tasks: list[_Task], workers: int, on_done: Callable[[_Task], None]) -> None:
+    """At most two files per worker in flight (the driver holds nothing but their names)."""
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context(),
+                               initializer=_worker_init, initargs=(os.getpid(),))
+    it = iter(tasks)
+    pending: dict = {}
+    try:
+        while True:
+            while len(pending) < 2 * workers and (task := next(it, None)) is not None:
+                pending[pool.submit(compute_shard_file, task)] = task
+            if not pending:
+                return
+            for fut in wait(list(pending), timeout=0.25, return_when=FIRST_COMPLETED)[0]:
+                task = pending.pop(fut)
+                try:
+                    fut.result()
+                except BrokenProcessPool:
+                    raise FeaturesError("a worker process died; the finished files are kept: "
+                                        "rerun the same command to resume") from None
+                on_done(task)
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)  # running files finish, whole
+        raise
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _bar(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="roll", desc="features", smoothing=0.1,
+                dynamic_ncols=True, disable=not enabled)
+
+
+def compute_features(dataset: str | os.PathLike[str], workers: int | None = None,
+                     method: str = "paper", window: str = "full",
+                     progress: bool = True) -> dict[str, Any]:
+    """Compute (or complete) the stored features of every roll of ``dataset`` for the options
+    ``method`` and ``window``, one file per dataset shard in :func:`features_dir`, on
+    ``workers`` processes (default: all cores). Only the shards without a verified file are
+    computed. Returns a summary. Raises :class:`FeaturesError` (one line, nothing written) and
+    :class:`Interrupted` after SIGINT or SIGTERM (the finished files kept)."""
+    from augment.dataset import DatasetError, info, shard_files
+
+    ds = _dataset(dataset)
+    feats, opts, od = _options(ds, method, window)
+    where = features_dir(ds.path)
+    present = _present(ds, where, od) if where.is_dir() and not where.is_symlink() else {}
+    todo = [(k, s, e) for k, s, e in ds.spans() if k not in present]
+    _check_dir(where, [features_name(ds.digest, s, e, od) for _, s, e in todo])
+    try:
+        summary = info(ds.path)  # every shard verified (digest, range, complete)
+    except DatasetError as e:
+        raise FeaturesError(str(e)) from None
+    if not summary["complete"]:
+        raise FeaturesError(f"{ds.path}: incomplete dataset ({summary.get('missing')}); "
+                            "features are stored for complete datasets only")
+    workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(todo))))
+    with h5py.File(ds.path, "r") as f:  # the shard directory the master names
+        shards = shard_files(ds.path.parent / str(f.attrs["shards"]), ds.digest, ds.n, ds.size)
+    where.mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    with _exclusive(where):
+        for stale in where.glob(".features-*.tmp"):
+            stale.unlink(missing_ok=True)
+        present = _present(ds, where, od)  # another run may have finished some meanwhile
+        tasks = [_Task(str(ds.path), str(shards[k]), str(where / features_name(ds.digest, s, e,
+                                                                                od)),
+                       ds.digest, s, e, opts) for k, s, e in ds.spans() if k not in present]
+        reused = sum(e - s for k, s, e in ds.spans() if k in present)
+        bar = _bar(ds.n, reused, progress and bool(tasks))
+        done: list[_Task] = []
+        main = threading.current_thread() is threading.main_thread()
+        saved = signal.signal(signal.SIGTERM, _raise_sigterm) if main else None
+        try:
+            if workers == 1:
+                for task in tasks:
+                    compute_shard_file(task, report=lambda: bar.update(1))
+                    done.append(task)
+            else:
+                def on_done(task: _Task) -> None:
+                    done.append(task)
+                    bar.update(task.stop - task.start)
+
+                _run_pool(tasks, workers, on_done)
+        except KeyboardInterrupt as e:
+            bar.close()
+            signum = signal.SIGTERM if isinstance(e, _SigTerm) else signal.SIGINT
+            stored = len(_present(ds, where, od))
+            raise Interrupted(signum, stored, len(list(ds.spans())), where) from None
+        except (OSError, KeyError) as e:
+            raise FeaturesError(f"{ds.path}: reading a shard failed ({type(e).__name__}: {e})"
+                                ) from None
+        finally:
+            if main:
+                signal.signal(signal.SIGTERM, saved)
+        bar.close()
+    seconds = time.perf_counter() - t0
+    computed = sum(t.stop - t.start for t in done)
+    return {"dataset": str(ds.path), "dir": str(where), "rolls": ds.n,
+            "shards": len(list(ds.spans())), "computed_shards": len(done),
+            "reused_shards": len(present), "computed_rolls": computed, "reused_rolls": reused,
+            "workers": workers, "seconds": round(seconds, 3),
+            "rolls_per_s": round(computed / seconds, 1) if computed and seconds > 0 else None,
+            "method": method, "window": window, "n_features": len(feats.get_feature_names_out()),
+            "options_digest": od}
+
+
+# ------------------------------------------------------------------ reading
+def load_stored(dataset: str | os.PathLike[str], method: str = "paper",
+                window: str = "full") -> tuple[dict[str, Any] | None, str]:
+    """The stored features of a dataset's good rolls (status 0, as :func:`learn.data.
+    load_traces` keeps them), if every shard's file is there and verifies for these options:
+    ``({"F", "y", "index", "label_names", "peak_counts", "status", "rate_hz", "used_channels",
+    "peak_features", "dir"}, "")``; otherwise ``(None, why)``. Reads only the features files (n x F
+    floats), never a trace. Raises :class:`FeaturesError` if ``dataset`` is not a dataset."""
+    ds = _dataset(dataset)
+    feats, _opts, od = _options(ds, method, window)
+    where = features_dir(ds.path)
+    if not where.is_dir():
+        return None, f"no {where.name}"
+    present = _present(ds, where, od)
+    total = len(list(ds.spans()))
+    if len(present) < total:
+        return None, (f"{where.name} holds none for these options" if not present else
+                      f"{where.name} holds {len(present)} of {total} shards for these options")
+    rows, counts, labels, status = [], [], [], []
+    for k in sorted(present):
+        with h5py.File(present[k], "r") as f:
+            rows.append(f["features"][()])
+            counts.append(f["peak_counts"][()])
+            labels.append(f["label"][()])
+            status.append(f["status"][()])
+    F, C = np.concatenate(rows), np.concatenate(counts)
+    status_all, label_all = np.concatenate(status), np.concatenate(labels)
+    ok = np.flatnonzero(status_all == 0)
+    return {"F": F[ok], "y": label_all[ok].astype(int), "index": ok,
+            "label_names": ds.label_names, "peak_counts": C[ok], "status": status_all,
+            "rate_hz": ds.rate_hz, "used_channels": ds.used_channels, "peak_features": feats,
+            "dir": str(where)}, ""
+
+
+def stored_traces(dataset: str | os.PathLike[str], rolls: list[int],
+                  window: str = "full") -> np.ndarray:
+    """The filtered traces of only the rolls ``rolls`` of a dataset, as :func:`learn.data.
+    load_traces` gives them: (len(rolls), S, C) float64 (read roll by roll from their shards)."""
+    from augment.generate import stored_roll
+    from learn.data import filtered_traces
+
+    out = []
+    for i in rolls:
+        r = stored_roll(dataset, int(i), fields=("calibrated", "length", "phase"))
+        out.append(filtered_traces(r["calibrated"][None], np.array([r["length"]]),
+                                   r["phase"][None], r["phase_names"], window)[0])
+    return np.stack(out)
+
