@@ -202,7 +202,11 @@ def cluster() -> Iterator[LoopbackCluster]:
     temp_dir = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Unix socket paths
     node = {"num_cpus": 1, "node_ip_address": LOOPBACK, "temp_dir": temp_dir}
     t0 = time.perf_counter()
-    c = Cluster(initialize_head=True, head_node_args={**node, "include_dashboard": False})
+    # a lost node is declared dead after ~3 s instead of Ray's ~15 s (the node-loss test)
+    fast = {"health_check_period_ms": 1000, "health_check_timeout_ms": 1000,
+            "health_check_failure_threshold": 3}
+    c = Cluster(initialize_head=True, head_node_args={**node, "include_dashboard": False,
+                                                      "_system_config": fast})
     handle = LoopbackCluster(c, temp_dir, 0.0, before)
     try:
         c.add_node(**node)
