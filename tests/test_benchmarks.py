@@ -62,6 +62,12 @@ SMOKE = {
                              {"rolls", "load_rolls_per_s", "reader_rolls_per_s",
                               "ratio_to_load", "getitem_rolls_per_s", "peak_mb_calibrated",
                               "target_ratio_to_load"}),
+    "features_throughput.py": (["--per-class", "3"],
+                               {"rolls", "features_rolls_per_s_1", "features_rolls_per_s_all",
+                                "features_peak_rss_mb_1", "classify_stored_s",
+                                "classify_traces_s", "classify_stored_peak_rss_mb",
+                                "classify_traces_peak_rss_mb", "same_results",
+                                "target_classify_stored"}),
 }
 #: twin_loop.py prints one line per figure, each with its own target
 TWIN_LOOP_FIGURES = {
