@@ -388,7 +388,8 @@ def _context():
     # no open HDF5 file or thread of the driver; spawn where there is no forkserver
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["learn.store"])
+        ctx.set_forkserver_preload(["learn.store", "learn.data", "augment.dataset",
+                                    "common.files"])
         return ctx
     return mp.get_context("spawn")
 
