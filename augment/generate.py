@@ -658,9 +658,28 @@ def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> N
             ray.exceptions.LocalRayletDiedError, ray.exceptions.ObjectLostError,
             ray.exceptions.OutOfMemoryError)
 
+    # Ray turns an exception raised by a signal handler inside its calls into a plain
+    # KeyboardInterrupt: a SIGTERM must still stop the run as SIGTERM (exit 143, not 130)
+    sigterm: list[int] = []
+    main = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGTERM) if main else None
+
+    def note_sigterm(signum, frame) -> None:
+        sigterm.append(signum)
+        if callable(before):
+            before(signum, frame)
+
+    def call(fn, *args, **kw):
+        try:
+            return fn(*args, **kw)
+        except KeyboardInterrupt:
+            if sigterm:
+                raise _SigTerm() from None
+            raise
+
     def result(ref) -> dict:
         try:
-            return ray.get(ref)
+            return call(ray.get, ref)
         except lost as e:
             line = (str(e).strip().splitlines() or [""])[0]
             raise GeneratorError(f"a Ray task was lost and not recovered ({type(e).__name__}:"
@@ -671,8 +690,15 @@ def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> N
         write_shard(plan.path(k), arrays, digest, *plan.span(k))
         on_done(k)
 
-    _bounded(plan.todo, in_flight, lambda k: task.remote(cfg_dict, *plan.span(k), plan.samples),
-             result, lambda pending: ray.wait(pending, num_returns=1)[0], write)
+    if callable(before):
+        signal.signal(signal.SIGTERM, note_sigterm)
+    try:
+        _bounded(plan.todo, in_flight,
+                 lambda k: task.remote(cfg_dict, *plan.span(k), plan.samples), result,
+                 lambda pending: call(ray.wait, pending, num_returns=1)[0], write)
+    finally:
+        if callable(before):
+            signal.signal(signal.SIGTERM, before)
 
 
 # ------------------------------------------------------------------ the generator

@@ -264,16 +264,19 @@ def local(tmp_path_factory) -> dict:
 @dataclass
 class Run:
     returncode: int
+    stdout: str
     stderr: str
     seconds: float
     tasks: dict[int, int]  # worker pid that ran a compute_shard task -> its raylet's pid
 
 
 def run_generator(c: LoopbackCluster, out: Path, shard_size: int,
-                  on_task: Callable[[int, int, float], None] | None = None) -> Run:
+                  on_task: Callable[[int, int, float], None] | None = None,
+                  sigterm_after: int | None = None) -> Run:
     """``etroll augment --backend ray --ray-address`` against the cluster, in a subprocess.
     Every 20 ms the children of the cluster's raylets are looked at; ``on_task(pid, raylet,
-    running_s)`` is called for each worker process running a task."""
+    running_s)`` is called for each worker process running a task. With ``sigterm_after``,
+    the driver gets SIGTERM once that many shards are finished."""
     raylets = c.raylets
     cmd = [sys.executable, "-m", "etroll", "augment", *CLI_CONFIG, "--shard-size",
            str(shard_size), "--backend", "ray", "--ray-address", c.address, "--out", str(out),
@@ -281,10 +284,13 @@ def run_generator(c: LoopbackCluster, out: Path, shard_size: int,
     tasks: dict[int, int] = {}
     first_seen: dict[int, float] = {}
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         while proc.poll() is None:
             assert time.monotonic() - t0 < RUN_TIMEOUT_S, "the generator did not finish"
+            if sigterm_after and len(list(shard_dir(out).glob("shard-*.h5"))) >= sigterm_after:
+                proc.send_signal(signal.SIGTERM)
+                sigterm_after = None
             for pid, (ppid, _) in _processes().items():
                 if ppid in raylets and _title(pid).startswith(TASK):
                     tasks.setdefault(pid, ppid)
@@ -293,12 +299,12 @@ def run_generator(c: LoopbackCluster, out: Path, shard_size: int,
                         on_task(pid, ppid, time.monotonic() - first_seen[pid])
             c.note_processes()
             time.sleep(0.02)
-        err = proc.communicate(timeout=30)[1]
+        std, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait()
-    return Run(proc.returncode, err, time.monotonic() - t0, tasks)
+    return Run(proc.returncode, std, err, time.monotonic() - t0, tasks)
 
 
 def killer(when: Callable[[int, float], bool], killed: list[int]):
@@ -362,6 +368,20 @@ def test_a_task_lost_on_every_attempt_stops_in_one_line_and_resumes(cluster, loc
     print(f"every attempt killed: exit {run.returncode} in {run.seconds:.1f} s: {lines[0]}")
     again = run_generator(cluster, out, shard_size=6)
     assert again.returncode == 0, again.stderr
+    assert_bit_for_bit(dataset(out), local)
+
+
+def test_sigterm_to_the_driver_stops_it_in_one_line_and_it_resumes(cluster, local, tmp_path):
+    out = tmp_path / "term.h5"
+    run = run_generator(cluster, out, shard_size=1, sigterm_after=2)
+    assert run.returncode == 143, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "terminated (SIGTERM)" in lines[0], run.stderr
+    kept = len(list(shard_dir(out).glob("shard-*.h5")))
+    assert 2 <= kept < 6 and not list(shard_dir(out).glob(".*"))
+    again = run_generator(cluster, out, shard_size=1)
+    assert again.returncode == 0, again.stderr
+    assert f"{6 - kept} generated, {kept} already there" in again.stdout, again.stdout
     assert_bit_for_bit(dataset(out), local)
 
 
