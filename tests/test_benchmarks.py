@@ -50,6 +50,7 @@ SMOKE = {
                          "target_missed_deadlines"}),
     "twin_loop.py": (["--quick"], {"figure", "run", "command"}),
     "calibration_payoff.py": (["--quick"], set()),
+    "physics_bands.py": (["--per-class", "3", "--cv-seeds", "1"], set()),
     "augment_startup.py": (["--rolls", "30", "3000", "--window", "10", "--workers", "1"],
                            {"rolls_requested", "target_met"}),
     "dataset_bytes.py": (["--per-class", "1", "--workers", "1"],
