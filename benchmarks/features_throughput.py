@@ -3,6 +3,7 @@
 results), each command in a fresh process.
 
     python benchmarks/features_throughput.py [--per-class 100] [--dataset D.h5] [--workers N]
+                                             [--replicate K]
 
 A dataset of 3 x per-class Table I rolls is generated first (or --dataset is copied: its
 master and shards). Peak memory is the largest resident set of any process of the command
@@ -51,6 +52,36 @@ def copy_dataset(src: Path, dst: Path) -> Path:
     return dst / src.name
 
 
+def replicate(src: Path, times: int, dst: Path) -> Path:
+    """A dataset of ``times`` x the rolls of ``src``: its shards copied under a master of the
+    same config with ``times`` x per_class (the copies' identity attributes rewritten). The
+    same traces again: for throughput and memory only (cross-validation then sees
+    duplicates)."""
+    from augment.config import AugmentConfig
+    from augment.dataset import shard_dir, shard_files, shard_name, shard_span, write_master
+
+    with h5py.File(src, "r") as f:
+        cfg0 = json.loads(f.attrs["config"])
+        n0, size, digest0 = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"]), \
+            str(f.attrs["digest"])
+        samples, shards0 = int(f.attrs["samples"]), src.parent / str(f.attrs["shards"])
+    if n0 % size:
+        raise SystemExit(f"--replicate needs whole shards ({n0} rolls, shards of {size})")
+    cfg = AugmentConfig.from_dict({**cfg0, "per_class": cfg0["per_class"] * times})
+    files = shard_files(shards0, digest0, n0, size)
+    out = dst / "replicated.h5"
+    shard_dir(out).mkdir()
+    n, k0 = cfg.n_rolls, n0 // size
+    for k in range(n // size):
+        s, e = shard_span(k, n, size)
+        copy = shard_dir(out) / shard_name(cfg.digest(), s, e)
+        shutil.copy(files[k % k0], copy)
+        with h5py.File(copy, "r+") as g:
+            g.attrs["digest"], g.attrs["start"], g.attrs["stop"] = cfg.digest(), s, e
+    write_master(out, cfg, size, samples, True, list(range(n // size)))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawTextHelpFormatter)
@@ -60,6 +91,9 @@ def main() -> None:
                     help="'all workers' (default: all cores)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--cv", type=int, default=3)
+    ap.add_argument("--replicate", type=int, default=1, metavar="K",
+                    help="measure on K copies of the dataset's rolls (throughput and memory at "
+                    "K x the size without simulating them)")
     ap.add_argument("--blas-threads", type=int, default=1,
                     help="OPENBLAS_NUM_THREADS / OMP_NUM_THREADS for the classify runs (0: the "
                     "library's default; on a loaded 2-core machine its threads made PCA's SVD "
@@ -80,6 +114,8 @@ def main() -> None:
                             str(args.per_class), "--seed", str(args.seed), "--out", str(ds),
                             "--workers", str(args.workers), "--no-progress"],
                            check=True, capture_output=True)
+        if args.replicate > 1:
+            ds = replicate(ds, args.replicate, d)
         where = ds.with_name(ds.name + ".features")
         for label, workers in (("1", 1), ("all", args.workers)):
             shutil.rmtree(where, ignore_errors=True)
@@ -106,7 +142,7 @@ def main() -> None:
         "classify_stored_peak_rss_mb": round(rss_s, 1),
         "classify_traces_peak_rss_mb": round(rss_t, 1),
         "classify_traces_extra_kb_per_roll": round((rss_t - rss_s) * 1024.0 / out["rolls"], 1),
-        "blas_threads": args.blas_threads or "default",
+        "blas_threads": args.blas_threads or "default", "replicated": args.replicate,
         "sources": list(sources), "same_results": stored == traces,
         "best": stored["best"], "best_accuracy": stored["models"][stored["best"]],
         "target_classify_stored": TARGET})
