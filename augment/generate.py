@@ -152,9 +152,30 @@ def empty_roll(samples: int, n_taxels: int) -> dict[str, np.ndarray]:
                             dtype=f.logical_dtype) for f in ROLL_FIELDS}
 
 
-def compute_shard(cfg_dict: dict, start: int, stop: int, samples: int) -> dict[str, np.ndarray]:
+#: The packages a roll's arrays follow from: a cluster node must run the driver's code of these.
+SIM_PACKAGES = ("augment", "common", "twin", "urdf")
+
+
+class CodeMismatchError(RuntimeError):
+    """A worker runs other etroll code than the driver (its rolls would differ silently)."""
+
+
+def compute_shard(cfg_dict: dict, start: int, stop: int, samples: int,
+                  code: str | None = None) -> dict[str, np.ndarray]:
     """Rolls ``start``..``stop``-1 stacked, returned to the driver (the Ray backend, whose
-    workers may not share the driver's disk). Arguments are plain data."""
+    workers may not share the driver's disk). Arguments are plain data. ``code``: the driver's
+    :func:`common.code.code_digest` of :data:`SIM_PACKAGES`; a worker whose own differs refuses
+    (:class:`CodeMismatchError`) instead of computing other rolls under the dataset's digest."""
+    if code is not None:
+        from common.code import code_digest
+
+        mine = code_digest(SIM_PACKAGES)
+        if mine != code:
+            import socket
+
+            raise CodeMismatchError(
+                f"node {socket.gethostname()} runs other etroll code (digest {mine}, the "
+                f"driver's {code}): install the driver's commit on every node")
     cfg = AugmentConfig.from_dict(cfg_dict)
     rolls = [simulate_roll(cfg, i, samples) for i in range(start, stop)]
     return {k: np.stack([r[k] for r in rolls]) for k in rolls[0]}
@@ -654,6 +675,9 @@ def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> N
     cfg_dict = ray.put(plan.cfg.to_dict())
     in_flight = 2 * max(1, int(ray.cluster_resources().get("CPU", workers or 1)))
     digest = plan.cfg.digest()
+    from common.code import code_digest
+
+    code = code_digest(SIM_PACKAGES)
     lost = (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError,
             ray.exceptions.LocalRayletDiedError, ray.exceptions.ObjectLostError,
             ray.exceptions.OutOfMemoryError)
@@ -680,6 +704,8 @@ def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> N
     def result(ref) -> dict:
         try:
             return call(ray.get, ref)
+        except CodeMismatchError as e:  # Ray's task error subclasses the task's own
+            raise GeneratorError(str(getattr(e, "cause", e))) from None
         except lost as e:
             line = (str(e).strip().splitlines() or [""])[0]
             raise GeneratorError(f"a Ray task was lost and not recovered ({type(e).__name__}:"
@@ -694,7 +720,7 @@ def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> N
         signal.signal(signal.SIGTERM, note_sigterm)
     try:
         _bounded(plan.todo, in_flight,
-                 lambda k: task.remote(cfg_dict, *plan.span(k), plan.samples), result,
+                 lambda k: task.remote(cfg_dict, *plan.span(k), plan.samples, code), result,
                  lambda pending: call(ray.wait, pending, num_returns=1)[0], write)
     finally:
         if callable(before):

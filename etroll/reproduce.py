@@ -127,34 +127,17 @@ class Part:
         return _digest(self.settings, (self.run, *self.helpers), self.packages)
 
 
-_SOURCES: dict[str, str] = {}
-
-
-def _package_digest(pkg: str) -> str:
-    """The digest of a project package's sources (its .py and .urdf files)."""
-    if pkg not in _SOURCES:
-        import importlib
-
-        root = Path(importlib.import_module(pkg).__file__).parent
-        h = hashlib.sha256()
-        for path in sorted(root.rglob("*")):
-            if path.suffix in (".py", ".urdf") and "__pycache__" not in path.parts:
-                h.update(path.relative_to(root).as_posix().encode() + b"\0")
-                h.update(path.read_bytes() + b"\0")
-        _SOURCES[pkg] = h.hexdigest()
-    return _SOURCES[pkg]
-
-
 def _digest(obj: Any, code: tuple[Callable, ...] = (), packages: tuple[str, ...] = ()) -> str:
     """The digest of a part's settings, the package version, the part's own code and the
     sources of the packages it runs: a part computed by other code is redone, not reused."""
     import inspect
 
     from common import __version__
+    from common.code import package_digest
 
     text = json.dumps({"settings": obj, "version": __version__,
                        "code": [inspect.getsource(f) for f in code],
-                       "packages": {p: _package_digest(p) for p in packages}}, sort_keys=True)
+                       "packages": {p: package_digest(p) for p in packages}}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -84,6 +84,22 @@ def test_same_arrays_whatever_the_worker_count(one_worker, tmp_path, capsys):
     assert "roll/s" in bar and "<" in bar
 
 
+def test_a_worker_with_other_code_refuses_its_shard():
+    """A cluster task carries the driver's code digest; a worker whose own sources differ
+    refuses (its rolls would differ under the same dataset digest), in one line."""
+    from augment.generate import SIM_PACKAGES, CodeMismatchError, compute_shard
+    from common.code import code_digest
+
+    cfg = build_config(**SMALL).to_dict()
+    mine = code_digest(SIM_PACKAGES)
+    assert len(mine) == 16 and code_digest(SIM_PACKAGES) == mine
+    with pytest.raises(CodeMismatchError, match=r"runs other etroll code \(digest "
+                       f"{mine}, the driver's 0123456789abcdef\\): install"):
+        compute_shard(cfg, 0, 1, 10, code="0123456789abcdef")
+    arrays = compute_shard(cfg, 0, 1, 2000, code=mine)
+    assert arrays["raw_counts"].shape[0] == 1
+
+
 def test_one_index_alone_reproduces_its_row(one_worker):
     cfg = build_config(**SMALL)
     row = simulate_roll(cfg, 4, samples=h5py.File(one_worker, "r").attrs["samples"])
