@@ -179,11 +179,20 @@ def cmd_classify(args: argparse.Namespace) -> int:
         res = evaluate(X, y, cv=args.cv, seed=args.seed, features=feats)
         detector = detector_stats(X, fs=rate, method=args.method, channels=used)
 
-    def traces(rows: list[int]) -> np.ndarray:
-        """The filtered traces of these usable rolls: only they are read, from stored ones."""
-        if X is not None:
-            return X[rows]
-        return stored_traces(args.dataset[0], [int(stored["index"][i]) for i in rows], window)
+    # the traces the outputs need, read before anything is written: the peaks figure's roll
+    # of each class, and one roll to fit the saved model's (stateless) feature step on
+    present = [k for k in range(len(names)) if counts[k] > 0]
+    firsts = [int(np.flatnonzero(y == k)[0]) for k in present]
+    rows = (firsts if args.out is not None else []) + ([0] if args.save_model else [])
+    if X is not None:
+        needed = X[rows]
+    else:  # only these rolls are read, from their shards
+        try:
+            needed = stored_traces(args.dataset[0], [int(stored["index"][i]) for i in rows],
+                                   window) if rows else None
+        except DatasetError as e:
+            raise CliError(f"{e} (the stored features need the dataset's shards for --out and "
+                           "--save-model)") from None
 
     best = max(res["models"], key=res["models"].get)
     summary = {"models": res["models"],
@@ -203,12 +212,10 @@ def cmd_classify(args: argparse.Namespace) -> int:
 
         out_dir = Path(args.out)
         out_dir.mkdir(parents=True, exist_ok=True)
-        present = [k for k in range(len(names)) if counts[k] > 0]
         confusion_figure(res["confusion"][best], [names[k] for k in present],
                          f"{best}: {res['models'][best]:.1%} ({args.cv}-fold)",
                          out_dir / "confusion.png", force=args.force)
-        firsts = [int(np.flatnonzero(y == k)[0]) for k in present]
-        peaks_figure(list(traces(firsts)), [names[y[i]] for i in firsts],
+        peaks_figure(list(needed[: len(firsts)]), [names[y[i]] for i in firsts],
                      out_dir / "peaks.png", method=args.method, force=args.force,
                      fs=rate, used=used)
         summary["confusion_matrix"] = res["confusion"][best].tolist()
@@ -222,7 +229,7 @@ def cmd_classify(args: argparse.Namespace) -> int:
             model = make_pipelines(args.seed, feats, n_train=len(y))[best].fit(X, y)
         else:  # fitted on the stored rows; the (stateless) feature step in front takes traces
             head = make_pipelines(args.seed, "passthrough", n_train=len(y))[best]
-            model = with_features(head.fit(stored["F"], y), feats.fit(traces([0])))
+            model = with_features(head.fit(stored["F"], y), feats.fit(needed[-1:]))
         try:
             save_model(model, args.save_model, names, force=args.force)
         except OSError as e:  # checked before the work; only a race gets here

@@ -484,9 +484,9 @@ def compute_features(dataset: str | os.PathLike[str], workers: int | None = None
             signum = signal.SIGTERM if isinstance(e, _SigTerm) else signal.SIGINT
             stored = len(_present(ds, where, od))
             raise Interrupted(signum, stored, len(list(ds.spans())), where) from None
-        except (OSError, KeyError) as e:
-            raise FeaturesError(f"{ds.path}: reading a shard failed ({type(e).__name__}: {e})"
-                                ) from None
+        except (OSError, KeyError) as e:  # a shard unreadable, the disk full, ...
+            raise FeaturesError(f"{ds.path}: {type(e).__name__}: {e}; the finished files are "
+                                "kept: rerun the same command to resume") from None
         finally:
             if main:
                 signal.signal(signal.SIGTERM, saved)

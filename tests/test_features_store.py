@@ -178,6 +178,22 @@ def test_a_failed_roll_is_stored_without_features_and_left_out_like_the_traces(
                                   "11 of 12 rolls (1 failed)")
 
 
+def test_stored_features_outlive_the_shards_but_figures_and_models_need_them(dataset,
+                                                                            tmp_path):
+    ds = copy_dataset(dataset, tmp_path / "a")
+    assert run_cli("features", str(ds), "--no-progress").returncode == 0
+    shutil.rmtree(ds.with_name(ds.name + ".shards"))
+    res = run_cli("classify", str(ds), "--json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["features_source"] == "stored"
+    for flag, value in (("--out", "res"), ("--save-model", "m.skops")):
+        res = run_cli("classify", str(ds), flag, str(tmp_path / value))
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(lines) == 1, res.stderr
+        assert "need the dataset's shards" in lines[0] and "Traceback" not in res.stderr
+        assert not (tmp_path / value).exists()
+
+
 #: etroll features, pausing SLOW_S after each file it stores (one worker: in this process)
 SLOW = """
 import os, sys, time
