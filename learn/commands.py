@@ -84,8 +84,9 @@ def cmd_features(args: argparse.Namespace) -> int:
 def _add_classify(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("classify", help="Table III: cross-validate the six classifiers",
                        description="Extract the Table II peak features from a dataset's rolls "
-                       "and cross-validate the six Table III models (features -> PCA 95 % -> "
-                       "model), beside the paper's accuracies.")
+                       "(or read those etroll features stored for the same options: the same "
+                       "rows, no trace loaded) and cross-validate the six Table III models "
+                       "(features -> PCA 95 % -> model), beside the paper's accuracies.")
     p.add_argument("dataset", nargs="+", metavar="DATA",
                    help="an etroll augment dataset, or roll files (etroll roll --out, etroll hw "
                    "run), each labelled by its object")
