@@ -22,7 +22,6 @@ a local Ray instance are kept on the loopback interface.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import math
 import os
 import queue
@@ -40,6 +39,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+import common.jobs
 from augment.config import SAMPLED, AugmentConfig, roll_sensor, sample_roll
 from augment.dataset import (
     DATASET_FORMAT,
@@ -71,25 +71,20 @@ class GeneratorError(RuntimeError):
     """A refusal the user must act on (another generator, another dataset at that path)."""
 
 
-class Interrupted(KeyboardInterrupt):
+class Interrupted(common.jobs.Interrupted):
     """The run was stopped by SIGINT (Ctrl-C) or SIGTERM; the finished shards are kept."""
 
     def __init__(self, signum: int, kept: int, total: int, out: Path) -> None:
         super().__init__(signum, kept, total, out)
-        self.signum, self.kept, self.total, self.out = signum, kept, total, out
-
-    @property
-    def exit_code(self) -> int:
-        return 128 + self.signum
+        self.kept, self.total, self.out = kept, total, out
 
     def __str__(self) -> str:
-        name = "terminated (SIGTERM)" if self.signum == signal.SIGTERM else "interrupted"
-        return (f"{name}: {self.kept} of {self.total} rolls kept in finished shards of "
-                f"{self.out}; rerun the same command to resume")
+        return (f"{self.what_stopped}: {self.kept} of {self.total} rolls kept in finished "
+                f"shards of {self.out}; rerun the same command to resume")
 
 
-class _SigTerm(KeyboardInterrupt):
-    """Raised in the driver by its SIGTERM handler."""
+_SigTerm = common.jobs.SigTerm
+_raise_sigterm = common.jobs.raise_sigterm
 
 
 class ShardAborted(Exception):
@@ -353,19 +348,7 @@ def _worker_init(progress_queue, driver_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _worker_sigterm)
     _WORKER["queue"] = progress_queue
-    threading.Thread(target=_watch_driver, args=(driver_pid,), daemon=True,
-                     name="driver-watch").start()
-
-
-def _watch_driver(pid: int) -> None:
-    while True:
-        time.sleep(0.5)
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            os._exit(1)  # a temporary shard file may stay: the next run removes it
-        except PermissionError:
-            pass
+    common.jobs.watch_driver(driver_pid)
 
 
 def _worker_sigterm(signum, frame) -> None:
@@ -404,28 +387,13 @@ def shard_is_complete(path: Path, digest: str, start: int, stop: int) -> bool:
 
 
 # ------------------------------------------------------------------ locking
-@contextmanager
-def exclusive(out: Path) -> Iterator[None]:
-    """Refuse a second generator on the same output. flock is released by the kernel when the
-    holder dies, SIGKILL included, so a killed run never blocks its own resume. The lock file
-    gets the umask's permissions, like every other file the generator writes."""
-    lock_path = out.with_name(out.name + ".lock")
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            other = os.read(fd, 64).decode(errors="replace").strip() or "?"
-            raise GeneratorError(f"another generator (pid {other}) is writing {out}; "
-                                 "wait for it or choose another --out") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, str(os.getpid()).encode())
-        try:
-            yield
-        finally:
-            lock_path.unlink(missing_ok=True)  # still held: no one else can be inside
-    finally:
-        os.close(fd)
+def exclusive(out: Path) -> contextlib.AbstractContextManager[None]:
+    """Refuse a second generator on the same output (:func:`common.jobs.exclusive_lock` on
+    ``<out>.lock``, removed when the run ends)."""
+    return common.jobs.exclusive_lock(
+        out.with_name(out.name + ".lock"),
+        lambda pid: GeneratorError(f"another generator (pid {pid}) is writing {out}; wait for "
+                                   "it or choose another --out"), remove=True)
 
 
 # ------------------------------------------------------------------ backends
@@ -789,10 +757,6 @@ def generate(cfg: AugmentConfig, out: str | Path, workers: int | None = None,
             signal.signal(s, h)
 
 
-def _raise_sigterm(signum, frame) -> None:
-    raise _SigTerm()
-
-
 def _generate_locked(cfg, out, workers, backend, ray, progress, shard_size, samples, digest,
                      n) -> dict:
     existing = _existing_digest(out)
@@ -843,7 +807,7 @@ def _generate_locked(cfg, out, workers, backend, ray, progress, shard_size, samp
                 finished.add(k)
         master.write(complete=False)
         if isinstance(e, KeyboardInterrupt):
-            signum = signal.SIGTERM if isinstance(e, _SigTerm) else signal.SIGINT
+            signum = Interrupted.signal_of(e)
             kept = sum(b - a for a, b in (shard_span(k, n, size) for k in finished))
             raise Interrupted(signum, kept, n, out) from None
         raise

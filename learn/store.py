@@ -20,7 +20,6 @@ Layout and use: docs/dataset.md, "Features (``etroll features``)".
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
@@ -31,7 +30,6 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +37,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+import common.jobs
 from learn.features import PeakFeatures
 
 FEATURES_FORMAT = "etroll-features-shard"
@@ -53,21 +52,16 @@ class FeaturesError(ValueError):
     """A refusal the user must act on (not a dataset, incomplete, an unusable output)."""
 
 
-class Interrupted(KeyboardInterrupt):
+class Interrupted(common.jobs.Interrupted):
     """SIGINT or SIGTERM stopped the run; the finished files are kept."""
 
     def __init__(self, signum: int, stored: int, total: int, where: Path) -> None:
         super().__init__(signum, stored, total, where)
-        self.signum, self.stored, self.total, self.where = signum, stored, total, where
-
-    @property
-    def exit_code(self) -> int:
-        return 128 + self.signum
+        self.stored, self.total, self.where = stored, total, where
 
     def __str__(self) -> str:
-        name = "terminated (SIGTERM)" if self.signum == signal.SIGTERM else "interrupted"
-        return (f"{name}: {self.stored} of {self.total} shards' features stored in "
-                f"{self.where}; rerun the same command to resume")
+        return (f"{self.what_stopped}: {self.stored} of {self.total} shards' features stored "
+                f"in {self.where}; rerun the same command to resume")
 
 
 # ------------------------------------------------------------------ names and options
@@ -333,23 +327,12 @@ def _check_dir(where: Path, names: list[str]) -> None:
         raise FeaturesError(str(e)) from None
 
 
-@contextmanager
-def _exclusive(where: Path) -> Iterator[None]:
-    """One ``etroll features`` at a time per directory (flock: released by the kernel when the
-    holder dies, SIGKILL included). The lock file ``.lock`` stays in the directory."""
-    fd = os.open(where / ".lock", os.O_RDWR | os.O_CREAT, 0o666)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            other = os.read(fd, 64).decode(errors="replace").strip() or "?"
-            raise FeaturesError(f"another etroll features (pid {other}) is writing {where}; "
-                                "wait for it") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, str(os.getpid()).encode())
-        yield
-    finally:
-        os.close(fd)
+def _exclusive(where: Path):
+    """One ``etroll features`` at a time per directory (:func:`common.jobs.exclusive_lock`; the
+    lock file ``.lock`` stays in the directory)."""
+    return common.jobs.exclusive_lock(
+        where / ".lock", lambda pid: FeaturesError(
+            f"another etroll features (pid {pid}) is writing {where}; wait for it"))
 
 
 # ------------------------------------------------------------------ the pool
@@ -358,27 +341,7 @@ def _worker_init(driver_pid: int) -> None:
     a worker whose driver died (SIGKILL) exits within a second instead of waiting for ever."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    threading.Thread(target=_watch_driver, args=(driver_pid,), daemon=True,
-                     name="driver-watch").start()
-
-
-def _watch_driver(pid: int) -> None:
-    while True:
-        time.sleep(0.5)
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            os._exit(1)  # a temporary file may stay: the next run removes it
-        except PermissionError:
-            pass
-
-
-class _SigTerm(KeyboardInterrupt):
-    pass
-
-
-def _raise_sigterm(signum, frame) -> None:
-    raise _SigTerm()
+    common.jobs.watch_driver(driver_pid)
 
 
 def _context():
@@ -467,7 +430,7 @@ def compute_features(dataset: str | os.PathLike[str], workers: int | None = None
         bar = _bar(ds.n, reused, progress and bool(tasks))
         done: list[_Task] = []
         main = threading.current_thread() is threading.main_thread()
-        saved = signal.signal(signal.SIGTERM, _raise_sigterm) if main else None
+        saved = signal.signal(signal.SIGTERM, common.jobs.raise_sigterm) if main else None
         try:
             if workers == 1:
                 for task in tasks:
@@ -481,7 +444,7 @@ def compute_features(dataset: str | os.PathLike[str], workers: int | None = None
                 _run_pool(tasks, workers, on_done)
         except KeyboardInterrupt as e:
             bar.close()
-            signum = signal.SIGTERM if isinstance(e, _SigTerm) else signal.SIGINT
+            signum = Interrupted.signal_of(e)
             stored = len(_present(ds, where, od))
             raise Interrupted(signum, stored, len(list(ds.spans())), where) from None
         except (OSError, KeyError) as e:  # a shard unreadable, the disk full, ...
