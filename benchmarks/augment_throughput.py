@@ -3,7 +3,10 @@ with 1 and 2 local workers, and the scaling efficiency between them, in one run.
 
     python benchmarks/augment_throughput.py [--per-class 24] [--workers 1 2]
 
-Targets (issue 4): >= 5,000 Table I rolls per hour on 2 cores; scaling 1 -> 2 workers >= 90 %.
+Targets: >= 10,000 Table I rolls per hour on 2 cores (issue "datasets at scale"; issue 4 asked
+5,000); scaling 1 -> 2 workers >= 90 %. A short run pays the pool's start-up (two worker
+processes importing numpy, scipy and pybullet, ~2 s) on few rolls: use ``--per-class 100`` or
+more for the rate a large dataset sees.
 The machine's own ceiling is measured too: the same rolls in two independent plain processes at
 once against one alone (no pool, no files), so the generator's scaling can be read against it.
 """
@@ -22,9 +25,9 @@ from augment.config import build_config
 from augment.dataset import max_samples
 from augment.generate import generate, simulate_roll
 
-#: Targets (issue 4): Table I rolls per hour on this 2-core machine, and the scaling efficiency
-#: rolls/hour(2 workers) / (2 x rolls/hour(1 worker)), dimensionless.
-TARGET_ROLLS_PER_HOUR = 5000
+#: Targets: Table I rolls per hour on this 2-core machine (issue "datasets at scale"), and the
+#: scaling efficiency rolls/hour(2 workers) / (2 x rolls/hour(1 worker)), dimensionless.
+TARGET_ROLLS_PER_HOUR = 10000
 TARGET_SCALING = 0.90
 
 _PLAIN = """
@@ -54,7 +57,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--per-class", type=int, default=24)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--shard-size", type=int, default=2)
+    ap.add_argument("--shard-size", type=int, default=None,
+                    help="rolls per shard (default: the generator's own choice for the count)")
     args = ap.parse_args()
     cfg = build_config(per_class=args.per_class, seed=123)
     samples = max_samples()
