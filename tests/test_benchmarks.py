@@ -50,6 +50,8 @@ SMOKE = {
                          "target_missed_deadlines"}),
     "twin_loop.py": (["--quick"], {"figure", "run", "command"}),
     "calibration_payoff.py": (["--quick"], set()),
+    "compression_filters.py": (["--per-class", "1"], {"array", "kb_per_roll",
+                                                       "generator_vs_smallest"}),
     "physics_bands.py": (["--per-class", "3", "--cv-seeds", "1"], set()),
     "augment_startup.py": (["--rolls", "30", "3000", "--window", "10", "--workers", "1"],
                            {"rolls_requested", "target_met"}),
