@@ -166,8 +166,6 @@ def compute_shard(cfg_dict: dict, start: int, stop: int, samples: int,
 
         mine = code_digest(SIM_PACKAGES)
         if mine != code:
-            import socket
-
             raise CodeMismatchError(
                 f"node {socket.gethostname()} runs other etroll code (digest {mine}, the "
                 f"driver's {code}): install the driver's commit on every node")
