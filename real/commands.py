@@ -237,7 +237,12 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
                        "the project's simulation behind them as the plant, in real time. The "
                        "first two lines printed are the servo port and the taxel port. Runs "
                        "until Ctrl-C or SIGTERM.")
+    from urdf.spec import ALL_OBJECTS
+
     p.add_argument("--plant", default=None, help="plant file (TOML, see real/plant.py)")
+    p.add_argument("--object", choices=list(ALL_OBJECTS), default=None,
+                   help="the object in the emulated hand (default: the plant file's, or the "
+                   "cylinder); a twin must be told the same one (etroll twin --object)")
     p.add_argument("--faults", default=None,
                    help="faults to inject, e.g. 'drop=0.01,crc=0.005,hw_error=3:5@8,"
                    "taxel_garbage=0.02,vanish@20' (docs/dynamixel.md)")
@@ -255,6 +260,10 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         parse_faults(args.faults)
     except (PlantError, ValueError) as e:
         raise CliError(str(e)) from None
+    if args.object is not None:
+        import dataclasses
+
+        params = dataclasses.replace(params, object=args.object)
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and
                                             args.duration_s > 0):
         raise CliError("--duration-s must be > 0")
@@ -324,6 +333,10 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    help="parameters fitted by etroll calibrate (TOML): the fitted strip for the "
                    "prediction and, when the file has them, the [contact] frictions for the "
                    "mirror's physics")
+    p.add_argument("--no-observer", action="store_true",
+                   help="let the twin's object move by the twin's physics alone (default: the "
+                   "observer pulls it towards where the joints and the taxels say the real "
+                   "object is; docs/twin.md)")
     p.add_argument("--out", required=True, help="session file to write (HDF5)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true")
@@ -405,19 +418,29 @@ def _twin_replay(args: argparse.Namespace) -> int:
             obj = record["config"]["object_name"]
             sensor = StreamingSensor(obj, *args.sensor_unit, None, with_drift=False,
                                      rate_hz=float(record["rate_hz"]))
-        session = replay(record, sensor=sensor, params=args.physics)
+        session = replay(record, sensor=sensor, params=args.physics,
+                         observe=not args.no_observer)
     except (ValueError, KeyError, OSError) as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CliError(f"{args.replay}: not a recorded run or session ({first})") from None
+    from twin.observer import session_problems
+
+    problems = session_problems(session["t"], session["real_raw"],
+                                session["inputs"].strip_force_n, session["calibration"],
+                                session["used_channels"], session["observer"])
+    ended = "diverged: " + "; ".join(problems) if problems else "complete"
     save_session(args.out, session, {"replay": str(args.replay), **_params_config(args)},
-                 force=args.force)
+                 force=args.force, ended=ended)
     took = _time.perf_counter() - t0
     span = float(session["t"][-1] - session["t"][0]) if len(session["t"]) > 1 else 0.0
     summary = {"replayed": str(args.replay), "ticks": len(session["t"]), "duration_s": span,
                "seconds": round(took, 2),
                "times_real_time": round(span / took, 1) if took > 0 else None,
-               "x0_mm": session["x0_m"] * 1e3}
+               "x0_mm": session["x0_m"] * 1e3, "observer": not args.no_observer,
+               "ended": ended}
     print_summary(summary, args.json)
+    for line in problems:
+        print(f"etroll twin: warning: {line}", file=sys.stderr)
     if not args.json:
         wrote(args.out)
     return 0
@@ -477,7 +500,8 @@ def _twin_live(args: argparse.Namespace) -> int:
                                procedure=procedure, palm=make_palm_controller("dynamic"),
                                duration_s=args.duration_s, taxel_baud=args.taxel_baud,
                                on_tick=on_tick, sensor_unit=args.sensor_unit,
-                               rate_hz=args.rate_hz, physics=args.physics)
+                               rate_hz=args.rate_hz, physics=args.physics,
+                               observe=not args.no_observer)
     finally:
         if bar is not None:
             bar.close()

@@ -465,5 +465,75 @@ class EmulatedETroll:
         self.stats.taxel_samples += 1
 
 
+def lockstep_run(params: PlantParams, procedure=None, *, seed: int = 0, index: int = 0,
+                 x0_m: float | None = None, angle0_rad: float | None = None) -> dict:
+    """One run of the emulated robot stepped in lockstep with its host: the plant's physics
+    (its own friction) runs the procedure through the same controllers, and each 45 Hz sample
+    is what ``etroll hw run`` would record (the joints at the XM430's resolution: 4096 steps a
+    turn, 2.69 mA of current; the palm through its pinion), with the plant's own strip sensing
+    it (its gains, hole offset, noise). Deterministic, and free of the real-time emulator's
+    timing, so a test or a benchmark can replay it in the twin and score the twin's object
+    against ``truth`` (the plant's own object at every sample).
+
+    The placement: ``x0_m`` and ``angle0_rad`` (default: the paper's rule, drawn from ``seed``
+    and ``index`` as a roll's, within 10 mm of the midpoint at a random angle).
+
+    Returns a record in the shape of :func:`twin.io.read_roll_file` (for
+    :func:`twin.mirror.replay`) with ``truth`` = {"t", "object_pos" (T, 3), "object_quat"
+    (T, 4)} added."""
+    import json
+
+    from twin.procedure import TABLE_I
+    from twin.roll import RollConfig, initial_pose, run_roll
+    from twin.taxels import across_extent, roll_line_loads, sense
+    from twin.world import PhysicsParams
+
+    procedure = procedure or TABLE_I
+    p = params
+    if x0_m is None or angle0_rad is None:
+        d_x0, d_angle = initial_pose(p.object, seed, index)
+        x0_m = d_x0 if x0_m is None else x0_m
+        angle0_rad = d_angle if angle0_rad is None else angle0_rad
+    cfg = RollConfig(object_name=p.object, x0_m=float(x0_m), angle0_rad=float(angle0_rad),
+                     seed=seed, index=index,
+                     physics=PhysicsParams(physics_hz=p.physics_hz,
+                                           object_friction=p.object_friction,
+                                           strip_friction=p.strip_friction,
+                                           rubber_friction=p.rubber_friction))
+    roll = run_roll(cfg, procedure)
+    array, calibration = p.strip()
+    # the plant's strip, as its taxel stream senses (drift and noise from the plant's seed)
+    grid, q = roll_line_loads(roll, array.params)
+    ext = np.array([across_extent(float(y), cfg.prism.height_m, array.params.strip_width_m)
+                    for y in roll.object_pos_m[:, 1]])
+    raw = sense(q, grid, ext, array, calibration, np.random.default_rng([p.seed, 3, seed, index]),
+                roll.rate_hz).raw_pa
+    pos_step = ct.BY_NAME["present_position"].scale  # rad a step
+    cur = ct.BY_NAME["present_current"]
+
+    def encoder(rad: np.ndarray) -> np.ndarray:
+        return np.round(rad / pos_step) * pos_step
+
+    def current(torque: np.ndarray) -> np.ndarray:
+        amps = np.vectorize(ct.torque_to_current_a)(torque)
+        steps = np.clip(np.round(amps / cur.scale), *cur.raw_range)
+        return np.vectorize(ct.current_to_torque_nm)(steps * cur.scale)
+
+    hw = HardwareConfig()
+    pinion = np.array([hw.pinion_from_width(float(w)) for w in roll.palm_width_m])
+    width = np.array([hw.width_from_pinion(float(q)) for q in encoder(pinion)])
+    return {
+        "config": {"object_name": p.object, "x0_m": float(x0_m),
+                   "angle0_rad": float(angle0_rad), "seed": seed, "index": index},
+        "phase_names": json.dumps(list(roll.phase_names)), "phase": roll.phase,
+        "t": roll.t_s, "theta": HALF_PI + encoder(roll.theta_rad - HALF_PI),
+        "theta_dot": roll.theta_dot_rad_s, "torque": current(roll.torque_nm),
+        "palm_width": width, "palm_width_rate": roll.palm_width_rate_m_s,
+        "taxels": {"raw": raw}, "rate_hz": roll.rate_hz,
+        "truth": {"t": roll.t_s, "object_pos": roll.object_pos_m,
+                  "object_quat": roll.object_quat_xyzw},
+    }
+
+
 def plant_fields() -> list[str]:
     return [f.name for f in fields(PlantParams)]

@@ -76,14 +76,17 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
              Callable, *, mode: str = "active", procedure=None, palm=None,
              duration_s: float | None = None, taxel_baud: int = 115200,
              on_tick: Callable[[int, dict], None] | None = None, sensor_unit=None,
-             physics=None,
-             rate_hz: float | None = None) -> tuple[object, BaseException | None]:
+             physics=None, rate_hz: float | None = None,
+             observe: bool = True) -> tuple[object, BaseException | None]:
     """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
     :class:`twin.session.SessionWriter`. ``rate_hz``: the loop's rate, Hz (active: the
     procedure is run at it; passive: the polling rate; default: the procedure's, or the taxel
     rate passively, both 45 Hz). ``sensor_unit``: (BarometerArray, Calibration) of the strip
     to predict with (default the project's unit); ``physics``: the mirror's
-    :class:`twin.world.PhysicsParams` (e.g. a params file's calibrated friction). Returns (the
+    :class:`twin.world.PhysicsParams` (e.g. a params file's calibrated friction); ``observe``:
+    the observer pulls the twin's object towards the real one (twin.observer). A session
+    whose twin object left the strip, or started far from the midpoint, ends
+    ``diverged: ...`` (twin.observer.session_problems), not ``complete``. Returns (the
     closed session's path, the exception that
     stopped the run or None); the torque is off (active) or untouched (passive) by then."""
     from real.tactile import TaxelStreamError, TaxelStreamLost, TaxelStreamReader
@@ -113,6 +116,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
     error: BaseException | None = None
     ended = "complete"
     stats = {"ticks": 0}
+    health: dict[str, list] = {"t": [], "real": [], "force": [], "correction": []}
     stream: list = []  # taxel samples drained and not yet handed to the writer
     newest = [None]  # the newest sample received so far
 
@@ -142,19 +146,25 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
         def tick(k: int, state: GripperState, phase: int, pull: Finger) -> None:
             nonlocal mirror, writer
             t = time.perf_counter()
-            take()
+            fresh = bool(take())
             sample = newest[0]
             real = np.asarray(sample.pressures_pa) if sample is not None else \
                 np.full(array.params.n_taxels, np.nan)
             if mirror is None:  # the first tick: the same start as a replay of this session
-                x0 = estimate_initial_x0(real, array, baselines_known=sensor_unit is not None)
+                x0 = 0.0 if observe else estimate_initial_x0(
+                    real, array, baselines_known=sensor_unit is not None)
                 mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor, params=physics,
-                                events=gripper.drive_events if mode == "active" else None)
+                                events=gripper.drive_events if mode == "active" else None,
+                                observe=observe)
                 writer = writer_factory(x0)
             hand_over()
-            predicted = mirror.step(state, pull, real)
+            predicted = mirror.step(state, pull, real, fresh=fresh or k == 0)
+            row = mirror.correction.as_row()
             writer.add(state, phase, real, predicted, mirror.last_inputs,
-                       time.perf_counter() - t)
+                       time.perf_counter() - t, correction=row)
+            for key, v in (("t", state.time_s), ("real", real),
+                           ("force", mirror.last_inputs[4]), ("correction", row)):
+                health[key].append(v)
             stats["ticks"] = k + 1
             if on_tick is not None:
                 on_tick(k, {"real": real, "predicted": predicted, "phase": phase})
@@ -188,10 +198,22 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
         except TaxelStreamError:
             pass
         hand_over()
+        info = {"enabled": observe}
         if mirror is not None:
+            if mirror.observer is not None:
+                info["reacquired"] = mirror.observer.reacquired
             mirror.close()
+        if ended == "complete" and health["t"]:
+            from twin.observer import session_problems
+
+            problems = session_problems(np.asarray(health["t"]), np.asarray(health["real"]),
+                                        np.asarray(health["force"]), sensor.calibration,
+                                        array.params.used_channels,
+                                        np.asarray(health["correction"]) if observe else None)
+            if problems:
+                ended = "diverged: " + "; ".join(problems)
         events = gripper.drive_events if mode == "active" else None
-        path = writer.close(ended, reader.stats(), drive_events=events) \
+        path = writer.close(ended, reader.stats(), drive_events=events, observer=info) \
             if writer is not None else None
     return path, error
 

@@ -65,6 +65,8 @@ SMOKE = {
                              {"rolls", "load_rolls_per_s", "reader_rolls_per_s",
                               "ratio_to_load", "getitem_rolls_per_s", "peak_mb_calibrated",
                               "target_ratio_to_load"}),
+    "twin_accuracy.py": (["--sessions", "1", "--objects", "cylinder", "--plants", "default"],
+                         {"figure"}),
     "features_throughput.py": (["--per-class", "3"],
                                {"rolls", "features_rolls_per_s_1", "features_rolls_per_s_all",
                                 "features_peak_rss_mb_1", "classify_stored_s",

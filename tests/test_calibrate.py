@@ -336,7 +336,11 @@ def test_end_to_end_against_the_emulated_plant(tmp_path):
         assert error is None, error
         run = tmp_path / f"run{seed}.h5"
         save_hardware_record(rec, run, {"seed": seed})
-        return str(save_session(tmp_path / f"session{seed}.h5", replay(read_roll_file(run)),
+        # mirrored without the observer: it would move the twin's object to make the twin's
+        # default strip fit the real readings, and so hide part of what calibration fits
+        # (docs/twin.md); the placement here is known (x0 = 0), as a calibration run's is
+        return str(save_session(tmp_path / f"session{seed}.h5",
+                                replay(read_roll_file(run), observe=False),
                                 {"replay": str(run)}))
 
     fit_on, holdout = session(11), session(12)

@@ -235,3 +235,15 @@ def test_plant_file_sets_parameters_that_differ_from_the_twin(tmp_path):
         res = run("emulate", "--plant", str(plant), "--duration-s", "1")
         assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert math.isfinite(params.noise_pa)
+
+
+def test_emulate_object_sets_the_plants_object(tmp_path):
+    """``etroll emulate --object NAME`` puts NAME in the emulated hand, over the plant file's;
+    an unknown name is one line and exit 2."""
+    plant = tmp_path / "p.toml"
+    plant.write_text("[plant]\nobject = 'cylinder'\n")
+    res = run("emulate", "--plant", str(plant), "--object", "square", "--duration-s", "0.5")
+    assert res.returncode == 0, res.stderr
+    assert "plant: square" in res.stderr
+    res = run("emulate", "--object", "sphere", "--duration-s", "0.5")
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr

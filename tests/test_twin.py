@@ -129,12 +129,13 @@ SWAP_RUN = Path(__file__).resolve().parent / "data" / "swap_run.h5"
 
 def _worst_in_plane_mm(record: dict, device_s, t_truth, p_truth) -> float:
     """The largest distance in the hand's plane (x, z) between the replayed mirror's object
-    and the plant's own, at each tick's taxel sample (the plant's clock), mm."""
+    and the plant's own, at each tick's taxel sample (the plant's clock), mm. The observer is
+    off: these tests measure what the drive log does for the twin's own physics."""
     from twin.mirror import replay
 
     ok = np.isfinite(device_s)
     at = np.clip(np.searchsorted(t_truth, device_s[ok] - 1e-7), 0, len(t_truth) - 1)
-    pos = replay(record)["object_pos"][ok]
+    pos = replay(record, observe=False)["object_pos"][ok]
     return float(np.abs(pos - p_truth[at])[:, [0, 2]].max() * 1e3)
 
 
@@ -215,7 +216,15 @@ def test_twin_params_set_the_strip_and_the_mirrors_friction(tmp_path):
     s = read_session(out)
     physics = s["config"]["physics"]
     assert physics["strip_friction"] == 0.8 and physics["rubber_friction"] == 1.0
-    mirrored = replay(record, params=PhysicsParams(strip_friction=0.8, rubber_friction=1.0))
+    # the same mirror: the file's frictions, and the fitted strip (whose predictions the
+    # observer compares with the real readings)
+    from twin.calibrate import apply_params_to_unit
+    from twin.taxels import StreamingSensor
+
+    sensor = StreamingSensor("cylinder", *apply_params_to_unit(params), None, with_drift=False,
+                             rate_hz=float(record["rate_hz"]))
+    mirrored = replay(record, params=PhysicsParams(strip_friction=0.8, rubber_friction=1.0),
+                      sensor=sensor)
     np.testing.assert_allclose(s["sensor_inputs/object_pos"], mirrored["object_pos"])
     mirrored["name"] = "again"
     np.testing.assert_allclose(s["predicted_raw"], fit.predict(mirrored), rtol=0, atol=1.0)

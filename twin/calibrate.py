@@ -929,6 +929,8 @@ def profile_minimum(grid, ssr, noise: float, n_samples: int
         return 1.0, math.nan, False, fit_r2
     scale = math.exp(z_min)
     s2 = float(np.polyval(coef, z_min)) / max(n_samples - 1, 1)
+    if not s2 > 0:  # the quadratic dips below zero there: no residual sd to scale by
+        return scale, math.nan, True, fit_r2
     # d2 SSR / d scale^2 at the minimum of a quadratic in log(scale) is 2a / scale^2
     return scale, math.sqrt(2 * s2 / (2 * a / scale**2)), True, fit_r2
 
@@ -941,7 +943,9 @@ def fit_contact(records: list[dict], sensor: CalibrationResult, *,
     with both frictions scaled by each factor of ``grid`` (and of ``CONTACT_NOISE_SCALES``, for
     the profile's noise), and the real traces compared with the fitted sensor's prediction.
     The mirror drives the pulling finger and the palm, so friction acts only through slip;
-    rolls without slip do not identify it, and the result says so (``identified``)."""
+    rolls without slip do not identify it, and the result says so (``identified``). The
+    replays run without the observer (twin.observer), which would correct the very slip that
+    friction decides."""
     from twin.mirror import replay
     from twin.world import PhysicsParams
     from urdf.spec import DEFAULT_GRIPPER
@@ -962,7 +966,7 @@ def fit_contact(records: list[dict], sensor: CalibrationResult, *,
                          rubber_friction=base.rubber_friction * scale)
         total, count = 0.0, 0
         for i, rec in enumerate(records):
-            rep = replay(rec, params=params)
+            rep = replay(rec, params=params, observe=False)
             rep["name"] = str(rec.get("name", f"run {i}"))
             s = _prepare(rep, sensor.base_array, i)
             r = (s.real - sensor.predict(s))[:, sensor.channels]

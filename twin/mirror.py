@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from twin.gripper import DriveEvent, Finger, GripperState
+from twin.observer import OBSERVER_FIELDS, Correction, ObjectObserver, ObserverParams
 from twin.taxels import StreamingSensor
 from twin.world import PhysicsParams, SimWorld
 from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
@@ -67,7 +68,8 @@ class Mirror:
     def __init__(self, obj: PrismSpec | str, first: GripperState, *, x0_m: float = 0.0,
                  angle0_rad: float = 0.0, params: PhysicsParams | None = None,
                  sensor: StreamingSensor | None = None, drive: str = "current",
-                 resync: bool = False, events: list[DriveEvent] | None = None) -> None:
+                 resync: bool = False, events: list[DriveEvent] | None = None,
+                 observe: bool = True, observer: ObserverParams | None = None) -> None:
         self.obj = resolve_object(obj)
         width = float(first.palm_width_m)
         g = DEFAULT_GRIPPER
@@ -81,6 +83,13 @@ class Mirror:
             self.world.soften_finger_surfaces(self.COMPLIANT_STIFFNESS_N_M,
                                               self.COMPLIANT_DAMPING_N_S_M)
         self.sensor = sensor or StreamingSensor(self.obj)
+        #: the observer that pulls the twin's object towards the real one (twin.observer);
+        #: None: the object moves by the twin's physics alone
+        self.observer = ObjectObserver(self.obj, self.sensor.array, self.sensor.calibration,
+                                       observer, rate_hz=self.sensor.rate_hz) if observe \
+            else None
+        #: the observer's correction after the last tick (applied from the next one)
+        self.correction = Correction()
         self.last: GripperState = first
         self.t0 = float(first.time_s)
         self.ticks = 0
@@ -109,7 +118,8 @@ class Mirror:
     #: strongest taxel of both streams (forty times the chip noise; assumption).
     RESYNC_PA = 200.0
 
-    def step(self, state: GripperState, pulling: Finger, real_raw=None) -> np.ndarray:
+    def step(self, state: GripperState, pulling: Finger, real_raw=None,
+             fresh: bool = True) -> np.ndarray:
         """Advance to ``state`` (measured at tick k) and return the predicted raw readings (n,)
         Pa at that instant. With ``resync`` and ``real_raw`` (the real readings of the same
         tick), the first
@@ -119,7 +129,9 @@ class Mirror:
         holes' offset cancels only if the twin's hole offset is the real one: the re-sync and
         the hole offset both shift the response along the strip, so a session re-synced this
         way cannot calibrate the hole offset; off by default), from the next tick on. Causal:
-        tick k uses ticks <= k."""
+        tick k uses ticks <= k. ``fresh``: ``real_raw`` is a sample the observer has not seen
+        (a loop faster than the taxels' 45 Hz repeats the newest one; the observer then
+        waits)."""
         w = self.world
         dt = w.dt
         t_prev = self.last.time_s - self.t0
@@ -154,9 +166,29 @@ class Mirror:
         self.last_inputs = (float(st.theta_rad[Finger.SENSING]), float(st.palm_width_m), pos,
                             quat, float(force))
         predicted = self.sensor.step(*self.last_inputs)
+        if self.observer is not None and fresh:
+            self._observe(state, st, pos, quat, force, real_raw)
+        elif self.observer is not None:  # no new taxel sample since the last tick
+            self.correction = Correction(sd_along_m=self.correction.sd_along_m,
+                                         sd_angle_rad=self.correction.sd_angle_rad, fresh=0)
         if self.resync and real_raw is not None and self.resynced_at is None:
             self._maybe_resync(np.asarray(real_raw, dtype=float), predicted, st)
         return predicted
+
+    def _observe(self, state: GripperState, st: GripperState, pos, quat, force: float,
+                 real_raw) -> None:
+        """The observer's correction after tick k, applied to the world at once: it acts from
+        tick k+1 on (tick k's prediction is already made, from ticks < k's corrections)."""
+        from twin.geometry import surface_frames
+
+        pad = self.world.surface_contacts(Finger.RUBBER).total_n
+        real = None if real_raw is None else np.asarray(real_raw, dtype=float)
+        c = self.observer.update(state, st, np.asarray(pos), np.asarray(quat), force, pad, real)
+        self.correction = c
+        if c.along_m or c.angle_rad:
+            _, rot = surface_frames(np.array([st.theta_rad[Finger.SENSING]]),
+                                    np.array([st.palm_width_m]), Finger.SENSING)
+            self.world.move_object(rot[0][:, 2] * c.along_m, c.angle_rad)
 
     #: A current-mode finger's measured current is trusted once it was read this long after
     #: the switch into current mode, s; before, the goal torque stands in (the servo's
@@ -280,13 +312,16 @@ def pulling_by_phase(phase_names) -> list[Finger]:
 
 def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingSensor | None
            = None, rng: np.random.Generator | None = None, drive: str = "current",
-           resync: bool = False, baselines_known: bool | None = None) -> dict:
+           resync: bool = False, baselines_known: bool | None = None, observe: bool = True,
+           observer: ObserverParams | None = None) -> dict:
     """Mirror a recorded run (:func:`twin.io.read_roll_file` of an ``etroll hw run`` file):
     the predicted raw taxel readings at every tick, the simulated object pose, and the
     measured (real) readings beside them. Noise-free unless ``rng`` is given.
     ``baselines_known``: whether ``sensor``'s strip baselines are the real strip's (default:
     when a sensor is given, as ``etroll twin --params`` does; see
-    :func:`estimate_initial_x0`)."""
+    :func:`estimate_initial_x0`). ``observe``: pull the twin's object towards the real one
+    (:mod:`twin.observer`; the object then starts at the midpoint and the observer places
+    it); ``observer``: its noise model."""
     import json
 
     from twin.taxels import unit
@@ -315,21 +350,28 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     real = np.asarray(record["taxels"]["raw"], dtype=float)
     phase = np.asarray(record["phase"], dtype=int)
     # the rule the live twin follows: what was known at the first tick (causal)
-    x0 = estimate_initial_x0(real[0] if len(real) else None, sensor.array,
-                             baselines_known=baselines_known)
+    x0 = 0.0 if observe else estimate_initial_x0(real[0] if len(real) else None, sensor.array,
+                                                  baselines_known=baselines_known)
     predicted = np.zeros_like(real)
     inputs = SensorInputs.empty(len(t))
+    corrections = np.zeros((len(t), len(OBSERVER_FIELDS)))
     events = record.get("drive_events")
     with Mirror(obj, states[0], x0_m=x0, params=params, sensor=sensor, drive=drive,
-                resync=resync, events=list(events) if events is not None else None) as m:
+                resync=resync, events=list(events) if events is not None else None,
+                observe=observe, observer=observer) as m:
+        fresh = record.get("fresh")  # a live session's: which ticks brought a new sample
         for k, st in enumerate(states):
-            predicted[k] = m.step(st, pulling[phase[k]], real[k])
+            predicted[k] = m.step(st, pulling[phase[k]], real[k],
+                                  fresh=True if fresh is None else bool(fresh[k]))
             inputs.set(k, *m.last_inputs)
+            corrections[k] = m.correction.as_row()
+        reacquired = m.observer.reacquired if m.observer is not None else 0
     return {"t": np.asarray(t, dtype=float), "real_raw": real, "predicted_raw": predicted,
             "inputs": inputs, "states": states, "object_pos": inputs.object_pos_m,
             "object_quat": inputs.object_quat_xyzw, "x0_m": x0, "object": obj,
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,
+            "observer": corrections if observe else None, "reacquired": reacquired,
             "phase_names": phase_names, **({"drive_events": list(events)} if events is not None
                                            else {})}

@@ -14,6 +14,14 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
     /sensor_inputs/{theta_sensing, palm_width, object_pos, object_quat, strip_force}
                                  what the taxel model was given (for refitting the sensor)
     /object_pos, /object_quat    the simulated object's link frame (= sensor_inputs')
+    /observer/correction (T, 6)  the observer's work after each tick (twin.observer; version 3):
+                                 the correction applied (m along the strip, rad about the
+                                 prism axis), the sd of the twin object's remaining error
+                                 (m, rad), the measurements used (bits: 1 gap, 2 taxels,
+                                 4 torque) and whether the tick brought a new taxel sample
+                                 (a replay follows it); zeros and NaN sd with the observer off.
+                                 attrs: fields, enabled, reacquired (times the object was
+                                 searched for again)
     /tick_s            (T,)   s   the tick's own compute time (taxel drain + mirror step; the
                                   session write that follows it is not in it)
     /taxels/used_channels, calibration_slope, calibration_intercept
@@ -41,9 +49,12 @@ import h5py
 import numpy as np
 
 from twin.gripper import GripperState
+from twin.observer import OBSERVER_FIELDS
+
+_NO_CORRECTION = (0.0, 0.0, np.nan, np.nan, 0, 1)
 
 SESSION_FORMAT = "etroll-session"
-SESSION_VERSION = 2  # 2: /taxel_stream
+SESSION_VERSION = 3  # 2: /taxel_stream; 3: /observer
 
 _SERIES = {  # name: (per-tick shape, unit)
     "t": ((), "s"), "phase": ((), "1"), "theta": ((2,), "rad"), "theta_dot": ((2,), "rad/s"),
@@ -52,6 +63,7 @@ _SERIES = {  # name: (per-tick shape, unit)
     "sensor_inputs/theta_sensing": ((), "rad"), "sensor_inputs/palm_width": ((), "m"),
     "sensor_inputs/object_pos": ((3,), "m"), "sensor_inputs/object_quat": ((4,), "1"),
     "sensor_inputs/strip_force": ((), "N"),
+    "observer/correction": ((6,), "m, rad, m, rad, 1, 1"),
 }
 
 
@@ -126,7 +138,8 @@ class SessionWriter:
         d.attrs["unit"] = unit
 
     def add(self, state: GripperState, phase: int, real_raw, predicted_raw, inputs: tuple,
-            tick_s: float = 0.0) -> None:
+            tick_s: float = 0.0, correction=None) -> None:
+        """One tick; ``correction``: the observer's row (twin.observer.Correction.as_row)."""
         theta_s, width_s, pos, quat, force = inputs
         self._rows.append({
             "t": state.time_s, "phase": phase, "theta": state.theta_rad,
@@ -135,7 +148,8 @@ class SessionWriter:
             "tick_s": tick_s, "sensor_inputs/theta_sensing": theta_s,
             "sensor_inputs/palm_width": width_s, "sensor_inputs/object_pos": pos,
             "sensor_inputs/object_quat": quat, "sensor_inputs/strip_force": force,
-            "real/raw": real_raw, "predicted/raw": predicted_raw})
+            "real/raw": real_raw, "predicted/raw": predicted_raw,
+            "observer/correction": correction if correction is not None else _NO_CORRECTION})
         if len(self._rows) >= self.flush_every:
             self.flush()
 
@@ -168,7 +182,7 @@ class SessionWriter:
         self.f.flush()
 
     def close(self, ended: str = "complete", stream_stats: dict | None = None,
-              drive_events=None) -> Path:
+              drive_events=None, observer: dict | None = None) -> Path:
         """Flush, say how the session ended; ``stream_stats``: the taxel reader's counters
         (:meth:`real.tactile.TaxelStreamReader.stats`), kept as attributes of /taxel_stream;
         ``drive_events``: the hardware's drive log (:class:`twin.gripper.DriveEvent`), kept in
@@ -179,6 +193,10 @@ class SessionWriter:
 
             write_drive_events(self.f, list(drive_events))
         self.f.attrs["ended"] = ended
+        g = self.f["observer"]
+        g.attrs["fields"] = json.dumps(OBSERVER_FIELDS)
+        for k, v in (observer or {"enabled": False}).items():
+            g.attrs[k] = v
         for k, v in (stream_stats or {}).items():
             if isinstance(v, int | float | str | bool):
                 self.f["taxel_stream"].attrs[k] = v
@@ -197,6 +215,9 @@ def read_session(path: str | os.PathLike[str]) -> dict:
         if f.attrs.get("format") != SESSION_FORMAT:
             raise ValueError(f"{path}: not an E-TRoll twin session")
         out: dict = {k: f[k][()] for k in _SERIES if k in f}
+        if "observer" in f:  # version 3
+            out["observer_info"] = {k: (v.item() if hasattr(v, "item") else v)
+                               for k, v in f["observer"].attrs.items()}
         out["real_raw"] = f["real/raw"][()]
         out["predicted_raw"] = f["predicted/raw"][()]
         out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
@@ -228,12 +249,15 @@ def as_record(session: dict) -> dict:
     rec["rate_hz"] = session["rate_hz"]
     if "drive_events" in session:
         rec["drive_events"] = session["drive_events"]
+    if "observer/correction" in session and len(session["observer/correction"]):
+        rec["fresh"] = session["observer/correction"][:, 5]
     return rec
 
 
 def save_session(path, session: dict, config: dict, *, mode: str = "replay",
-                 force: bool = True) -> Path:
-    """Write a whole session (twin.mirror.replay's dict plus the measured states) at once."""
+                 force: bool = True, ended: str = "complete") -> Path:
+    """Write a whole session (twin.mirror.replay's dict plus the measured states) at once;
+    ``ended``: how it ended (twin.observer.session_problems says when it is not complete)."""
     n = len(session["t"])
     w = SessionWriter(path, n_taxels=session["real_raw"].shape[1], rate_hz=session["rate_hz"],
                       object_name=session["object"], mode=mode, config=config,
@@ -241,9 +265,13 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
                       used_channels=session["used_channels"], x0_m=session["x0_m"], force=force,
                       flush_every=max(n, 1))
     inp = session["inputs"]
+    corr = session.get("observer")
     for k in range(n):
         st = session["states"][k]
         w.add(st, int(session["phase"][k]), session["real_raw"][k], session["predicted_raw"][k],
               (inp.theta_sensing_rad[k], inp.palm_width_m[k], inp.object_pos_m[k],
-               inp.object_quat_xyzw[k], inp.strip_force_n[k]))
-    return w.close("complete", drive_events=session.get("drive_events"))
+               inp.object_quat_xyzw[k], inp.strip_force_n[k]),
+              correction=None if corr is None else corr[k])
+    return w.close(ended, drive_events=session.get("drive_events"),
+                   observer={"enabled": corr is not None,
+                             "reacquired": int(session.get("reacquired", 0))})

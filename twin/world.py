@@ -162,6 +162,7 @@ class SimWorld:
         # Ixx = Izz and tiny off-diagonal terms it turned it 45 deg). Every pose that leaves the
         # world is the link (mesh) frame: compose with the inverse local inertial frame.
         local_pos, local_orn = pb.getDynamicsInfo(self.body, -1, physicsClientId=c)[3:5]
+        self._inertial = (local_pos, local_orn)
         self._inertial_inv = pb.invertTransform(local_pos, local_orn)
         self._com_offset = np.asarray(local_pos, dtype=float)
 
@@ -255,6 +256,20 @@ class SimWorld:
         lin, ang = pb.getBaseVelocity(self.body, physicsClientId=c)
         pb.resetBasePositionAndOrientation(self.body, np.add(pos, delta_m).tolist(), orn,
                                            physicsClientId=c)
+        pb.resetBaseVelocity(self.body, lin, ang, physicsClientId=c)
+
+    def move_object(self, delta_m, angle_rad: float = 0.0) -> None:
+        """Move the object's link frame by ``delta_m`` (3,) in the base frame and turn it by
+        ``angle_rad`` about the base's +y (the prism axis) through its own origin, keeping its
+        velocity (twin mode's observer pulls the twin's object towards the real one's pose)."""
+        c = self._cid
+        pos, orn = self.object_pose_raw()
+        turn = pb.getQuaternionFromEuler((0.0, angle_rad, 0.0))
+        _, orn = pb.multiplyTransforms((0, 0, 0), turn, (0, 0, 0), orn)
+        pos = np.add(pos, delta_m).tolist()
+        base_pos, base_orn = pb.multiplyTransforms(pos, orn, *self._inertial)
+        lin, ang = pb.getBaseVelocity(self.body, physicsClientId=c)
+        pb.resetBasePositionAndOrientation(self.body, base_pos, base_orn, physicsClientId=c)
         pb.resetBaseVelocity(self.body, lin, ang, physicsClientId=c)
 
     def soften_finger_surfaces(self, stiffness_n_m: float, damping_n_s_m: float) -> None:

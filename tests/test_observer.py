@@ -1,0 +1,183 @@
+"""Twin mode's observer (twin/observer.py) against the plant's ground truth.
+
+The sessions are the emulated robot stepped in lockstep (real.plant.lockstep_run): the same
+physics and timing on every machine, so the bounds need no margin for a busy host. The bounds
+are docs/twin.md's claims, measured over more sessions by benchmarks/twin_accuracy.py."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from real.plant import PlantParams, lockstep_run
+from twin.gripper import GripperState
+from twin.mirror import replay
+from twin.observer import (
+    ObserverParams,
+    RestBaseline,
+    session_problems,
+    strip_gap_m,
+)
+from twin.taxels import unit
+from urdf.spec import DEFAULT_GRIPPER
+
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks"))
+from twin_accuracy import errors  # noqa: E402
+
+ETROLL = [sys.executable, "-m", "etroll"]
+
+
+@pytest.fixture(scope="module", params=["cylinder", "hexagon", "square"])
+def tracked(request):
+    """A Table I session of the emulator's default plant (its own friction, gains, hole offset
+    and noise; the object placed by the paper's rule, seed 201: one the observer was not tuned
+    on), mirrored with and without the observer: (object, record, errors with, errors
+    without)."""
+    obj = request.param
+    rec = lockstep_run(dataclasses.replace(PlantParams(), object=obj), seed=201)
+    with_obs = errors(replay(rec), rec["truth"], obj)
+    without = errors(replay(rec, observe=False), rec["truth"], obj)
+    return obj, rec, with_obs, without
+
+
+def test_the_observer_keeps_the_twins_object_on_the_real_one(tracked):
+    """docs/twin.md: with the observer the twin's object is within 1 mm of the real one on
+    half the ticks or more (p50), on every object, where the twin's own physics leaves it at
+    least as far off as the placement the joints cannot see (up to 10 mm). (The issue's
+    targets, p95 within 1 mm and 3 deg, are not met yet on the prisms: docs/twin.md's table.)"""
+    obj, rec, (pos, ang), (pos0, ang0) = tracked
+    x0_mm = abs(rec["config"]["x0_m"]) * 1e3
+    assert np.percentile(pos, 50) <= 1.0, (obj, np.percentile(pos, 50))
+    assert np.percentile(pos0, 50) >= 0.9 * x0_mm
+    assert np.percentile(pos0, 50) > np.percentile(pos, 50)
+
+
+def test_a_lockstep_run_is_deterministic_and_quantised_like_the_servos():
+    a = lockstep_run(PlantParams(object="hexagon"), seed=5)
+    b = lockstep_run(PlantParams(object="hexagon"), seed=5)
+    for key in ("t", "theta", "torque", "palm_width"):
+        np.testing.assert_array_equal(a[key], b[key])
+    np.testing.assert_array_equal(a["taxels"]["raw"], b["taxels"]["raw"])
+    step = 2 * math.pi / 4096  # XM430 encoder
+    q = (a["theta"] - math.pi / 2) / step
+    np.testing.assert_allclose(q, np.round(q), atol=1e-6)
+    # the placement follows the paper's rule: within 10 mm of the midpoint
+    assert abs(a["config"]["x0_m"]) <= 0.010
+
+
+def test_the_gap_between_perpendicular_fingers_is_the_palm_less_both_surfaces():
+    w = 0.08
+    st = GripperState(time_s=0.0, theta_rad=np.array([math.pi / 2, math.pi / 2]),
+                      theta_dot_rad_s=np.zeros(2), torque_nm=np.zeros(2), palm_width_m=w,
+                      palm_width_rate_m_s=0.0)
+    assert strip_gap_m(st) == pytest.approx(w - 2 * DEFAULT_GRIPPER.surface_offset_m, abs=1e-9)
+    # parallel fingers (equal angles to the palm, paper II-B) tilted by 30 deg: the gap is the
+    # palm's projection on their normal, wherever along them it is measured
+    tilt = GripperState(time_s=0.0, theta_rad=np.array([math.radians(60), math.radians(60)]),
+                        theta_dot_rad_s=np.zeros(2), torque_nm=np.zeros(2), palm_width_m=w,
+                        palm_width_rate_m_s=0.0)
+    expected = w * math.sin(math.radians(60)) - 2 * DEFAULT_GRIPPER.surface_offset_m
+    assert strip_gap_m(tilt, 0.01) == pytest.approx(expected, abs=1e-9)
+    assert strip_gap_m(tilt, -0.02) == pytest.approx(expected, abs=1e-9)
+
+
+def test_the_rest_baseline_is_the_mean_before_the_first_contact():
+    b = RestBaseline(contact_pa=50.0)
+    rest = np.array([100.0, 200.0])
+    b.update(rest)
+    b.update(rest + [2.0, -2.0])
+    assert np.allclose(b.value, rest + [1.0, -1.0])
+    b.update(rest + [400.0, 0.0])  # the object lands: the baseline stays
+    b.update(rest + [3.0, 3.0])
+    assert b.settled and np.allclose(b.value, rest + [1.0, -1.0])
+
+
+def test_a_twin_object_off_the_loaded_strip_is_said_with_its_times():
+    array, cal = unit()
+    t = np.arange(0, 4.0, 1 / 45)
+    raw = np.tile(array.baselines_pa, (len(t), 1))
+    loaded = (t > 1.0)
+    raw[loaded, 5] += 0.5 * cal.slope_pa_per_n[5]  # 0.5 N on taxel 5 from 1 s on
+    force = np.where(loaded, 1.0, 0.0)
+    assert session_problems(t, raw, force, cal, array.params.used_channels) == []
+    force[(t >= 2.0) & (t < 3.0)] = 0.0  # the twin's object off the strip for 1 s
+    (msg,) = session_problems(t, raw, force, cal, array.params.used_channels)
+    assert "left the strip from 2.0 s to 3.0 s" in msg
+    force[(t >= 2.0) & (t < 2.3)] = 1.0  # shorter than LOST_CONTACT_S: a swap, not a loss
+    force[(t >= 2.3) & (t < 2.6)] = 0.0
+    force[t >= 2.6] = 1.0
+    assert session_problems(t, raw, force, cal, array.params.used_channels) == []
+
+
+def test_a_start_far_from_the_midpoint_is_said():
+    array, cal = unit()
+    t = np.arange(0, 3.0, 1 / 45)
+    raw = np.tile(array.baselines_pa, (len(t), 1))
+    corr = np.zeros((len(t), 6))
+    corr[10:30, 0] = 0.0006  # 12 mm in its first second of contact
+    corr[10:, 4] = 2
+    (msg,) = session_problems(t, raw, np.ones(len(t)), cal, array.params.used_channels, corr)
+    assert "12.0 mm from the array midpoint" in msg
+    corr[10:30, 0] = 0.0003  # 6 mm: within the procedure's 10 mm
+    assert session_problems(t, raw, np.ones(len(t)), cal, array.params.used_channels,
+                            corr) == []
+
+
+@pytest.mark.parametrize("bad", [{"gap_sd_m": 0.0}, {"grid_along": 4}, {"prior_along_sd_m":
+                                                                       math.nan},
+                                 {"taxel_sd_rel": -1.0}, {"contact_n": 0.0}])
+def test_observer_params_are_checked(bad):
+    with pytest.raises(ValueError):
+        ObserverParams(**bad)
+
+
+def test_etroll_twin_replay_records_the_observer(tmp_path):
+    """``etroll twin --replay`` of a lockstep run: the session holds the observer's rows; with
+    ``--no-observer`` it says it was off and applied nothing."""
+    from twin.session import read_session
+
+    rec = lockstep_run(PlantParams(object="cylinder"), seed=7)
+    run = tmp_path / "run.h5"
+    _write_record(rec, run)
+    for flag, enabled in (([], True), (["--no-observer"], False)):
+        out = tmp_path / f"s{len(flag)}.h5"
+        res = subprocess.run([*ETROLL, "twin", "--replay", str(run), "--out", str(out),
+                              "--json", *flag], capture_output=True, text=True, timeout=180)
+        assert res.returncode == 0, res.stderr
+        summary = json.loads(res.stdout)
+        assert summary["observer"] is enabled and summary["ended"] == "complete"
+        s = read_session(out)
+        assert s["observer_info"]["enabled"] == enabled
+        corr = s["observer/correction"]
+        assert corr.shape == (len(rec["t"]), 6)
+        moved = np.abs(corr[:, 0]).sum()
+        assert (moved > 1e-3) if enabled else (moved == 0.0)
+        with h5py.File(out) as f:
+            assert json.loads(f["observer"].attrs["fields"])[0] == "along_m"
+
+
+def _write_record(rec: dict, path) -> None:
+    """A lockstep record as a roll file that ``etroll twin --replay`` reads."""
+    from twin.io import OBJECT_POSE_FRAME, ROLL_FORMAT, ROLL_FORMAT_VERSION
+
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = ROLL_FORMAT
+        f.attrs["version"] = ROLL_FORMAT_VERSION
+        f.attrs["config"] = json.dumps(rec["config"])
+        f.attrs["summary"] = json.dumps({})
+        f.attrs["rate_hz"] = rec["rate_hz"]
+        f.attrs["object_pose_frame"] = OBJECT_POSE_FRAME
+        f.attrs["phase_names"] = rec["phase_names"]
+        for k in ("t", "phase", "theta", "theta_dot", "torque", "palm_width"):
+            f[k] = rec[k]
+        f["palm_width_rate"] = rec["palm_width_rate"]
+        f["object_pos"] = rec["truth"]["object_pos"]
+        f["object_quat"] = rec["truth"]["object_quat"]
+        f.create_group("taxels")["raw"] = rec["taxels"]["raw"]
