@@ -11,6 +11,7 @@ import numpy as np
 from common.cli import (
     CliError,
     clean,
+    finite_float,
     nonneg_int,
     output_dir,
     output_path,
@@ -336,6 +337,10 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
                    help="0-based channels to compare (default: the session's used channels)")
     p.add_argument("--raw", action="store_true",
                    help="compare the calibrated traces without the moving average")
+    p.add_argument("--max-lag-s", type=finite_float, default=None, metavar="S",
+                   help="the largest time offset searched between the streams, s (default 1; "
+                   "the hardware lags far less): widen it only for a recording whose clocks "
+                   "you know to differ")
     p.add_argument("--plot", default=None,
                    help="overlay per channel and the two heatmaps (PNG)")
     p.add_argument("--force", action="store_true", help="replace an existing --plot file")
@@ -366,13 +371,26 @@ def cmd_compare(args: argparse.Namespace) -> int:
     )
 
     output_path(args.plot, force=args.force, suffixes=(".png",))
+    if args.max_lag_s is not None and args.max_lag_s < 0:
+        raise CliError("--max-lag-s must be >= 0")
     try:
         session = load_session(args.session, args.channels, filtered=not args.raw)
     except SessionError as e:
         raise CliError(str(e)) from None
     res = compare_traces(session.t, session.real, session.predicted, session.rate_hz,
-                         session.channels, offset_channels=session.used_channels)
+                         session.channels, offset_channels=session.used_channels,
+                         max_lag_s=args.max_lag_s)
     res["session"] = session.info()
+    if res["offset"]["ambiguous"]:
+        warn("etroll compare", f"the alignment of the two streams is ambiguous: "
+             f"{res['offset']['ambiguous']}; the figures use {res['offset']['s']:+.3f} s")
+    if not res["loaded_channels"]:
+        warn("etroll compare", "no compared taxel was loaded (none spans 0.05 N): the strip "
+             "never felt the object, and no figure below says anything")
+    for name in ("real", "predicted"):
+        if not session.rest[name]["rezeroed"]:
+            warn("etroll compare", f"the {name} stream has no rest samples at its start (it "
+                 "starts in contact): not re-zeroed, its calibration's offsets stand")
     gaps = res["session"]["interpolated"]
     for name in ("real", "predicted"):
         worst = {c: n for c, n in gaps[f"{name}_per_channel"].items() if n > 0.25 * res["samples"]}
@@ -404,17 +422,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if gaps["real_samples"] or gaps["predicted_samples"]:
         print(f"interpolated: {gaps['real_samples']} real and {gaps['predicted_samples']} "
               "predicted samples")
-    print(f"{'taxel':>5} {'ch':>3} {'r':>7} {'NRMSE':>7} {'peak dt s':>9} {'amp r/p':>8} "
+    print(f"{'taxel':>5} {'r':>7} {'NRMSE':>7} {'peak dt s':>9} {'amp r/p':>8} "
           f"{'width r/p':>9} {'peaks r/p':>9}")
     for row in out["per_channel"]:
-        print(f"{row['taxel']:>5} {row['channel']:>3} {num(row['r'], '.3f'):>7} "
+        print(f"{row['taxel']:>5} {num(row['r'], '.3f'):>7} "
               f"{num(row['nrmse'], '.3f'):>7} {num(row['peak_time_error_s'], '+.3f'):>9} "
               f"{num(row['amplitude_ratio'], '.3f'):>8} {num(row['width_ratio'], '.3f'):>9} "
-              f"{row['real_peaks']:>5}/{row['predicted_peaks']}")
+              f"{row['real_peaks']:>5}/{row['predicted_peaks']}"
+              + ("" if row["loaded"] else "  not loaded: not in the median"))
     m = out["median"]
-    print(f"{'median':>9} {num(m['r'], '.3f'):>7} {num(m['nrmse'], '.3f'):>7} "
+    print(f"{'median':>5} {num(m['r'], '.3f'):>7} {num(m['nrmse'], '.3f'):>7} "
           f"{num(m['peak_time_error_s'], '+.3f'):>9} {num(m['amplitude_ratio'], '.3f'):>8} "
-          f"{num(m['width_ratio'], '.3f'):>9}")
+          f"{num(m['width_ratio'], '.3f'):>9}  over {len(out['loaded_channels'])} loaded taxels")
     if args.plot:
         wrote(args.plot)
     return 0

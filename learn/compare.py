@@ -16,15 +16,24 @@ average of 20 samples (:func:`twin.sensor.moving_average`) unless ``filtered=Fal
 :func:`compare_traces` then reports, on the compared channels:
 
 * the time offset between the streams: the lag maximising the cross-correlation of the summed
-  channels (a session's used channels; mean removed), within half the trace; positive = the
-  real stream lags the predicted one (real[n] ~ predicted[n - lag]). Everything else is
-  computed on the overlap after shifting by it;
-* per channel: Pearson r, the normalised RMSE (RMSE / range of the real trace), and from the
+  channels (a session's used channels; mean removed), within +-``MAX_LAG_S`` (1 s: far more
+  than the hardware lags, a USB adapter's 16 ms and a tick's state read; ``max_lag_s`` widens
+  it); positive = the real stream lags the predicted one (real[n] ~ predicted[n - lag]). An
+  alignment is *ambiguous* when its best lag sits on the bound, or when another peak of the
+  correlation, more than 0.2 s away, comes within 2 % of it; it is then said, not silently
+  used. Everything else is computed on the overlap after shifting by it;
+* per channel: Pearson r, the NRMSE (twin.trace_metrics: RMSE / range of the real trace), and
+  from the
   Table II peak features (:func:`learn.features.peak_features`) of both traces, each real peak
   matched to the nearest predicted peak in time: the peak-time error (real - predicted, s,
   after the shift), and the amplitude and width ratios (real / predicted), averaged over the
   channel's matched peaks; NaN when the channel has no peak in the real or the predicted trace;
-* the medians of those over the channels (NaN ignored).
+* the medians of those over the *loaded* channels (twin.trace_metrics: the real trace spans
+  at least 0.05 N; NaN ignored); the others are listed apart (``not_loaded``).
+
+:func:`load_session` re-zeroes each stream on its own rest samples (the ticks before the strip
+first feels the object): a barometer reads absolute pressure, so the session's calibration
+intercepts, fitted another day, leave a real trace some tens of mN off zero at rest.
 """
 
 from __future__ import annotations
@@ -39,9 +48,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.signal import correlate, correlation_lags
+from scipy.signal import argrelmax, correlate, correlation_lags
 
 from learn.features import PAPER_CHANNELS, PAPER_RATE_HZ, check_rate, peak_features
+from twin.trace_metrics import loaded, nrmse, rezero, taxel_name
 
 SESSION_FORMAT = "etroll-session"
 #: The paper's moving average (III-C, Fig. 10), samples: twin.sensor.BarometerParams.
@@ -52,6 +62,12 @@ MIN_SAMPLES = 3
 RATE_TOLERANCE = 0.05
 OFFSET_CONVENTION = "positive: the real stream lags the predicted one (real[n] ~ predicted[n - k])"
 METRICS = ("r", "nrmse", "peak_time_error_s", "amplitude_ratio", "width_ratio")
+#: The default bound of the lag search, s (module docstring).
+MAX_LAG_S = 1.0
+#: An alignment is ambiguous when a second correlation peak this far from the best ...
+AMBIGUOUS_SEPARATION_S = 0.2
+#: ... comes within this fraction of it.
+AMBIGUOUS_FRACTION = 0.02
 
 _DATASETS = ("t", "real/raw", "predicted/raw", "taxels/used_channels",
              "taxels/calibration_slope", "taxels/calibration_intercept")
@@ -147,12 +163,15 @@ def _pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.clip((a @ b) / den, -1.0, 1.0))
 
 
-def time_offset(real_sum: ArrayLike, predicted_sum: ArrayLike, max_lag: int | None = None
-                ) -> tuple[int, float]:
+def time_offset(real_sum: ArrayLike, predicted_sum: ArrayLike, max_lag: int | None = None,
+                separation: int | None = None) -> tuple[int, float, str | None]:
     """The lag (samples) maximising the cross-correlation of two equally long 1-D signals, mean
     removed, within ``|lag| <= max_lag`` (default half their length); positive = ``real_sum``
     lags ``predicted_sum``. Returns (lag, normalised correlation at it: NaN, lag 0, for a
-    constant signal)."""
+    constant signal, why the alignment is ambiguous or None): ambiguous when the best lag is on
+    the bound (a wider search may find a better one), or when another local maximum at least
+    ``separation`` samples away (default a tenth of the bound) comes within
+    ``AMBIGUOUS_FRACTION`` of the best."""
     a = np.asarray(real_sum, dtype=float)
     b = np.asarray(predicted_sum, dtype=float)
     if a.ndim != 1 or a.shape != b.shape:
@@ -163,14 +182,26 @@ def time_offset(real_sum: ArrayLike, predicted_sum: ArrayLike, max_lag: int | No
     max_lag = n // 2 if max_lag is None else int(max_lag)
     den = math.sqrt(float(a @ a) * float(b @ b))
     if den == 0.0:
-        return 0, math.nan
+        return 0, math.nan, None
     cc = correlate(a, b, mode="full")
     lags = correlation_lags(n, n, mode="full")
     ok = np.abs(lags) <= max_lag
     cc, lags = cc[ok], lags[ok]
     best = np.flatnonzero(cc >= cc.max() - 1e-12 * den)
     i = best[np.argmin(np.abs(lags[best]))]  # ties: the smallest shift
-    return int(lags[i]), float(cc[i] / den)
+    why = None
+    if max_lag > 0 and abs(int(lags[i])) == max_lag:
+        why = f"the best lag is the search's bound ({max_lag} samples)"
+    else:
+        sep = max(1, max_lag // 10) if separation is None else int(separation)
+        peaks = argrelmax(cc)[0]
+        rivals = peaks[(np.abs(lags[peaks] - lags[i]) >= sep)
+                       & (cc[peaks] >= (1.0 - AMBIGUOUS_FRACTION) * cc[i])]
+        if cc[i] > 0 and rivals.size:
+            j = rivals[np.argmax(cc[rivals])]
+            why = (f"a lag of {int(lags[j]):+d} samples correlates within "
+                   f"{AMBIGUOUS_FRACTION:.0%} as well")
+    return int(lags[i]), float(cc[i] / den), why
 
 
 def _aligned(n: int, lag: int) -> tuple[slice, slice]:
@@ -221,14 +252,15 @@ def compare_traces(t: ArrayLike, real_cal: ArrayLike, predicted_cal: ArrayLike,
     times ``t`` (T,), s, on the 0-based ``channels`` (see the module docstring for the
     metrics). The traces are used as given (already filtered or not); the compared channels
     must be finite (fill NaN first: :func:`fill_gaps`). ``max_lag_s``: the largest offset
-    searched (default half the trace); ``offset_channels``: the channels summed to find it
+    searched (default ``MAX_LAG_S``); ``offset_channels``: the channels summed to find it
     (default ``channels``; :func:`compare_session` uses the session's used channels).
 
     Returns a dict: ``samples``, ``rate_hz``, ``channels``, ``offset`` (``samples``, ``s``,
     ``correlation``, ``max_lag_samples``, ``convention``), ``overlap_samples``,
-    ``per_channel`` (one dict per channel: ``channel``, the :data:`METRICS`,
-    ``real_peaks``, ``predicted_peaks``, ``peaks``: the matched pairs) and ``median`` (the
-    :data:`METRICS` and ``abs_peak_time_error_s`` over the channels). Raises ValueError for a
+    ``per_channel`` (one dict per channel: ``channel``, ``taxel``, ``loaded``, the
+    :data:`METRICS`, ``real_peaks``, ``predicted_peaks``, ``peaks``: the matched pairs),
+    ``loaded_channels`` and ``not_loaded``, and ``median`` (the :data:`METRICS` and
+    ``abs_peak_time_error_s`` over the loaded channels). Raises ValueError for a
     rate not > 0, shapes that disagree, channels out of range, NaN or inf in a compared
     channel, fewer than :data:`MIN_SAMPLES` samples, and ``t`` not increasing at ``rate_hz``."""
     rate = check_rate(rate_hz)
@@ -245,31 +277,32 @@ def compare_traces(t: ArrayLike, real_cal: ArrayLike, predicted_cal: ArrayLike,
             raise ValueError(f"{name} trace is {x[s, both[c]]} at sample {s} of channel "
                              f"{both[c]} (fill gaps first: learn.compare.fill_gaps)")
     if max_lag_s is None:
-        max_lag = n // 2
-    else:
-        if not math.isfinite(max_lag_s) or max_lag_s < 0:
-            raise ValueError(f"max_lag_s must be a finite number >= 0, got {max_lag_s!r}")
-        max_lag = min(int(round(max_lag_s * rate)), n - 2)
-    lag, corr = time_offset(real[:, och].sum(axis=1), pred[:, och].sum(axis=1), max_lag)
+        max_lag_s = MAX_LAG_S
+    if not (isinstance(max_lag_s, int | float) and math.isfinite(max_lag_s) and max_lag_s >= 0):
+        raise ValueError(f"max_lag_s must be a finite number >= 0, got {max_lag_s!r}")
+    max_lag = min(int(round(max_lag_s * rate)), n - 2)
+    lag, corr, ambiguous = time_offset(real[:, och].sum(axis=1), pred[:, och].sum(axis=1),
+                                       max_lag, int(round(AMBIGUOUS_SEPARATION_S * rate)))
     rs, ps = _aligned(n, lag)
     ra, pa = real[rs][:, ch], pred[ps][:, ch]
     # one channel at a time: a short overlap may have fewer samples than channels
     fr = [peak_features(ra[:, k], rate, n_peaks, method)[0] for k in range(len(ch))]
     fp = [peak_features(pa[:, k], rate, n_peaks, method)[0] for k in range(len(ch))]
     rows = []
+    errors = nrmse(ra, pa)
+    is_loaded = loaded(ra)
     for k, c in enumerate(ch):
         x, y = ra[:, k], pa[:, k]
         rmse = math.sqrt(float(np.mean((x - y) ** 2)))
-        span = float(np.ptp(x))
         pairs = _match_peaks(fr[k], fp[k], t[rs], t[ps], rate)
 
         def mean_of(key: str, pairs: list[dict[str, float]] = pairs) -> float:
             return float(np.mean([p[key] for p in pairs])) if pairs else math.nan
 
         rows.append({
-            "channel": c, "taxel": c + 1,
+            "channel": c, "taxel": c + 1, "loaded": bool(is_loaded[k]),
             "r": _pearson(x, y),
-            "nrmse": rmse / span if span > 0 else math.nan,
+            "nrmse": float(errors[k]),
             "rmse": rmse,
             "peak_time_error_s": mean_of("time_error_s"),
             "amplitude_ratio": mean_of("amplitude_ratio"),
@@ -278,13 +311,17 @@ def compare_traces(t: ArrayLike, real_cal: ArrayLike, predicted_cal: ArrayLike,
             "predicted_peaks": int((fp[k][:, 0] > 0).sum()),
             "peaks": pairs,
         })
-    median = {m: _nanmedian([row[m] for row in rows]) for m in METRICS}
-    median["abs_peak_time_error_s"] = _nanmedian([abs(row["peak_time_error_s"]) for row in rows])
+    scored = [row for row in rows if row["loaded"]]
+    median = {m: _nanmedian([row[m] for row in scored]) for m in METRICS}
+    median["abs_peak_time_error_s"] = _nanmedian([abs(row["peak_time_error_s"])
+                                                  for row in scored])
     return {
         "samples": n, "rate_hz": rate, "channels": ch,
         "offset": {"samples": lag, "s": lag / rate, "correlation": corr,
-                   "max_lag_samples": max_lag, "channels": och,
-                   "convention": OFFSET_CONVENTION},
+                   "max_lag_samples": max_lag, "max_lag_s": max_lag / rate, "channels": och,
+                   "ambiguous": ambiguous, "convention": OFFSET_CONVENTION},
+        "loaded_channels": [row["channel"] for row in scored],
+        "not_loaded": [row["channel"] for row in rows if not row["loaded"]],
         "overlap_samples": n - abs(lag),
         "peak_method": method, "n_peaks": n_peaks,
         "per_channel": rows,
@@ -309,9 +346,11 @@ class Session:
     filtered: bool
     real_gaps: dict[int, int] = field(default_factory=dict)
     predicted_gaps: dict[int, int] = field(default_factory=dict)
+    #: per stream: its rest samples and whether it was re-zeroed on them
+    rest: dict[str, dict] = field(default_factory=dict)
 
     def info(self) -> dict[str, Any]:
-        return {"path": self.path, "filtered": self.filtered,
+        return {"path": self.path, "filtered": self.filtered, "rest": self.rest,
                 "filter_window": FILTER_WINDOW if self.filtered else None,
                 "used_channels": self.used_channels,
                 "interpolated": {
@@ -395,6 +434,11 @@ def load_session(path: str | os.PathLike[str], channels: Sequence[int] | None = 
         raise SessionError(f"{p}: the calibration must be finite with non-zero slopes")
     real = (real_raw - intercept) / slope
     pred = (pred_raw - intercept) / slope
+    rest = {}
+    for name, x in (("real", real), ("predicted", pred)):
+        zeroed, off, count = rezero(x)
+        x[:] = zeroed
+        rest[name] = {"samples": count, "rezeroed": off is not None}
     gaps = {}
     work = sorted(set(ch) | set(used_list))
     for name, x in (("real", real), ("predicted", pred)):
@@ -406,17 +450,17 @@ def load_session(path: str | os.PathLike[str], channels: Sequence[int] | None = 
         gaps[name] = {cc: int(k) for cc, k in zip(work, counts, strict=True)}
     return Session(path=p, t=t, real=real, predicted=pred, rate_hz=rate, channels=ch,
                    used_channels=used_list, filtered=bool(filtered),
-                   real_gaps=gaps["real"], predicted_gaps=gaps["predicted"])
+                   real_gaps=gaps["real"], predicted_gaps=gaps["predicted"], rest=rest)
 
 
 def compare_session(path: str | os.PathLike[str], channels: Sequence[int] | None = None,
-                    filtered: bool = True) -> dict[str, Any]:
+                    filtered: bool = True, max_lag_s: float | None = None) -> dict[str, Any]:
     """:func:`compare_traces` on a session file's real and predicted streams (read by
     :func:`load_session`), with ``session`` (path, filtering, interpolated gap counts) added.
     Raises :class:`SessionError` (a ValueError) for a file that cannot be compared."""
     s = load_session(path, channels, filtered)
     out = compare_traces(s.t, s.real, s.predicted, s.rate_hz, s.channels,
-                         offset_channels=s.used_channels)
+                         offset_channels=s.used_channels, max_lag_s=max_lag_s)
     out["session"] = s.info()
     return out
 
@@ -501,7 +545,8 @@ def compare_figure(session: Session, result: dict[str, Any], path: str | os.Path
         ax.plot(t, real[:, i], color="tab:blue", lw=1.2, label="real")
         ax.plot(t, pred[:, i], color="tab:orange", lw=1.2, ls="--", label="predicted (shifted)")
         r, e = rows[c]["r"], rows[c]["nrmse"]
-        ax.set_title(f"taxel {c + 1} (ch {c}): r {_fmt(r, 3)}, NRMSE {_fmt(e, 3)}", fontsize=8.5)
+        note = "" if rows[c]["loaded"] else " (not loaded)"
+        ax.set_title(f"{taxel_name(c)}: r {_fmt(r, 3)}, NRMSE {_fmt(e, 3)}{note}", fontsize=8.5)
         y0, y1 = ax.get_ylim()
         if y1 - y0 < MIN_PLOT_SPAN_N:  # a channel without contact: its noise looks flat
             mid = 0.5 * (y0 + y1)

@@ -205,7 +205,67 @@ def test_session_round_trip_with_gaps(sensed, tmp_path):
     raw_res = compare_session(path, channels=[6, 7], filtered=False)
     assert raw_res["channels"] == [6, 7] and not raw_res["session"]["filtered"]
     s = load_session(path, filtered=False)
-    assert np.allclose(s.real[:, 7], a.calibrated_n[:, 7])
+    # calibrated, then re-zeroed on the stream's own rest: the same trace less a constant, and
+    # that constant is the trace's mean before the object touched (the first 0.3 s here: the
+    # grasp closes after that)
+    shift = s.real[:, 7] - a.calibrated_n[:, 7]
+    assert np.ptp(shift) < 1e-9
+    rest = slice(0, int(0.3 * RATE))
+    assert abs(float(np.mean(s.real[rest, 7]))) < 1e-3
+    assert s.rest["real"]["rezeroed"] and s.rest["real"]["samples"] >= 0.3 * RATE
+
+
+def test_a_stream_is_rezeroed_on_its_own_rest(tmp_path):
+    """A real strip whose absolute pressure sits 300 Pa above the calibration's intercepts
+    (another day's weather, tens of mN) reads zero at rest after loading, and its peak keeps
+    its height above rest; a session that starts in contact is left as it was."""
+    from twin.taxels import unit
+
+    arr, cal = unit()
+    t = np.arange(0, 4.0, 1 / RATE)
+    n = len(t)
+    real = np.tile(cal.intercept_pa + 300.0, (n, 1))
+    bump = np.exp(-0.5 * ((t - 2.0) / 0.3) ** 2)
+    real[:, 5] += 0.4 * cal.slope_pa_per_n[5] * bump
+    pred = np.tile(cal.intercept_pa, (n, 1))
+    pred[:, 5] += 0.4 * cal.slope_pa_per_n[5] * bump
+    path = write_session(tmp_path / "s.h5", t, real, pred, cal.slope_pa_per_n,
+                         cal.intercept_pa)
+    s = load_session(path, filtered=False)
+    assert np.abs(s.real[:10]).max() < 1e-3  # the chip noise: 5 Pa at ~7000 Pa/N
+    assert s.real[:, 5].max() == pytest.approx(0.4, abs=1e-3)
+    res = compare_session(path, filtered=False)
+    assert res["median"]["nrmse"] == pytest.approx(0.0, abs=1e-6)
+    assert res["loaded_channels"] == [5]
+    assert 0 not in res["loaded_channels"] and 1 in res["not_loaded"]
+    started_in_contact = write_session(tmp_path / "c.h5", t[80:], real[80:], pred[80:],
+                                       cal.slope_pa_per_n, cal.intercept_pa)
+    assert not load_session(started_in_contact, filtered=False).rest["real"]["rezeroed"]
+
+
+def test_the_lag_search_is_bounded_and_says_when_it_is_ambiguous():
+    """A trace shifted by 2 s is out of the default +-1 s search: the best lag sits on the
+    bound and the alignment is said to be ambiguous; a periodic trace (two identical peaks 3 s
+    apart) is ambiguous with the search widened to 4 s; a single peak shifted by 0.2 s is
+    found exactly and is not ambiguous."""
+    from learn.compare import time_offset
+
+    t = np.arange(0, 20.0, 1 / RATE)
+
+    def peak(at: float) -> np.ndarray:
+        return np.exp(-0.5 * ((t - at) / 0.4) ** 2)
+
+    lag, _, why = time_offset(peak(12.0), peak(10.0), max_lag=int(1.0 * RATE))
+    assert lag == int(1.0 * RATE) and why and "bound" in why
+    lag, _, why = time_offset(peak(10.2), peak(10.0), max_lag=int(1.0 * RATE))
+    assert lag == 9 and why is None
+    twin_peaks = peak(8.0) + peak(11.0)
+    lag, _, why = time_offset(twin_peaks, peak(8.0) + peak(11.0) + 0.0, max_lag=int(4 * RATE),
+                              separation=int(0.2 * RATE))
+    assert lag == 0 and why is None  # the same trace: its own zero lag is unique enough
+    lag, _, why = time_offset(peak(11.0), peak(8.0) + peak(14.0), max_lag=int(4 * RATE),
+                              separation=int(0.2 * RATE))
+    assert abs(lag) == 3 * RATE and why and "within" in why
 
 
 def test_session_offset_comes_from_the_used_channels(sensed, tmp_path):

@@ -385,17 +385,17 @@ class CalibrationResult:
         sets = [("fit", self.before["combined"], self.after["combined"])]
         if holdout is not None:
             sets.append(("holdout", holdout["before"], holdout["after"]))
-        head = "ch  gain (+- sd)      baseline Pa (+- sd)   " + "  ".join(
+        head = "taxel gain (+- sd)    baseline Pa (+- sd)   " + "  ".join(
             f"{name + ' before':>14} {name + ' after':>13}" for name, _, _ in sets)
         lines.append(head)
         for c in range(self.gains.size):
             mark = "" if self.loaded[c] else "*"
-            row = (f"{c + 1:2d}  {self.gains[c]:6.3f} +- {self.gains_sd[c]:5.3f}{mark:1} "
+            row = (f"{c + 1:5d} {self.gains[c]:6.3f} +- {self.gains_sd[c]:5.3f}{mark:1} "
                    f"{self.baselines_pa[c]:10.1f} +- {self.baselines_pa_sd[c]:6.1f}   ")
             row += "  ".join(f"{b['nrmse_per_channel'][c]:14.4f} {a['nrmse_per_channel'][c]:13.4f}"
                              for _, b, a in sets)
             lines.append(row + ("" if c in self.channels else "  (not used)"))
-        lines.append("all " + " " * 39 + "  ".join(f"{b['nrmse']:14.4f} {a['nrmse']:13.4f}"
+        lines.append("all " + " " * 41 + "  ".join(f"{b['nrmse']:14.4f} {a['nrmse']:13.4f}"
                                                      for _, b, a in sets))
         lines.append("nRMSE: RMSE / the session's largest real swing on the used channels; "
                      "* gain not determined by the data (taxel hardly loaded)")
