@@ -337,6 +337,9 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
                    help="0-based channels to compare (default: the session's used channels)")
     p.add_argument("--raw", action="store_true",
                    help="compare the calibrated traces without the moving average")
+    p.add_argument("--no-object-check", action="store_true",
+                   help="skip the check that the real taxels fit the session's object (the twin "
+                   "mirrors the session again with each of the paper's objects: ~15 s)")
     p.add_argument("--max-lag-s", type=finite_float, default=None, metavar="S",
                    help="the largest time offset searched between the streams, s (default 1; "
                    "the hardware lags far less): widen it only for a recording whose clocks "
@@ -398,6 +401,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
             c, n = max(worst.items(), key=lambda kv: kv[1])
             warn("etroll compare", f"the {name} stream misses {n} of {res['samples']} samples "
                  f"on channel {c} (interpolated)")
+    if not args.no_object_check:
+        from twin.object_check import check_object
+        from twin.session import as_record, read_session
+
+        try:
+            fit = check_object(as_record(read_session(args.session)))
+        except (ValueError, KeyError) as e:
+            warn("etroll compare", f"the object check could not run ({e})")
+        else:
+            res["object_check"] = fit.as_dict()
+            if fit.mismatch:
+                warn("etroll compare", fit.message())
     if args.plot:
         try:
             compare_figure(session, res, args.plot, force=args.force)

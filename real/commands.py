@@ -9,7 +9,16 @@ import signal
 import sys
 import time
 
-from common.cli import CliError, Parser, finite_float, nonneg_int, output_path, print_summary, wrote
+from common.cli import (
+    CliError,
+    Parser,
+    finite_float,
+    nonneg_int,
+    output_path,
+    print_summary,
+    warn,
+    wrote,
+)
 
 PROCEDURES = ("table1", "palm-study")
 
@@ -84,6 +93,9 @@ def _add_hw(sub: argparse._SubParsersAction) -> None:
 
     pr.add_argument("--palm", choices=list(PALM_CONTROLLERS), default="dynamic")
     pr.add_argument("--out", required=True, help="roll file to write (HDF5)")
+    pr.add_argument("--no-object-check", action="store_true",
+                    help="skip the check that the taxels fit the --object named (the twin "
+                    "mirrors the run with each of the paper's objects: ~15 s)")
     pr.add_argument("--force", action="store_true", help="replace an existing --out")
     pr.add_argument("--no-progress", action="store_true")
     pr.add_argument("--json", action="store_true")
@@ -221,6 +233,14 @@ def _hw_run(args: argparse.Namespace) -> int:
     if error is not None:
         where = f"; {rec.ticks} ticks written to {args.out}" if rec.ticks else "; nothing recorded"
         return _report_stop("etroll hw run", error, where + "; torque off")
+    if not args.no_object_check:
+        from twin.io import read_roll_file
+
+        fit = _object_check(read_roll_file(args.out))
+        if fit is not None:
+            summary["object_check"] = fit.as_dict()
+            if fit.mismatch:
+                warn("etroll hw run", fit.message())
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -333,6 +353,9 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    help="parameters fitted by etroll calibrate (TOML): the fitted strip for the "
                    "prediction and, when the file has them, the [contact] frictions for the "
                    "mirror's physics")
+    p.add_argument("--no-object-check", action="store_true",
+                   help="skip the check that the real taxels fit the object named (it mirrors "
+                   "the run again with each of the paper's objects: ~5 s each)")
     p.add_argument("--no-observer", action="store_true",
                    help="let the twin's object move by the twin's physics alone (default: the "
                    "observer pulls it towards where the joints and the taxels say the real "
@@ -393,6 +416,21 @@ def _params_config(args: argparse.Namespace) -> dict:
     return out
 
 
+def _object_check(record: dict, known: dict | None = None, **replay_kw):
+    """The twin's check of the object named (twin.object_check): None when it cannot run
+    (a recording too short or without contact)."""
+    import numpy as np
+
+    from twin.object_check import check_object
+
+    try:
+        fit = check_object(record, known=known, **replay_kw)
+    except (ValueError, KeyError) as e:
+        warn("etroll", f"the object check could not run ({e})")
+        return None
+    return fit if any(np.isfinite(v) for v in fit.scores.values()) else None
+
+
 def _twin_replay(args: argparse.Namespace) -> int:
     import time as _time
     from pathlib import Path
@@ -428,16 +466,28 @@ def _twin_replay(args: argparse.Namespace) -> int:
     problems = session_problems(session["t"], session["real_raw"],
                                 session["inputs"].strip_force_n, session["calibration"],
                                 session["used_channels"], session["observer"])
+    fit = None
+    if not args.no_object_check:
+        named = record["config"]["object_name"]
+        fit = _object_check(record, known={named: session}, sensor_unit=args.sensor_unit,
+                            params=args.physics, observe=not args.no_observer)
+        if fit is not None and fit.mismatch:
+            problems.append(fit.message())
     ended = "diverged: " + "; ".join(problems) if problems else "complete"
     save_session(args.out, session, {"replay": str(args.replay), **_params_config(args)},
                  force=args.force, ended=ended)
+    if fit is not None:
+        from twin.session import note_outcome
+
+        note_outcome(args.out, object_check=fit.as_dict())
     took = _time.perf_counter() - t0
     span = float(session["t"][-1] - session["t"][0]) if len(session["t"]) > 1 else 0.0
     summary = {"replayed": str(args.replay), "ticks": len(session["t"]), "duration_s": span,
                "seconds": round(took, 2),
                "times_real_time": round(span / took, 1) if took > 0 else None,
                "x0_mm": session["x0_m"] * 1e3, "observer": not args.no_observer,
-               "ended": ended}
+               "ended": ended,
+               **({"object_check": fit.as_dict()} if fit is not None else {})}
     print_summary(summary, args.json)
     for line in problems:
         print(f"etroll twin: warning: {line}", file=sys.stderr)
@@ -510,8 +560,23 @@ def _twin_live(args: argparse.Namespace) -> int:
     if error is not None:
         where = f"; {len(reals)} ticks in {path}" if path else "; nothing recorded"
         return _report_stop("etroll twin", error, where)
+    from twin.session import as_record, note_outcome, read_session
+
+    session = read_session(path)
+    ended, fit = session["ended"], None
+    if not args.no_object_check and args.mode == "active":
+        fit = _object_check(as_record(session), sensor_unit=args.sensor_unit,
+                            params=args.physics, observe=not args.no_observer)
+        if fit is not None:
+            if fit.mismatch:
+                ended = ("diverged: " + ended.removeprefix("diverged: ") + "; "
+                         if ended.startswith("diverged") else "diverged: ") + fit.message()
+            note_outcome(path, ended=ended, object_check=fit.as_dict())
+    for line in ended.removeprefix("diverged: ").split("; ") if ended != "complete" else ():
+        print(f"etroll twin: warning: {line}", file=sys.stderr)
     summary = {"mode": args.mode, "ticks": len(reals), "median_rmse_n": err,
-               "session": str(path)}
+               "session": str(path), "ended": ended,
+               **({"object_check": fit.as_dict()} if fit is not None else {})}
     print_summary(summary, args.json)
     if not args.json:
         wrote(args.out)

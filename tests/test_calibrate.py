@@ -142,7 +142,15 @@ def test_nan_samples_are_skipped(sessions):
     s["real_raw"] = real
     r = fit_sensor([s])
     used = list(r.channels)
-    assert r.n_samples == int(np.isfinite(real[:, used]).sum())
+    # every finite sample of the ticks on which the real strip (a used taxel 200 Pa above its
+    # rest) and the twin's (its force) agree about the contact
+    force = s["inputs"].strip_force_n
+    rest = np.nanmedian(real[15:40], axis=0)
+    with pytest.warns(RuntimeWarning, match="All-NaN"):  # the first 15 ticks: no sample
+        real_loaded = np.nan_to_num(np.nanmax(real[:, used] - rest[used], axis=1)) > 200.0
+    agree = real_loaded == (force > 0)
+    assert 0.5 * np.isfinite(real[:, used]).sum() < r.n_samples
+    assert r.n_samples == int(np.isfinite(real[agree][:, used]).sum())
     loaded = np.flatnonzero(r.loaded)
     assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) < 0.10)
     assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
@@ -234,6 +242,32 @@ def session_files(sessions, tmp_path_factory):
     d = tmp_path_factory.mktemp("sessions")
     return {k: str(save_session(d / f"{k}.h5", s, {"synthetic": True}))
             for k, s in sessions.items()}
+
+
+def test_calibrate_refuses_a_fit_that_does_not_generalise(tmp_path, capsys):
+    """A "real" strip that changed half way through the session (its gains scaled by 1.6 in
+    the first half only: a loose connector, a strip pressed back into place): a fit on the
+    first half cannot predict the second, so etroll calibrate, which checks each session's
+    second half when no holdout is given, writes nothing, says so in one line and exits 1;
+    --force writes it, and says it is no better."""
+    from etroll.cli import main
+    from twin.session import save_session
+
+    base, _ = unit()
+    s = synthetic_session("cylinder", 0.0, 31, base)
+    changed = synthetic_session("cylinder", 0.0, 31, BarometerArray(
+        base.params, base.gains * 1.6, base.baselines_pa, base.holes_m))
+    half = s["real_raw"].shape[0] // 2
+    s["real_raw"] = np.concatenate([changed["real_raw"][:half], s["real_raw"][half:]])
+    path = save_session(tmp_path / "changed.h5", s, {"synthetic": True})
+    out = tmp_path / "p.toml"
+    assert main(["calibrate", str(path), "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not generalise" in err[0] and "second half" in err[0], err
+    assert not out.exists()
+    assert main(["calibrate", str(path), "--out", str(out), "--force"]) == 0
+    assert "no better (written because of --force)" in capsys.readouterr().out
+    assert out.exists()
 
 
 def test_the_command_fits_reports_and_writes(session_files, tmp_path, capsys):

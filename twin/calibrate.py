@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -75,8 +76,13 @@ from twin.sensor import BarometerArray, BarometerParams, Calibration, calibrate,
 #: A taxel counts as loaded when the twin's unit pressure on it reaches this, Pa (forty times
 #: the chip's noise): only then is its gain fitted (otherwise held at the unit's, 1).
 LOADED_PA = 200.0
-#: Range of a fitted gain relative to the unit (a gain on a bound is held there).
+#: Range of a gain a params file may hold, relative to the unit (load_params checks it).
 GAIN_RANGE = (0.05, 20.0)
+#: Range of a *fitted* gain relative to the unit (a gain on a bound is held there): real
+#: barometer-under-rubber strips spread their neighbours' gains by up to ~40 % (docs/sources.md,
+#: the indentation recordings), so a factor of 2 either way is already generous; a fit that
+#: wants more is making up for something else (an object in the wrong place).
+FIT_GAIN_RANGE = (0.5, 2.0)
 #: Bounds of the nonlinear parameters: hole offset mm, fwhm mm, relaxation fraction, tau s.
 BOUNDS = ((-3.5, 1.0, 0.0, 0.2), (3.5, 20.0, 0.3, 30.0))
 #: Outlier rejection: residuals beyond this many robust sd of their channel (after a fit) are
@@ -193,6 +199,20 @@ def _prepare(session: dict | str | os.PathLike[str], base: BarometerArray, index
     used = tuple(int(c) for c in s.get("used_channels", p.used_channels))
     if not used or min(used) < 0 or max(used) >= n:
         raise ValueError(f"{name}: used_channels {used} outside 0..{n - 1}")
+    # only the ticks on which the mirrored contact agrees with the measured one: the real strip
+    # loaded (a used taxel LOADED_PA above its own rest) exactly when the twin's strip carries
+    # force; elsewhere the twin's object is not where the real one is, and no sensor parameter
+    # should bend to make up for it
+    from twin.trace_metrics import rest_samples
+
+    n_rest = rest_samples(real[:, list(used)], LOADED_PA)
+    rest = np.nanmedian(real[:max(n_rest, 1)], axis=0)
+    with warnings.catch_warnings():  # a tick with no real sample yet: not loaded
+        warnings.simplefilter("ignore", RuntimeWarning)
+        real_loaded = np.nan_to_num(np.nanmax(real[:, list(used)] - rest[list(used)], axis=1),
+                                    nan=0.0) > LOADED_PA
+    agree = real_loaded == (np.where(ok_in, force, 0.0) > 0)
+    valid &= agree[:, None]
     if valid[:, list(used)].sum() < 10:
         raise ValueError(f"{name}: fewer than 10 valid real samples on the used channels")
     spans = [np.ptp(real[valid[:, c], c]) for c in used if valid[:, c].any()]
@@ -254,12 +274,12 @@ class _Problem:
 
     def solve(self, c: int, a: np.ndarray) -> np.ndarray:
         """Linear parameters of channel ``c`` (baseline, gain, drift...), least squares; a gain
-        held (unloaded taxel) or out of ``GAIN_RANGE`` stays at 1 or its bound."""
+        held (unloaded taxel) or out of ``FIT_GAIN_RANGE`` stays at 1 or its bound."""
         y = self.y[c]
         rest = [j for j in range(a.shape[1]) if j != 1]
         if self.free_gain[c]:
             beta, *_ = np.linalg.lstsq(a, y, rcond=None)
-            g = min(max(beta[1], GAIN_RANGE[0]), GAIN_RANGE[1])
+            g = min(max(beta[1], FIT_GAIN_RANGE[0]), FIT_GAIN_RANGE[1])
             if g == beta[1]:
                 return beta
         else:
@@ -490,6 +510,50 @@ def _combine(per_session: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------------------ the fit
+def split_session(session: dict, fraction: float = 0.5) -> tuple[dict, dict]:
+    """A session (:func:`load_session`'s dict) cut in two at ``fraction`` of its ticks: the
+    first part to fit on, the second to check the fit on (its name says which half)."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction must be in (0, 1), got {fraction!r}")
+    n = int(np.asarray(session["real_raw"]).shape[0])
+    k = int(round(n * fraction))
+    if k < 2 or n - k < 2:
+        raise ValueError(f"{session.get('name', 'session')}: too short to split ({n} ticks)")
+    inputs = _inputs_dict(session["inputs"])
+
+    def part(sl: slice, what: str) -> dict:
+        out = dict(session)
+        out["name"] = f"{session.get('name', 'session')} ({what})"
+        for key in ("real_raw", "predicted_raw"):
+            if key in session:
+                out[key] = np.asarray(session[key])[sl]
+        out["inputs"] = {name: v[sl] for name, v in inputs.items()}
+        return out
+
+    return part(slice(0, k), "first part"), part(slice(k, n), "second part")
+
+
+def validate_fit(sessions: list[dict], holdout: list[dict] | None = None, **fit_kw) -> dict:
+    """Does a fit generalise? Fit on data the check does not see and compare the NRMSE before
+    (the twin's defaults) and after (the fit) on data it did not fit: the ``holdout`` sessions
+    when given; otherwise each session's second half, fitted on the first halves.
+
+    Returns ``{"on": what was checked, "before", "after": pooled nRMSE, "improved": bool}``."""
+    if holdout:
+        result = fit_sensor(sessions, **fit_kw)
+        checks = [result.evaluate(h) for h in holdout]
+        on = "the held-out " + ("session" if len(holdout) == 1 else f"{len(holdout)} sessions")
+    else:
+        halves = [split_session(x) for x in sessions]
+        result = fit_sensor([a for a, _ in halves], **fit_kw)
+        checks = [result.evaluate(b) for _, b in halves]
+        on = "the second half of each session (fitted on the first halves)"
+    before = _combine([c["before"] for c in checks])["nrmse"]
+    after = _combine([c["after"] for c in checks])["nrmse"]
+    return {"on": on, "before": before, "after": after,
+            "improved": bool(math.isfinite(after) and after < before)}
+
+
 def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
                fit_tau: bool | None = None, fit_drift: bool = False,
                channels: list[int] | None = None, reject_sd: float | None = None
@@ -661,7 +725,8 @@ def _uncertainty(prob: _Problem, x: np.ndarray, free: np.ndarray
     for c in prob.channels:
         a = prob.design(c, pressures)
         m = a.shape[0]
-        held = not prob.free_gain[c] or not GAIN_RANGE[0] < betas[c][1] < GAIN_RANGE[1]
+        held = not prob.free_gain[c] or \
+            not FIT_GAIN_RANGE[0] < betas[c][1] < FIT_GAIN_RANGE[1]
         for j in range(a.shape[1]):
             if j == 1 and held:
                 continue

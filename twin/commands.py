@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 
 from common.cli import (
     CliError,
@@ -311,14 +312,17 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
                    "again at a range of frictions (about 10 replays per session, ~1.5 s each "
                    "for a Table I roll) and say whether the traces tell frictions apart")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--force", action="store_true", help="replace an existing params file")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing params file, and write a fit that does not improve "
+                   "on the defaults where it is checked (the holdout, or each session's second "
+                   "half)")
     p.set_defaults(func=cmd_calibrate)
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import os
 
-    from twin.calibrate import fit_sensor, load_session
+    from twin.calibrate import fit_sensor, load_session, validate_fit
 
     output_path(args.out, force=args.force, suffixes=(".toml",))
     paths = list(args.sessions) + ([args.holdout] if args.holdout else [])
@@ -350,8 +354,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                 records.append(rec)
             contact = fit_contact(records, result)
         holdout = result.evaluate(loaded[args.holdout]) if args.holdout else None
+        check = validate_fit([loaded[x] for x in args.sessions],
+                             [loaded[args.holdout]] if args.holdout else None)
     except ValueError as e:
         raise CliError(str(e)) from None
+    if not check["improved"] and not args.force:
+        sys.stderr.write(f"etroll calibrate: the fit does not generalise: on {check['on']} its "
+                         f"nRMSE is {check['after']:.4f} against the defaults' "
+                         f"{check['before']:.4f}; nothing written (--force writes it anyway)\n")
+        return 1
     written = result.save_params(args.out, force=args.force, contact=contact)
     if args.json:
         from common.cli import clean
@@ -364,6 +375,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                               **{k: v for k, (v, _) in contact.values().items()}}
         if holdout is not None:
             out["holdout"] = holdout
+        out["validation"] = check
         out["written"] = str(written)
 
         def no_nan(v):  # JSON has no NaN: null (an uncertainty not identified)
@@ -376,6 +388,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(json.dumps(no_nan(clean(out)), indent=2))
         return 0
     print(result.table(holdout))
+    print(f"checked on {check['on']}: nRMSE {check['before']:.4f} with the defaults, "
+          f"{check['after']:.4f} fitted" + ("" if check["improved"] else
+                                            ": no better (written because of --force)"))
     if contact is not None:
         print(contact.summary())
     wrote(written)

@@ -86,9 +86,12 @@ class ObserverParams:
     #: left the hand); 0.1 mm is of the order of the solver's own penetrations (0.03-0.6 mm,
     #: measured on rolls).
     max_width_step_m: float = 0.1e-3
-    #: Candidates per axis of the grid.
+    #: Candidates per axis of the grid, at the least.
     grid_along: int = 11
     grid_angle: int = 7
+    #: The coarsest step of the grid along the strip, m: a wide search gets more candidates
+    #: (a taxel's kernel is ~6 mm wide: a coarser grid may step over the right place).
+    max_grid_step_along_m: float = 1.0e-3
     #: Lost: the best candidate's taxel misfit (chi^2 per used channel) above this on
     #: ``lost_ticks`` ticks running means the real object is outside the grid (measured on
     #: emulated sessions: <= 0.5 while tracking, 1.3-2.9 when 3-30 mm off); the observer then
@@ -110,6 +113,7 @@ class ObserverParams:
         for name in ("prior_along_sd_m", "process_along_m_per_sqrt_s",
                      "process_angle_rad_per_sqrt_s", "gap_sd_m", "taxel_sd_n",
                      "amplitude_sd", "max_step_along_m", "max_step_angle_rad",
+                     "max_grid_step_along_m",
                      "max_width_step_m",
                      "min_step_along_m", "min_half_range_along_m", "tempering",
                      "min_step_angle_rad"):
@@ -296,9 +300,11 @@ class ObjectObserver:
                               sd_angle_rad=math.sqrt(self.var_angle))
         sd_s = math.sqrt(self.var_along)
         sd_a = math.sqrt(self.var_angle)
-        ds = np.linspace(-1.0, 1.0, p.grid_along) * max(3.0 * sd_s, p.min_half_range_along_m,
-                                                          p.min_step_along_m
-                                                          * (p.grid_along // 2))
+        half_s = max(3.0 * sd_s, p.min_half_range_along_m,
+                     p.min_step_along_m * (p.grid_along // 2))
+        # a wide search (the start, or the object lost) keeps its step at most max_grid_step_m
+        n_s = max(p.grid_along, 2 * math.ceil(half_s / p.max_grid_step_along_m) + 1)
+        ds = np.linspace(-1.0, 1.0, n_s) * half_s
         if self.obj.is_cylinder:
             da = np.zeros(1)
         else:
@@ -382,7 +388,7 @@ class ObjectObserver:
         v_a = max(float(wgt @ (a_flat - m_a) ** 2), step_a ** 2 / 12.0) if sd_a > 0 else 0.0
         c_s = float(np.clip(m_s, -p.max_step_along_m, p.max_step_along_m))
         c_a = float(np.clip(m_a, -p.max_step_angle_rad, p.max_step_angle_rad))
-        if c_a and self._vertices is not None:  # never press the object into the fingers
+        if c_a and gap:  # squeezed: never press the object into the fingers
             q0 = np.asarray(quat, dtype=float)[None, :]
             w_now = self._width(q0, normal)[0]
             w_new = self._width(_quat_mul(_rot_y(np.array([c_a])), q0), normal)[0]

@@ -239,6 +239,18 @@ def read_session(path: str | os.PathLike[str]) -> dict:
     return out
 
 
+def note_outcome(path, ended: str | None = None, **attrs) -> None:
+    """After the fact, on a closed session: replace how it ended (``ended``) and keep more
+    attributes (JSON-encoded when not a plain number or string), e.g. an object check."""
+    with h5py.File(path, "a") as f:
+        if f.attrs.get("format") != SESSION_FORMAT:
+            raise ValueError(f"{path}: not an E-TRoll twin session")
+        if ended is not None:
+            f.attrs["ended"] = ended
+        for k, v in attrs.items():
+            f.attrs[k] = v if isinstance(v, int | float | str) else json.dumps(v)
+
+
 def as_record(session: dict) -> dict:
     """A session in the shape :func:`twin.mirror.replay` takes (like a roll file's)."""
     rec = {k: session[k] for k in ("t", "phase", "theta", "theta_dot", "torque", "palm_width",
