@@ -106,13 +106,20 @@ class Probe:
         self.gripper: TwinTimedGripper | None = None
         self.mirror_s: list[float] = []  # Mirror.step, whole
         self.sensor_s: list[float] = []  # its taxel model (the rest of it is the physics)
+        self.observer_s: list[float] = []  # its observer (0 on a tick without a new sample)
         self.write_s: list[float] = []  # SessionWriter.add (a flush included when it runs)
         self.flush_s: list[float] = []  # the flushes alone
 
 
 def timed_mirror(probe: Probe) -> type:
     class TimedMirror(twin.mirror.Mirror):
-        def step(self, state, pulling, real_raw=None):
+        def _observe(self, *a):
+            t = time.perf_counter()
+            super()._observe(*a)
+            self._observer_s += time.perf_counter() - t
+
+        def step(self, state, pulling, real_raw=None, fresh=True):
+            self._observer_s = 0.0
             if "step" not in self.sensor.__dict__:  # this instance's sensor, once
                 sense = self.sensor.step
 
@@ -124,8 +131,9 @@ def timed_mirror(probe: Probe) -> type:
 
                 self.sensor.step = timed_sense
             t = time.perf_counter()
-            out = super().step(state, pulling, real_raw)
+            out = super().step(state, pulling, real_raw, fresh)
             probe.mirror_s.append(time.perf_counter() - t)
+            probe.observer_s.append(self._observer_s)
             return out
 
     return TimedMirror
@@ -210,11 +218,13 @@ def twin_session(emu: Emulator, procedure, path: Path, out: dict) -> BaseExcepti
         len(timed.ticks_s),
         len(probe.mirror_s),
         len(probe.sensor_s),
+        len(probe.observer_s),
         len(probe.write_s),
     )
     out["ticks_twin_s"] += list(s["tick_s"][:n])
     out["mirror_s"] += probe.mirror_s[:n]
     out["sensor_s"] += probe.sensor_s[:n]
+    out["observer_s"] += probe.observer_s[:n]
     out["session_write_s"] += probe.write_s[:n]
     out["flush_s"] += probe.flush_s
     out["ticks_whole_s"] += timed.ticks_s[:n]
@@ -332,6 +342,7 @@ def main() -> None:
         "ticks_twin_s",
         "mirror_s",
         "sensor_s",
+        "observer_s",
         "session_write_s",
         "flush_s",
         "ticks_whole_s",
@@ -394,6 +405,7 @@ def main() -> None:
             "ticks_twin_s",
             "mirror_s",
             "sensor_s",
+            "observer_s",
             "session_write_s",
             "ticks_whole_s",
             "read_s",
@@ -404,7 +416,7 @@ def main() -> None:
         )
     }
     twin_ms, whole_ms = ms["ticks_twin_s"], ms["ticks_whole_s"]
-    physics = ms["mirror_s"] - ms["sensor_s"]
+    physics = ms["mirror_s"] - ms["sensor_s"] - ms["observer_s"]
     other_twin = twin_ms - ms["mirror_s"]  # the taxel drain (and the first tick's setup)
     # the palm controller, the commands, the call overhead
     host = whole_ms - ms["read_s"] - ms["bus_write_s"] - twin_ms - ms["session_write_s"]
@@ -432,6 +444,7 @@ def main() -> None:
     parts_twin = {
         "mirror_physics": physics,
         "taxel_model": ms["sensor_s"],
+        "observer": ms["observer_s"],
         "drain_and_rest": other_twin,
     }
     line = {
