@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("common", "etroll", "twin", "urdf", "augment", "learn", "real")
 ENGINE = {"twin/world.py", "twin/render.py"}
 ENGINE_FREE = {"twin/controllers.py", "twin/procedure.py", "twin/sensor.py", "twin/taxels.py",
-               "twin/gripper.py", "twin/geometry.py", "twin/seeds.py", "twin/observer.py"}
+               "twin/gripper.py", "twin/geometry.py", "twin/seeds.py", "twin/observer.py",
+               "twin/trace_metrics.py"}
 #: package -> project packages it must never import
 FORBIDDEN = {
     "common": set(PACKAGES) - {"common"},

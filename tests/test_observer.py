@@ -130,8 +130,8 @@ def test_a_start_far_from_the_midpoint_is_said():
                             corr) == []
 
 
-@pytest.mark.parametrize("bad", [{"gap_sd_m": 0.0}, {"grid_along": 4}, {"prior_along_sd_m":
-                                                                       math.nan},
+@pytest.mark.parametrize("bad", [{"gap_sd_m": 0.0}, {"taxel_candidates": 0},
+                                 {"prior_along_sd_m": math.nan}, {"lost_ticks": 0},
                                  {"taxel_sd_rel": -1.0}, {"contact_n": 0.0}])
 def test_observer_params_are_checked(bad):
     with pytest.raises(ValueError):

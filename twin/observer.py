@@ -7,20 +7,26 @@ face landing a little early) accumulates. The observer closes that loop. Its sta
 object's error in the hand's plane, in two coordinates: ``along`` (m), the position along the
 sensing strip, which the joints cannot see (parallel fingers hold an object anywhere along them);
 and ``angle`` (rad), the rotation about the prism axis, which decides whether a face or an edge
-meets each finger. Its estimate is a grid (point-mass) Bayes filter:
+meets each finger. Its estimate is a grid (point-mass) Bayes filter whose belief is kept from
+tick to tick (so a pose the hand cannot yet tell from another, a prism held on an edge and its
+mirror image, keeps both until the measurements part them):
 
-- predict: the twin's simulated step is the process model; the error's variance grows by the
-  process noise (:class:`ObserverParams`);
-- measure, on a grid of candidate corrections around the twin's pose (+-3 sd of the prior):
+- predict: the twin's simulated step is the process model; the belief diffuses by the process
+  noise (scipy.ndimage.gaussian_filter; :class:`ObserverParams`);
+- measure, on the grid's cells:
   1. the gap: the distance between the finger surfaces that the measured joints give, against
-     the twin's own plus the change of the object's width that the candidate angle makes (a
+     the twin's own plus the change of the object's width that the cell's angle makes (a
      hexagon across its corners is 4.6 mm wider than across its faces); the pushing finger
      closes on the object, so the gap is a measurement of the object's width across the fingers;
-  2. the taxels: the pattern the sensor model predicts for the candidate pose (stages 0-1, with
-     the twin's strip force) against the real calibrated readings, re-zeroed on the session's
-     own rest samples, with a free amplitude (the force's size is the physics', not the pose's);
-- update: the posterior over the grid gives the correction's mean and variance; the mirror moves
-  its object by the mean, at most ``max_step_*`` a tick (the solver must not see a jump).
+  2. the rubber finger's torque, against the twin's scaled by the lever of the cell's pad
+     contact (torque = normal force x lever);
+  3. the taxels, on the most probable cells (and, while the belief is wide, on a coarse scan of
+     the whole range): the pattern the sensor model predicts for the cell's pose (stages 0-1,
+     with the twin's strip force, its amplitude known to 30 %) against the real calibrated
+     readings, re-zeroed on the session's own rest samples;
+- update: the belief is multiplied by the (tempered) likelihood; the mean of its dominant mode
+  moves the twin's object, at most ``max_step_*`` a tick (the solver must not see a jump), and
+  the belief moves with it (scipy.ndimage.shift).
 
 Engine-free: it gets states, poses and readings, and returns a :class:`Correction`; the mirror
 applies it to its world. Causal: tick k's correction acts from tick k+1 on, so tick k's
@@ -86,25 +92,23 @@ class ObserverParams:
     #: left the hand); 0.1 mm is of the order of the solver's own penetrations (0.03-0.6 mm,
     #: measured on rolls).
     max_width_step_m: float = 0.1e-3
-    #: Candidates per axis of the grid, at the least.
-    grid_along: int = 11
-    grid_angle: int = 7
-    #: The coarsest step of the grid along the strip, m: a wide search gets more candidates
-    #: (a taxel's kernel is ~6 mm wide: a coarser grid may step over the right place).
-    max_grid_step_along_m: float = 1.0e-3
+    #: The belief's grid: along the strip +-20 mm (the placement's 10 mm and a margin) at
+    #: 0.5 mm, and the angle at 2 deg over one period of the object's symmetry.
+    grid_half_range_along_m: float = 20e-3
+    grid_step_along_m: float = 0.5e-3
+    grid_step_angle_rad: float = math.radians(2.0)
+    #: The taxel model is run on this many of the most probable cells a tick (its cost).
+    taxel_candidates: int = 48
+    #: While the belief is wide (sd along above scan_below_sd_m), the taxel model also scans
+    #: the whole range along, every scan_step_along_m, at the three most probable angles.
+    scan_below_sd_m: float = 2.0e-3
+    scan_step_along_m: float = 2.0e-3
     #: Lost: the best candidate's taxel misfit (chi^2 per used channel) above this on
-    #: ``lost_ticks`` ticks running means the real object is outside the grid (measured on
+    #: ``lost_ticks`` ticks running means the real object is outside the belief (measured on
     #: emulated sessions: <= 0.5 while tracking, 1.3-2.9 when 3-30 mm off); the observer then
-    #: widens its grid to the prior's again.
+    #: starts again from the placement prior.
     lost_fit: float = 1.0
     lost_ticks: int = 3
-    #: The grid never gets finer than this: 0.05 mm and 0.25 deg.
-    min_step_along_m: float = 0.05e-3
-    min_step_angle_rad: float = math.radians(0.25)
-    #: The grid always spans at least this much either side, m: a posterior narrowed by
-    #: ticks whose model errors agree (the same gains, the same kernel) must still see a
-    #: better fit a few mm away.
-    min_half_range_along_m: float = 2.0e-3
     #: Successive ticks' misfits are not independent (the sensor model's errors repeat from
     #: one tick to the next), so each tick's likelihood counts as 1 / tempering of a tick.
     tempering: float = 4.0
@@ -113,10 +117,9 @@ class ObserverParams:
         for name in ("prior_along_sd_m", "process_along_m_per_sqrt_s",
                      "process_angle_rad_per_sqrt_s", "gap_sd_m", "taxel_sd_n",
                      "amplitude_sd", "max_step_along_m", "max_step_angle_rad",
-                     "max_grid_step_along_m",
-                     "max_width_step_m",
-                     "min_step_along_m", "min_half_range_along_m", "tempering",
-                     "min_step_angle_rad"):
+                     "max_width_step_m", "grid_half_range_along_m", "grid_step_along_m",
+                     "grid_step_angle_rad", "tempering", "scan_below_sd_m",
+                     "scan_step_along_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"observer {name} must be a finite number > 0, got {v!r}")
@@ -124,10 +127,12 @@ class ObserverParams:
             raise ValueError(f"observer taxel_sd_rel must be >= 0, got {self.taxel_sd_rel!r}")
         if not (math.isfinite(self.contact_n) and self.contact_n > 0):
             raise ValueError(f"observer contact_n must be > 0, got {self.contact_n!r}")
-        for name in ("grid_along", "grid_angle"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 3 and v % 2 == 1):
-                raise ValueError(f"observer {name} must be an odd whole number >= 3, got {v!r}")
+        if not (isinstance(self.taxel_candidates, int) and self.taxel_candidates >= 1):
+            raise ValueError(f"observer taxel_candidates must be a whole number >= 1, got "
+                             f"{self.taxel_candidates!r}")
+        if not (isinstance(self.lost_ticks, int) and self.lost_ticks >= 1):
+            raise ValueError(f"observer lost_ticks must be a whole number >= 1, got "
+                             f"{self.lost_ticks!r}")
 
 
 #: The observer's columns in a session's ``/observer/correction`` (and :meth:`Correction.as_row`).
@@ -216,10 +221,19 @@ class RestBaseline:
 
 class ObjectObserver:
     """The grid Bayes filter of the module docstring for one object and one taxel strip
-    (``array``, ``calibration``: the twin's, whose predictions are compared)."""
+    (``array``, ``calibration``: the twin's, whose predictions are compared).
+
+    The belief is a grid over the twin object's error, kept from tick to tick: along the strip
+    (+-``grid_half_range_along_m`` at ``grid_step_along_m``) by the angle about the prism axis
+    (one period of the object's symmetry at ``grid_step_angle_rad``; one cell for a cylinder).
+    Kept, not redrawn as a Gaussian every tick, so that two poses the hand cannot yet tell
+    apart (a prism held on an edge, and its mirror image shifted along the strip) both stay
+    in it until the measurements separate them."""
 
     def __init__(self, obj: PrismSpec | str, array, calibration,
                  params: ObserverParams | None = None, rate_hz: float = 45.0) -> None:
+        from scipy import ndimage  # noqa: F401  (imported now: a live tick cannot pay it)
+
         self.obj = resolve_object(obj)
         self.array, self.calibration = array, calibration
         self.params = p = params or ObserverParams()
@@ -227,13 +241,16 @@ class ObjectObserver:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.dt = 1.0 / float(rate_hz)
         self.used = np.asarray(array.params.used_channels, dtype=int)
-        self.var_along = p.prior_along_sd_m ** 2
         if self.obj.is_cylinder:  # the angle of a cylinder changes nothing the hand measures
-            self.var_angle = 0.0
             self._symmetry = 2.0 * math.pi
+            self.angles = np.zeros(1)
         else:
             self._symmetry = 2.0 * math.pi / self.obj.sides if self.obj.sides else 2.0 * math.pi
-            self.var_angle = (self._symmetry / 2.0) ** 2 / 3.0  # uniform over a half symmetry
+            n_a = max(3, int(round(self._symmetry / p.grid_step_angle_rad)))
+            self.angles = (np.arange(n_a) - n_a // 2) * (self._symmetry / n_a)
+        n_s = 2 * int(round(p.grid_half_range_along_m / p.grid_step_along_m)) + 1
+        self.alongs = (np.arange(n_s) - n_s // 2) * p.grid_step_along_m
+        self.belief = self._prior()
         self.baseline = RestBaseline(contact_pa=10.0 * array.params.noise_pa
                                      + 10.0 * float(np.median(calibration.slope_pa_per_n))
                                      * 1e-3)
@@ -241,8 +258,20 @@ class ObjectObserver:
         #: the best candidate's taxel misfit at the last update, per used channel (chi^2 / n)
         self.last_fit = math.nan
         self._lost_run = 0
-        #: times the observer found the object outside its grid and searched the prior again
+        #: times the observer found the object outside its belief and searched the prior again
         self.reacquired = 0
+
+    def _prior(self) -> np.ndarray:
+        """The placement prior: along, the paper's range (a Gaussian of its sd); any angle."""
+        s = self.alongs / self.params.prior_along_sd_m
+        b = np.exp(-0.5 * s * s)[:, None] * np.ones(len(self.angles))[None, :]
+        return b / b.sum()
+
+    @property
+    def var_along(self) -> float:
+        b = self.belief.sum(axis=1)
+        m = float(b @ self.alongs)
+        return float(b @ (self.alongs - m) ** 2)
 
     # ------------------------------------------------------------------ the object's width
     def _width(self, quat: np.ndarray, normal: np.ndarray) -> np.ndarray:
@@ -274,6 +303,61 @@ class ObjectObserver:
         a = (world - origin) @ along
         return (np.where(near, a, 0.0).sum(axis=1) / near.sum(axis=1))
 
+    # ------------------------------------------------------------------ the belief in time
+    def _predict(self) -> None:
+        """The twin's step is the process model: the error diffuses by the process noise."""
+        from scipy import ndimage
+
+        p = self.params
+        sig_s = p.process_along_m_per_sqrt_s * math.sqrt(self.dt) / p.grid_step_along_m
+        sig_a = 0.0 if len(self.angles) == 1 else \
+            p.process_angle_rad_per_sqrt_s * math.sqrt(self.dt) / (self.angles[1] - self.angles[0])
+        self.belief = ndimage.gaussian_filter(self.belief, (sig_s, sig_a),
+                                              mode=("constant", "wrap"), truncate=3.0)
+        self._normalise()
+
+    def _moved(self, along_m: float, angle_rad: float) -> None:
+        """The twin's object was moved by (along, angle): its error is that much smaller."""
+        from scipy import ndimage
+
+        if along_m:
+            self.belief = ndimage.shift(self.belief, (-along_m / self.params.grid_step_along_m,
+                                                      0.0), order=1, mode="constant")
+        if angle_rad and len(self.angles) > 1:
+            self.belief = ndimage.shift(self.belief, (0.0, -angle_rad / (self.angles[1]
+                                                                        - self.angles[0])),
+                                        order=1, mode="grid-wrap")
+        self._normalise()
+
+    def _normalise(self) -> None:
+        total = float(self.belief.sum())
+        if not (math.isfinite(total) and total > 0):
+            self.belief = self._prior()
+        else:
+            self.belief /= total
+
+    def _estimate(self) -> tuple[float, float, float, float]:
+        """The dominant mode's mean (along m, angle rad) and the whole belief's spread about it
+        (sd along, sd angle): two modes give a large sd until one of them has lost."""
+        b = self.belief
+        i, j = np.unravel_index(int(np.argmax(b)), b.shape)
+        lo, hi = max(0, i - 3), min(b.shape[0], i + 4)
+        cols = (np.arange(j - 3, j + 4) % b.shape[1]) if b.shape[1] > 1 else np.array([0])
+        cols = np.unique(cols)
+        region = b[lo:hi][:, cols]
+        w = region / region.sum()
+        m_s = float(w.sum(axis=1) @ self.alongs[lo:hi])
+        if b.shape[1] > 1:  # the angle about the mode's cell, unwrapped around it
+            rel = (self.angles[cols] - self.angles[j] + self._symmetry / 2) % self._symmetry \
+                - self._symmetry / 2
+            m_a = float(self.angles[j] + w.sum(axis=0) @ rel)
+            da = (self.angles - m_a + self._symmetry / 2) % self._symmetry - self._symmetry / 2
+            sd_a = math.sqrt(float(b.sum(axis=0) @ da ** 2))
+        else:
+            m_a, sd_a = 0.0, 0.0
+        sd_s = math.sqrt(float(b.sum(axis=1) @ (self.alongs - m_s) ** 2))
+        return m_s, m_a, sd_s, sd_a
+
     # ------------------------------------------------------------------ one tick
     def update(self, measured: GripperState, twin: GripperState, pos: np.ndarray,
                quat: np.ndarray, strip_force_n: float, pad_force_n: float,
@@ -283,10 +367,7 @@ class ObjectObserver:
         the twin object's link-frame pose, the forces the twin's on the strip and the pad, N,
         ``real_raw_pa`` (n,) the real readings of tick k (None or NaN: none)."""
         p = self.params
-        self.var_along += p.process_along_m_per_sqrt_s ** 2 * self.dt
-        if self.var_angle > 0 or not self.obj.is_cylinder:
-            self.var_angle = min(self.var_angle + p.process_angle_rad_per_sqrt_s ** 2 * self.dt,
-                                 (self._symmetry / 2.0) ** 2 / 3.0)
+        self._predict()
         real_n = None
         if real_raw_pa is not None:
             raw = np.asarray(real_raw_pa, dtype=float)
@@ -296,66 +377,71 @@ class ObjectObserver:
         taxels = real_n is not None and float(real_n.max()) >= p.contact_n
         gap = strip_force_n > 0 and pad_force_n > 0 and not self.obj.is_cylinder
         if not (taxels or gap):
-            return Correction(sd_along_m=math.sqrt(self.var_along),
-                              sd_angle_rad=math.sqrt(self.var_angle))
-        sd_s = math.sqrt(self.var_along)
-        sd_a = math.sqrt(self.var_angle)
-        half_s = max(3.0 * sd_s, p.min_half_range_along_m,
-                     p.min_step_along_m * (p.grid_along // 2))
-        # a wide search (the start, or the object lost) keeps its step at most max_grid_step_m
-        n_s = max(p.grid_along, 2 * math.ceil(half_s / p.max_grid_step_along_m) + 1)
-        ds = np.linspace(-1.0, 1.0, n_s) * half_s
-        if self.obj.is_cylinder:
-            da = np.zeros(1)
-        else:
-            half = min(3.0 * sd_a, self._symmetry / 2.0)
-            da = np.linspace(-1.0, 1.0, p.grid_angle) * max(half, p.min_step_angle_rad
-                                                             * (p.grid_angle // 2))
-        S, A = np.meshgrid(ds, da, indexing="ij")  # (Ns, Na)
-        s_flat, a_flat = S.ravel(), A.ravel()
-        # the strip frame of the twin's sensing finger: along = column 2, normal = column 0
+            m_s, m_a, sd_s, sd_a = self._estimate()
+            return Correction(sd_along_m=sd_s, sd_angle_rad=sd_a)
+        pos = np.asarray(pos, dtype=float)
+        quat = np.asarray(quat, dtype=float)
         _, rot = surface_frames(np.array([twin.theta_rad[Finger.SENSING]]),
                                 np.array([twin.palm_width_m]), Finger.SENSING)
         along_axis, normal = rot[0][:, 2], rot[0][:, 0]
-        cand_pos = np.asarray(pos, dtype=float)[None, :] + s_flat[:, None] * along_axis
-        cand_quat = _quat_mul(_rot_y(a_flat), np.asarray(quat, dtype=float)[None, :])
-        cost = np.zeros(len(s_flat))  # the measurements' chi^2; the prior is added below
+        n_s, n_a = self.belief.shape
+        cost = np.zeros((n_s, n_a))  # the measurements' chi^2 on every cell
+        quats_a = _quat_mul(_rot_y(self.angles), quat[None, :])  # (Na, 4)
         used = 0
         if gap:
-            widths = self._width(cand_quat, normal)
-            w0 = self._width(np.asarray(quat, dtype=float)[None, :], normal)[0]
-            # where the object is along the strip (the twin's contact, from its centre)
-            along0 = float((np.asarray(pos) - surface_frames(
-                np.array([twin.theta_rad[Finger.SENSING]]), np.array([twin.palm_width_m]),
-                Finger.SENSING)[0][0]) @ along_axis)
+            widths = self._width(quats_a, normal)
+            w0 = self._width(quat[None, :], normal)[0]
+            o_s = surface_frames(np.array([twin.theta_rad[Finger.SENSING]]),
+                                 np.array([twin.palm_width_m]), Finger.SENSING)[0][0]
+            along0 = float((pos - o_s) @ along_axis)
             meas = strip_gap_m(measured, along0) - strip_gap_m(twin, along0)
             if math.isfinite(meas):
-                cost = cost + ((meas - (widths - w0)) / p.gap_sd_m) ** 2
+                cost += (((meas - (widths - w0)) / p.gap_sd_m) ** 2)[None, :]
                 used |= 1
-        if gap and self._vertices is not None:
             # the rubber finger's torque: the lever of the pad contact moves with the candidate
             o_p, rot_p = surface_frames(np.array([twin.theta_rad[Finger.RUBBER]]),
                                         np.array([twin.palm_width_m]), Finger.RUBBER)
             frame = (o_p[0], rot_p[0][:, 0], rot_p[0][:, 2])
             l_mid = DEFAULT_GRIPPER.taxels.midpoint_along_finger_m
-            lever = self._contact_along(cand_pos, cand_quat, *frame) + l_mid
-            lever0 = self._contact_along(np.asarray(pos, dtype=float)[None, :],
-                                         np.asarray(quat, dtype=float)[None, :], *frame)[0] \
-                + l_mid
+            lever0 = self._contact_along(pos[None, :], quat[None, :], *frame)[0] + l_mid
             tau_twin = float(twin.torque_nm[Finger.RUBBER])
             tau_meas = float(measured.torque_nm[Finger.RUBBER])
             if lever0 > 0 and math.isfinite(tau_meas):
-                pred_tau = tau_twin * lever / lever0
+                # the lever at (s, a): the angle's contact point, moved along with s
+                lever_a = self._contact_along(np.repeat(pos[None, :], n_a, axis=0), quats_a,
+                                              *frame) + l_mid
+                pad_along = float(frame[2] @ along_axis)  # ~ +-1 with parallel fingers
+                lever = lever_a[None, :] + pad_along * self.alongs[:, None]
                 sd = p.torque_sd_nm + p.torque_sd_rel * abs(tau_meas)
-                cost = cost + ((tau_meas - pred_tau) / sd) ** 2
+                cost += ((tau_meas - tau_twin * lever / lever0) / sd) ** 2
                 used |= 4
         if taxels:
-            th = np.full(len(s_flat), float(twin.theta_rad[Finger.SENSING]))
-            wd = np.full(len(s_flat), float(twin.palm_width_m))
+            # the taxel model on the cells that matter: the most probable ones so far
+            pre = np.log(np.maximum(self.belief, 1e-300)) - 0.5 * cost / p.tempering
+            k = min(p.taxel_candidates, pre.size)
+            idx = np.argpartition(pre.ravel(), -k)[-k:]
+            ii, jj = np.unravel_index(idx, pre.shape)
+            if self._estimate()[2] > p.scan_below_sd_m:
+                # a wide belief (the start, or the object lost): also scan the whole range
+                # along, coarsely, at the most probable angles, so that a place the belief
+                # thinks unlikely can still win on the taxels
+                every = max(1, int(round(p.scan_step_along_m / p.grid_step_along_m)))
+                rows = np.arange(0, n_s, every)
+                best_cols = np.argsort(pre.max(axis=0))[-min(3, n_a):]
+                si, sj = np.meshgrid(rows, best_cols, indexing="ij")
+                pairs = np.unique(np.concatenate([np.stack([ii, jj], 1),
+                                                  np.stack([si.ravel(), sj.ravel()], 1)]),
+                                  axis=0)
+                ii, jj = pairs[:, 0], pairs[:, 1]
+                k = len(ii)
+            cand_pos = pos[None, :] + self.alongs[ii][:, None] * along_axis
+            cand_quat = quats_a[jj]
+            th = np.full(k, float(twin.theta_rad[Finger.SENSING]))
+            wd = np.full(k, float(twin.palm_width_m))
             grid, q = line_loads(self.obj, self.array.params, th, wd, cand_pos, cand_quat,
                                  # the pattern's shape: a twin object off the strip still has
-                                 # one (the amplitude is free)
-                                 np.full(len(s_flat), max(float(strip_force_n), 1.0)))
+                                 # one (its amplitude: below)
+                                 np.full(k, max(float(strip_force_n), 1.0)))
             lo, hi = across_extent(float(pos[1]), self.obj.height_m,
                                    self.array.params.strip_width_m)
             pred = self.array.pressure_profile(grid, q, lo, hi)[:, self.used] \
@@ -370,44 +456,39 @@ class ObjectObserver:
             amp = np.clip((pred @ r / sd ** 2 + prior) / (pp + prior), 0.0, None)
             resid = r[None, :] - amp[:, None] * pred
             chi2 = np.einsum("kn,kn->k", resid, resid) / sd ** 2 + (amp - 1.0) ** 2 * prior
-            cost = cost + chi2
+            # a cell not evaluated: interpolated along its angle's evaluated cells, else the
+            # worst evaluated one (it was improbable)
+            taxel_cost = np.full((n_s, n_a), float(chi2.max()))
+            for j in np.unique(jj):
+                sel = jj == j
+                order = np.argsort(ii[sel])
+                xs, ys = ii[sel][order], chi2[sel][order]
+                span = slice(int(xs[0]), int(xs[-1]) + 1)
+                taxel_cost[span, j] = np.interp(np.arange(span.start, span.stop), xs, ys)
+            cost += taxel_cost
             used |= 2
             self.last_fit = float(chi2.min()) / len(self.used)
             self._lost_run = self._lost_run + 1 if self.last_fit > p.lost_fit else 0
-        # the posterior over the grid: the tempered measurements and the prior
-        cost = cost / p.tempering + (s_flat / sd_s) ** 2
-        if sd_a > 0:
-            cost = cost + (a_flat / sd_a) ** 2
-        wgt = np.exp(-0.5 * (cost - cost.min()))
-        wgt /= wgt.sum()
-        m_s, m_a = float(wgt @ s_flat), float(wgt @ a_flat)
-        step_s = float(ds[1] - ds[0])
-        step_a = float(da[1] - da[0]) if len(da) > 1 else 0.0
-        # a grid cannot show a spread finer than its step: a uniform cell's variance is the floor
-        v_s = max(float(wgt @ (s_flat - m_s) ** 2), step_s ** 2 / 12.0)
-        v_a = max(float(wgt @ (a_flat - m_a) ** 2), step_a ** 2 / 12.0) if sd_a > 0 else 0.0
+        self.belief = self.belief * np.exp(-0.5 * (cost - cost.min()) / p.tempering)
+        self._normalise()
+        if self._lost_run >= p.lost_ticks:  # the object is not where the belief holds it
+            self.belief = self._prior()
+            self._lost_run = 0
+            self.reacquired += 1
+        m_s, m_a, _, _ = self._estimate()
         c_s = float(np.clip(m_s, -p.max_step_along_m, p.max_step_along_m))
         c_a = float(np.clip(m_a, -p.max_step_angle_rad, p.max_step_angle_rad))
         if c_a and gap:  # squeezed: never press the object into the fingers
-            q0 = np.asarray(quat, dtype=float)[None, :]
+            q0 = quat[None, :]
             w_now = self._width(q0, normal)[0]
             w_new = self._width(_quat_mul(_rot_y(np.array([c_a])), q0), normal)[0]
             grow = abs(w_new - w_now)
             if grow > p.max_width_step_m:
                 c_a *= p.max_width_step_m / grow
-        # what is not applied this tick stays in the error's variance
-        self.var_along = v_s + (m_s - c_s) ** 2
-        if sd_a > 0:
-            self.var_angle = v_a + (m_a - c_a) ** 2
-        if self._lost_run >= p.lost_ticks:  # search the whole prior again from the next tick
-            self.var_along = max(self.var_along, p.prior_along_sd_m ** 2)
-            if not self.obj.is_cylinder:
-                self.var_angle = (self._symmetry / 2.0) ** 2 / 3.0
-            self._lost_run = 0
-            self.reacquired += 1
-        return Correction(along_m=c_s, angle_rad=c_a, sd_along_m=math.sqrt(self.var_along),
-                          sd_angle_rad=math.sqrt(self.var_angle), used=used)
-
+        self._moved(c_s, c_a)  # the mirror applies it now: the error is that much smaller
+        _, _, sd_s, sd_a = self._estimate()
+        return Correction(along_m=c_s, angle_rad=c_a, sd_along_m=sd_s, sd_angle_rad=sd_a,
+                          used=used)
 
 
 #: A twin object that carried no load on the strip this long, while the real strip felt the
