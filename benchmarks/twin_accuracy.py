@@ -16,14 +16,17 @@ the twin's physics alone). Per session:
 - the observer's own compute per tick (the replay's wall time with the observer less
   without, over the ticks), ms.
 
-Plants: ``default`` (the emulator's default plant file) and ``far`` (examples/far_plant.toml:
-30 % gain spread, 2 mm hole offset). Plant seeds 301, 302, 303 by default: the observer's
-noise model was set looking at seeds 11-14, 101-103 and 201-203, never at these.
+Plants: ``default`` (the emulator's default plant file), ``far`` (examples/far_plant.toml:
+30 % gain spread, 2 mm hole offset) and two whose physics differ in kind from the twin's:
+``soft`` (examples/soft_plant.toml: softer rubber, a heavier object with rounded edges) and
+``sloppy`` (examples/sloppy_plant.toml: servo backlash and compliance). Plant seeds 301,
+302, 303 by default: the observer's noise model was set looking at seeds 11-14, 101-103 and
+201-203, never at these.
 Targets (issue 18): p95 position error <= 1 mm and angle error <= 3 deg on every object and
 plant.
 
     python benchmarks/twin_accuracy.py [--sessions 3] [--objects cylinder,hexagon,square]
-                                       [--plants default,far] [--json-out FILE]
+                                       [--plants default,far,soft,sloppy] [--json-out FILE]
                                        [--markdown-out FILE] [--from-json FILE]
 
 One JSON line per cell (object x plant) with its target and ``target_met``, then a summary.
@@ -49,7 +52,9 @@ from real.plant import load_plant_file, lockstep_run  # noqa: E402
 from twin.mirror import replay  # noqa: E402
 from urdf.spec import resolve_object  # noqa: E402
 
-PLANTS = {"default": None, "far": ROOT / "examples" / "far_plant.toml"}
+PLANTS = {"default": None, "far": ROOT / "examples" / "far_plant.toml",
+          "soft": ROOT / "examples" / "soft_plant.toml",
+          "sloppy": ROOT / "examples" / "sloppy_plant.toml"}
 TARGET_P95_MM = 1.0
 TARGET_ANGLE_DEG = 3.0
 
@@ -103,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sessions", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=301)
     ap.add_argument("--objects", default="cylinder,hexagon,square")
-    ap.add_argument("--plants", default="default,far")
+    ap.add_argument("--plants", default="default,far,soft,sloppy")
     ap.add_argument("--json-out", default=None, help="also write every line to this file")
     ap.add_argument("--markdown-out", default=None,
                     help="also write docs/twin.md's table (markdown) to this file")

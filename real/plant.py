@@ -29,6 +29,13 @@ Plant file (every key optional; units in the names)::
     noise_pa = 6.0               # the twin's default: 5.0
     dead_time_ms = 3.0           # from a command reaching a servo to the joint acting on it
     physics_hz = 240.0
+    # what the twin does not model (all off by default):
+    rubber_stiffness_n_m = 3e4   # the finger surfaces' contact compliance (rigid if unset);
+    rubber_damping_n_s_m = 30.0  #   E A / t of a 1 MPa, 3 mm rubber under a 50 x 2 mm line
+    object_mass_scale = 1.0      # the object heavier or lighter than the twin's
+    edge_radius_mm = 0.0         # the prism's edges rounded (a worn or printed edge)
+    backlash_deg = 0.0           # the finger servos' gear backlash (dead band on reversal)
+    servo_stiffness_nm_per_deg = 0  # the finger servos' compliance under load (0: stiff)
     [hardware]                   # the servo mapping, as real.hardware.HardwareConfig
     sensing_id = 1
     rubber_id = 2
@@ -78,6 +85,12 @@ class PlantParams:
     noise_pa: float = 6.0
     dead_time_s: float = 0.003
     physics_hz: float = 240.0
+    rubber_stiffness_n_m: float | None = None
+    rubber_damping_n_s_m: float = 30.0
+    object_mass_scale: float = 1.0
+    edge_radius_m: float = 0.0
+    backlash_rad: float = 0.0
+    servo_stiffness_nm_per_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if self.object not in ALL_OBJECTS:
@@ -92,6 +105,58 @@ class PlantParams:
                 raise PlantError(f"plant {name} must be >= 0, got {v!r}")
         if self.dead_time_s > 0.1:
             raise PlantError("plant dead_time_ms must be at most 100 ms")
+        for name in ("rubber_damping_n_s_m", "edge_radius_m", "backlash_rad",
+                     "servo_stiffness_nm_per_rad"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise PlantError(f"plant {name} must be >= 0, got {v!r}")
+        if self.rubber_stiffness_n_m is not None and not (
+                isinstance(self.rubber_stiffness_n_m, int | float)
+                and math.isfinite(self.rubber_stiffness_n_m) and self.rubber_stiffness_n_m > 0):
+            raise PlantError(f"plant rubber_stiffness_n_m must be > 0, got "
+                             f"{self.rubber_stiffness_n_m!r}")
+        if not (isinstance(self.object_mass_scale, int | float)
+                and math.isfinite(self.object_mass_scale) and 0.1 <= self.object_mass_scale <= 10):
+            raise PlantError(f"plant object_mass_scale must be 0.1-10, got "
+                             f"{self.object_mass_scale!r}")
+        if self.edge_radius_m > 0.005:
+            raise PlantError("plant edge_radius_mm must be at most 5 mm")
+        if self.backlash_rad > math.radians(5.0):
+            raise PlantError("plant backlash_deg must be at most 5 deg")
+
+    def prism(self):
+        """The plant's object: the named one, its edges rounded by ``edge_radius_m`` (a
+        polygon's corners replaced by arcs: the inset polygon grown back by the radius,
+        shapely's buffer; the cylinder is unchanged)."""
+        from urdf.spec import PrismSpec, resolve_object
+
+        obj = resolve_object(self.object)
+        if obj.is_cylinder or self.edge_radius_m <= 0:
+            return obj
+        from shapely.geometry import Polygon
+
+        r = self.edge_radius_m
+        outline = Polygon(obj.polygon_xz()).buffer(-r).buffer(r, quad_segs=4)
+        v = np.asarray(outline.exterior.coords)[:-1]
+        if Polygon(v).exterior.is_ccw is False:
+            v = v[::-1]
+        return PrismSpec(name=f"{obj.name}_r{int(round(r * 1e5))}", sides=len(v),
+                         inscribed_diameter_m=obj.inscribed_diameter_m, height_m=obj.height_m,
+                         infill=obj.infill, shell_thickness_m=obj.shell_thickness_m,
+                         density_kg_m3=obj.density_kg_m3, friction=obj.friction,
+                         rgba=obj.rgba, vertices_m=tuple(map(tuple, v.tolist())))
+
+    def physics(self):
+        """The plant's physics (twin.world.PhysicsParams): its frictions, mass, rubber."""
+        from twin.world import PhysicsParams
+
+        return PhysicsParams(physics_hz=self.physics_hz, object_friction=self.object_friction,
+                             strip_friction=self.strip_friction,
+                             rubber_friction=self.rubber_friction,
+                             object_mass_scale=self.object_mass_scale,
+                             finger_contact_stiffness_n_m=self.rubber_stiffness_n_m,
+                             finger_contact_damping_n_s_m=self.rubber_damping_n_s_m
+                             if self.rubber_stiffness_n_m is not None else None)
         if not isinstance(self.seed, int) or self.seed < 0:
             raise PlantError(f"plant seed must be a whole number >= 0, got {self.seed!r}")
         if self.taxel_gains is not None and not all(
@@ -123,9 +188,71 @@ class PlantParams:
         return array, calibrate(array, np.random.default_rng([self.seed, 2]))
 
 
+class ServoSlop:
+    """What a real finger servo adds to a position command that the twin's world does not
+    model (engine-free): gear backlash, a dead band of ``backlash_rad`` that a reversing goal
+    must cross before the output moves (the output's goal stays within half of it of the
+    commanded one, where it was), and compliance, the output giving way under its load by
+    torque / ``stiffness_nm_per_rad`` (0: stiff)."""
+
+    def __init__(self, backlash_rad: float = 0.0, stiffness_nm_per_rad: float = 0.0) -> None:
+        self.backlash_rad = float(backlash_rad)
+        self.stiffness = float(stiffness_nm_per_rad)
+        self._out: dict = {}
+
+    @property
+    def active(self) -> bool:
+        return self.backlash_rad > 0 or self.stiffness > 0
+
+    def target(self, finger: Finger, theta_rad: float, torque_nm: float) -> float:
+        """The output's goal for a commanded ``theta_rad`` under ``torque_nm`` (theta sense)."""
+        half = 0.5 * self.backlash_rad
+        prev = self._out.get(finger, theta_rad)
+        out = min(max(prev, theta_rad - half), theta_rad + half)
+        self._out[finger] = out
+        if self.stiffness > 0:
+            out -= torque_nm / self.stiffness
+        return out
+
+
+class SlopGripper:
+    """A :class:`twin.world.SimWorld` whose finger servos have a plant's backlash and
+    compliance (:class:`ServoSlop`): position commands are passed on through the slop, and
+    again at every ``advance`` with the load of that moment; everything else is the world's."""
+
+    def __init__(self, world, slop: ServoSlop) -> None:
+        self.world, self.slop = world, slop
+        self._position: dict = {}  # finger: (commanded theta, profile velocity)
+
+    def __getattr__(self, name: str):
+        return getattr(self.world, name)
+
+    def _send(self, finger: Finger) -> None:
+        theta, speed = self._position[finger]
+        torque = float(self.world.state().torque_nm[finger])
+        self.world.command_finger_position(finger, self.slop.target(finger, theta, torque),
+                                           speed)
+
+    def command_finger_position(self, finger: Finger, theta_rad: float,
+                                profile_velocity_rad_s: float) -> None:
+        self._position[finger] = (theta_rad, profile_velocity_rad_s)
+        self._send(finger)
+
+    def command_finger_torque(self, finger: Finger, torque_nm: float) -> None:
+        self._position.pop(finger, None)
+        self.world.command_finger_torque(finger, torque_nm)
+
+    def advance(self, until_s: float) -> None:
+        for finger in list(self._position):
+            self._send(finger)
+        self.world.advance(until_s)
+
+
 _PLANT_KEYS = {"object", "x0_mm", "angle0_deg", "seed", "object_friction", "strip_friction",
                "rubber_friction", "taxel_gain_spread", "taxel_gains", "hole_offset_mm",
-               "noise_pa", "dead_time_ms", "physics_hz"}
+               "noise_pa", "dead_time_ms", "physics_hz", "rubber_stiffness_n_m",
+               "rubber_damping_n_s_m", "object_mass_scale", "edge_radius_mm", "backlash_deg",
+               "servo_stiffness_nm_per_deg"}
 _HARDWARE_KEYS = {"sensing_id", "rubber_id", "palm_id", "baud", "palm_zero_width_mm"}
 
 
@@ -153,7 +280,10 @@ def load_plant_file(path: str | Path | None) -> tuple[PlantParams, HardwareConfi
             raise PlantError(f"plant file {path}: unknown [{name}] keys {sorted(bad)}")
     kw: dict[str, Any] = {}
     scale = {"x0_mm": ("x0_m", 1e-3), "hole_offset_mm": ("hole_offset_m", 1e-3),
-             "dead_time_ms": ("dead_time_s", 1e-3), "angle0_deg": ("angle0_rad", math.pi / 180)}
+             "dead_time_ms": ("dead_time_s", 1e-3), "angle0_deg": ("angle0_rad", math.pi / 180),
+             "edge_radius_mm": ("edge_radius_m", 1e-3),
+             "backlash_deg": ("backlash_rad", math.pi / 180),
+             "servo_stiffness_nm_per_deg": ("servo_stiffness_nm_per_rad", 180 / math.pi)}
     try:
         for k, v in plant.items():
             if k in scale:
@@ -254,7 +384,7 @@ class EmulatedETroll:
         self.world = self._new_world()
         array, calibration = p.strip()
         self.strip_calibration = calibration
-        self.sensor = StreamingSensor(p.object, array, calibration,
+        self.sensor = StreamingSensor(p.prism(), array, calibration,
                                       np.random.default_rng([p.seed, 3]),
                                       rate_hz=self._taxel_rate)
         servos = {i: EmulatedServo(i) for i in hw.ids}
@@ -290,15 +420,12 @@ class EmulatedETroll:
     def _new_world(self):
         """The plant at the start of a run: the hand open, the object where the plant file
         puts it, held by the operator between the open fingers until the grasp closes on it."""
-        from twin.world import PhysicsParams, SimWorld
+        from twin.world import SimWorld
 
         p = self.params
-        world = SimWorld(p.object, x0_m=p.x0_m, angle0_rad=p.angle0_rad,
-                         params=PhysicsParams(physics_hz=p.physics_hz,
-                                              object_friction=p.object_friction,
-                                              strip_friction=p.strip_friction,
-                                              rubber_friction=p.rubber_friction))
+        world = SimWorld(p.prism(), x0_m=p.x0_m, angle0_rad=p.angle0_rad, params=p.physics())
         world.hold_object()
+        self.slop = ServoSlop(p.backlash_rad, p.servo_stiffness_nm_per_rad)
         self._grasp_began = None
         return world
 
@@ -403,7 +530,10 @@ class EmulatedETroll:
                 q = cal.sign * (ct.position_to_rad(g.goal_position) - cal.zero_rad)
                 speed = ct.BY_NAME["profile_velocity"].to_si(g.profile_velocity)
                 speed = speed if speed > 0 else w.spec.servo.no_load_speed_rad_s
-                w.command_finger_position(finger, HALF_PI + q, speed)
+                goal = HALF_PI + q
+                if self.slop.active:
+                    goal = self.slop.target(finger, goal, float(st.torque_nm[finger]))
+                w.command_finger_position(finger, goal, speed)
         g = goals[hw.palm_id]
         if g.torque_enabled and g.mode in (ct.POSITION_MODE, ct.EXTENDED_POSITION_MODE,
                                            ct.CURRENT_BASED_POSITION_MODE):
@@ -486,7 +616,6 @@ def lockstep_run(params: PlantParams, procedure=None, *, seed: int = 0, index: i
     from twin.procedure import TABLE_I
     from twin.roll import RollConfig, initial_pose, run_roll
     from twin.taxels import across_extent, roll_line_loads, sense
-    from twin.world import PhysicsParams
 
     procedure = procedure or TABLE_I
     p = params
@@ -494,13 +623,13 @@ def lockstep_run(params: PlantParams, procedure=None, *, seed: int = 0, index: i
         d_x0, d_angle = initial_pose(p.object, seed, index)
         x0_m = d_x0 if x0_m is None else x0_m
         angle0_rad = d_angle if angle0_rad is None else angle0_rad
+    prism = p.prism()
     cfg = RollConfig(object_name=p.object, x0_m=float(x0_m), angle0_rad=float(angle0_rad),
-                     seed=seed, index=index,
-                     physics=PhysicsParams(physics_hz=p.physics_hz,
-                                           object_friction=p.object_friction,
-                                           strip_friction=p.strip_friction,
-                                           rubber_friction=p.rubber_friction))
-    roll = run_roll(cfg, procedure)
+                     seed=seed, index=index, physics=p.physics(),
+                     custom_object=None if prism.name == p.object else prism)
+    slop = ServoSlop(p.backlash_rad, p.servo_stiffness_nm_per_rad)
+    roll = run_roll(cfg, procedure,
+                    drive=(lambda world: SlopGripper(world, slop)) if slop.active else None)
     array, calibration = p.strip()
     # the plant's strip, as its taxel stream senses (drift and noise from the plant's seed)
     grid, q = roll_line_loads(roll, array.params)

@@ -14,7 +14,7 @@ import numpy as np
 
 from twin.controllers import FixedPalm, PalmController, make_palm_controller
 from twin.geometry import surface_frames
-from twin.gripper import Finger, GripperState
+from twin.gripper import Finger, Gripper, GripperState
 from twin.procedure import INITIAL_RANGE_M, TABLE_I, Procedure, draw_initial_pose, run_procedure
 from twin.seeds import roll_streams
 from twin.world import MAX_CONTACTS, PhysicsParams, SimWorld
@@ -255,9 +255,13 @@ FrameHook = Callable[[SimWorld, int, GripperState, int], None]
 
 def run_roll(config: RollConfig, procedure: Procedure = TABLE_I,
              palm: PalmController | None = None, on_tick: FrameHook | None = None,
-             on_finish: Callable[[SimWorld], None] | None = None) -> Roll:
+             on_finish: Callable[[SimWorld], None] | None = None,
+             drive: Callable[[SimWorld], Gripper] | None = None) -> Roll:
     """Simulate one roll of ``config`` through ``procedure`` and return its record: the one
-    function that builds and runs a roll, for ``etroll roll``, ``snapshot`` and ``augment``."""
+    function that builds and runs a roll, for ``etroll roll``, ``snapshot`` and ``augment``.
+    ``drive(world)``: the :class:`twin.gripper.Gripper` the procedure commands, wrapping the
+    world (an emulated plant's servos with backlash and compliance: real.plant); default the
+    world itself."""
     config.validate()
     if palm is None:
         palm = make_palm_controller(config.palm, config.fixed_width_m)
@@ -273,7 +277,8 @@ def run_roll(config: RollConfig, procedure: Procedure = TABLE_I,
             def hook(k: int, state: GripperState, phase: int) -> None:
                 rec(k, state, phase)
                 on_tick(world, k, state, phase)
-        run_procedure(world, procedure, palm, on_sample=hook)
+        run_procedure(world if drive is None else drive(world), procedure, palm,
+                      on_sample=hook)
         if on_finish is not None:
             on_finish(world)
         mass = world.object_mass_kg

@@ -52,6 +52,11 @@ class PhysicsParams:
     rubber_friction: float | None = None  # None: GripperSpec.rubber_friction
     spinning_friction: float | None = None  # None: GripperSpec.spinning_friction
     object_mass_scale: float = 1.0  # multiplies the trimesh-computed mass (and inertia)
+    # The finger surfaces' contact compliance, N/m and N s/m (PyBullet per-link contact
+    # stiffness and damping); None: rigid (the twin's default, docs/architecture.md). An
+    # emulated plant with softer or stiffer rubber sets them (real.plant.PlantParams).
+    finger_contact_stiffness_n_m: float | None = None
+    finger_contact_damping_n_s_m: float | None = None
     contact_gap_m: float = 0.0002  # initial clearance between object and each finger surface
 
 
@@ -178,6 +183,9 @@ class SimWorld:
         self.command_palm_width(width)
         for f in Finger:
             self.command_finger_position(f, math.pi / 2, g.servo.no_load_speed_rad_s)
+        if p.finger_contact_stiffness_n_m is not None:
+            self.soften_finger_surfaces(p.finger_contact_stiffness_n_m,
+                                        _or(p.finger_contact_damping_n_s_m, 0.0))
         self.steps = 0
 
     def _object_x_extent(self, angle_rad: float) -> tuple[float, float]:
