@@ -1,18 +1,18 @@
 """Calibrated parameters in a dataset: a params file (``etroll calibrate``) held by value.
 
-:class:`CalibratedParams` is the content of a params TOML (twin.calibrate's format: the strip's
+:class:`CalibratedParams` is the content of a params TOML (twinmode.calibrate's format: the strip's
 hole offset, kernel fwhm, relaxation, per-taxel gains and baselines, their one-sd
-uncertainties, the optional ``[contact]`` frictions), read and validated by twin.calibrate
-(:func:`~twin.calibrate.load_params`, :func:`~twin.calibrate.load_params_sd`,
-:func:`~twin.calibrate.load_contact`). A dataset's config stores it whole
+uncertainties, the optional ``[contact]`` frictions), read and validated by twinmode.calibrate
+(:func:`~twin.params.load_params`, :func:`~twin.params.load_params_sd`,
+:func:`~twin.params.load_contact`). A dataset's config stores it whole
 (:meth:`CalibratedParams.to_dict`), so the dataset is reproducible without the file and its
 digest changes with any value in it.
 
 Each roll's strip (and frictions) follows from :meth:`CalibratedParams.draw`: with a spread
 ``K`` every value is drawn from a normal distribution about the calibrated value with sd
 ``K x`` the file's sd (an sd not identified, nan, or infinite: the value is held), clipped to
-the ranges :func:`~twin.calibrate.load_params` accepts; ``K = 0`` gives the calibrated values
-exactly. :meth:`CalibratedParams.array` builds the strip as :func:`twin.calibrate.load_params`
+the ranges :func:`~twin.params.load_params` accepts; ``K = 0`` gives the calibrated values
+exactly. :meth:`CalibratedParams.array` builds the strip as :func:`twin.params.load_params`
 does, so ``etroll roll --params P`` and ``etroll augment --params P`` sense with the same one.
 """
 
@@ -54,7 +54,7 @@ class CalibratedParams:
     relaxation_tau_s_sd: float | None = None
     gains_sd: tuple[float | None, ...] = ()
     baselines_pa_sd: tuple[float | None, ...] = ()
-    # [contact]: (name, value, sd) for the frictions that apply (twin.calibrate.CONTACT_KEYS)
+    # [contact]: (name, value, sd) for the frictions that apply (twin.params.CONTACT_KEYS)
     contact: tuple[tuple[str, float, float | None], ...] = ()
     unit_seed: int = 0
     source: str | None = None
@@ -65,7 +65,7 @@ class CalibratedParams:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> CalibratedParams:
         """Read and validate a params file; ValueError (one line naming the file) if bad."""
-        from twin.calibrate import load_contact, load_params, load_params_sd
+        from twin.params import load_contact, load_params, load_params_sd
         from twin.taxels import UNIT_SEED
 
         array = load_params(path)  # validates the whole file ([sensor] and [contact])
@@ -136,7 +136,7 @@ class CalibratedParams:
         the stated sd (None: held at the value), clipped to the ranges load_params accepts.
         Always the same number of draws in the same order (strip scalars, gains, baselines,
         every contact key), so an sd or a friction present or not never shifts the others."""
-        from twin.calibrate import _RANGES, CONTACT_KEYS, GAIN_RANGE
+        from twin.params import CONTACT_KEYS, GAIN_RANGE, RANGES
 
         n = len(self.gains)
         z = rng.standard_normal(len(STRIP_KEYS) + 2 * n + len(CONTACT_KEYS))
@@ -148,7 +148,7 @@ class CalibratedParams:
             return value if sd is None else float(np.clip(value + spread * sd * zz, lo, hi))
 
         for i, k in enumerate(STRIP_KEYS):
-            out[k] = around(getattr(self, k), getattr(self, k + "_sd"), z[i], *_RANGES[k])
+            out[k] = around(getattr(self, k), getattr(self, k + "_sd"), z[i], *RANGES[k])
         j = len(STRIP_KEYS)
         bp = self.base_array().params
         out["gains"] = np.array(
@@ -183,7 +183,7 @@ class CalibratedParams:
 
     def array(self, values: dict[str, Any] | None = None):
         """The strip (:class:`twin.sensor.BarometerArray`) for ``values`` (default: the calibrated
-        ones), built as :func:`twin.calibrate.load_params` builds it."""
+        ones), built as :func:`twin.params.load_params` builds it."""
         from twin.sensor import BarometerArray
 
         v = self.values() if values is None else values
@@ -206,7 +206,7 @@ class CalibratedParams:
 
     def calibration(self):
         """The calibrated strip's calibration (the paper's weights), as
-        :func:`twin.calibrate.apply_params_to_unit` computes it; one per dataset."""
+        :func:`twin.params.apply_params_to_unit` computes it; one per dataset."""
         return _calibration(self)
 
 

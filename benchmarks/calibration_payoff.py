@@ -16,7 +16,7 @@ more noise, less friction and a servo dead time (real/plant.py).
 3. Each Table III model (features -> scaler -> PCA 95 % -> model) is trained on each set and
    tested on the test rolls. The test rolls' traces are calibrated as the user of each twin
    would: with the project's unit's calibration for the default twin (what ``etroll hw run``
-   stored), with the calibrated strip's (``twin.calibrate.apply_params_to_unit``) otherwise.
+   stored), with the calibrated strip's (``twin.params.apply_params_to_unit``) otherwise.
 
 Prints two JSON lines: the calibration (fitted against the plant's values, the held-out
 normalised RMSE before and after) and the payoff (accuracy per training set and model on the
@@ -51,8 +51,8 @@ def record_session(work: Path, index: int, plant_seed: int, procedure, name: str
     from real.record import config_dict, run_hardware, save_hardware_record
     from twin.controllers import make_palm_controller
     from twin.io import read_roll_file
-    from twin.mirror import replay
-    from twin.session import save_session
+    from twinmode.mirror import replay
+    from twinmode.session import save_session
 
     run, session = work / f"calibration_run_{index}.h5", work / f"session_{index}.h5"
     if not run.exists():
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     from learn.data import load_any, load_roll_files
     from learn.features import PeakFeatures
     from learn.models import PAPER_TABLE_III, make_pipelines
-    from twin.calibrate import apply_params_to_unit
+    from twin.params import apply_params_to_unit
     from twin.procedure import PALM_STUDY, TABLE_I
 
     tmp = tempfile.TemporaryDirectory() if args.work_dir is None else None

@@ -27,8 +27,8 @@ from real.plant import EmulatedETroll, PlantParams
 from real.record import run_hardware, save_hardware_record
 from twin.controllers import make_palm_controller
 from twin.io import read_roll_file
-from twin.mirror import Mirror, replay
 from twin.procedure import PALM_STUDY
+from twinmode.mirror import Mirror, replay
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,7 +4,7 @@ ground truth, on every object and plant, over whole Table I sessions.
 Each session is the emulated robot stepped in lockstep with its host
 (:func:`real.plant.lockstep_run`: the plant's own friction, strip, noise and placement, the
 joints at the XM430's resolution), so the figures do not depend on how busy the machine is.
-It is mirrored twice by :func:`twin.mirror.replay` with the twin's default parameters: with the
+It is mirrored twice by :func:`twinmode.mirror.replay` with the twin's default parameters: with the
 observer (the default of ``etroll twin``) and without it (``--no-observer``: the object moves by
 the twin's physics alone). Per session:
 
@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from real.plant import load_plant_file, lockstep_run  # noqa: E402
-from twin.mirror import replay  # noqa: E402
+from twinmode.mirror import replay  # noqa: E402
 from urdf.spec import resolve_object  # noqa: E402
 
 PLANTS = {"default": None, "far": ROOT / "examples" / "far_plant.toml",

@@ -1,6 +1,6 @@
 """The twin loop at 100 Hz over an emulated session: ``etroll emulate`` in its own process (the
 simulated plant behind three emulated XM430s and the 45 Hz taxel stream, on pseudo-terminals),
-mirrored live by :func:`real.twinmode.run_twin` in active mode (the code ``etroll twin --rate-hz
+mirrored live by :func:`twinmode.live.run_twin` in active mode (the code ``etroll twin --rate-hz
 100`` runs): each tick one Sync Read, the taxel stream drained, the mirror stepped (PyBullet
 plus the causal taxel model), the tick written to the session, the palm controller and the goal
 writes, on the real dynamixel-sdk.
@@ -11,7 +11,7 @@ session that fails (the object lost, a bus fault) ends its file; the benchmark r
 emulator and goes on, counting failures by kind. ``--quick``: the palm study once. Then one
 Table I run (``--quick``: a palm study) is recorded on the same emulator with
 :func:`real.record.run_hardware` (45 Hz, as ``etroll hw run``) and mirrored offline by
-:func:`twin.mirror.replay`, timed against the run's own duration.
+:func:`twinmode.mirror.replay`, timed against the run's own duration.
 
 Measured, with ``time.perf_counter`` in wrappers (the library is not touched; the gripper,
 the mirror and the session writer are wrapped where run_twin builds them):
@@ -51,16 +51,16 @@ from pathlib import Path
 import numpy as np
 from control_tick import Emulator, TimedGripper, missed_causes
 
-import real.twinmode
-import twin.mirror
+import twinmode.live
+import twinmode.mirror
 from real.hardware import HardwareConfig, HardwareGripper
 from real.record import run_hardware, save_hardware_record
 from real.tactile import NOMINAL_RATE_HZ
 from twin.controllers import make_palm_controller
 from twin.io import read_roll_file
 from twin.procedure import PALM_STUDY, TABLE_I, ProcedureError
-from twin.session import SessionWriter, read_session
 from twin.taxels import unit
+from twinmode.session import SessionWriter, read_session
 
 #: The twin loop's rate, Hz (issue 10).
 RATE_HZ = 100.0
@@ -112,7 +112,7 @@ class Probe:
 
 
 def timed_mirror(probe: Probe) -> type:
-    class TimedMirror(twin.mirror.Mirror):
+    class TimedMirror(twinmode.mirror.Mirror):
         def _observe(self, *a):
             t = time.perf_counter()
             super()._observe(*a)
@@ -190,10 +190,10 @@ def twin_session(emu: Emulator, procedure, path: Path, out: dict) -> BaseExcepti
         return w
 
     with (
-        patched(real.twinmode, "HardwareGripper", gripper),
-        patched(twin.mirror, "Mirror", timed_mirror(probe)),
+        patched(twinmode.live, "HardwareGripper", gripper),
+        patched(twinmode.mirror, "Mirror", timed_mirror(probe)),
     ):
-        _, error = real.twinmode.run_twin(
+        _, error = twinmode.live.run_twin(
             host_config(emu.servo_port),
             emu.taxel_port,
             OBJECT,
@@ -278,7 +278,7 @@ def timed_replay(path: Path, ended: str) -> dict:
     record = read_roll_file(path)
     read_s = time.perf_counter() - t
     t = time.perf_counter()
-    session = twin.mirror.replay(record)
+    session = twinmode.mirror.replay(record)
     replay_s = time.perf_counter() - t
     duration = float(record["t"][-1] - record["t"][0])
     return {

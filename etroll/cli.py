@@ -15,7 +15,7 @@ from common import __version__
 from common.cli import EXIT_USAGE, CliError, Parser
 
 #: The packages whose ``commands.register(subparsers)`` add commands, in help order.
-COMMAND_PACKAGES = ("twin", "augment", "learn", "real")
+COMMAND_PACKAGES = ("twin", "augment", "learn", "real", "twinmode")
 
 
 def build_parser() -> argparse.ArgumentParser:

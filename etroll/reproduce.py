@@ -9,7 +9,7 @@ Parts, each run by the project's own commands or library functions, in this orde
     table3    Table III beside the paper's, PCA, the confusion matrix (Fig. 13) and the peaks
               (Fig. 12): learn.models.evaluate and learn.plots, as ``etroll classify --out``
     overlay   a palm study recorded on the in-process emulated E-TRoll through the hardware path
-              (real.record), mirrored by the twin (twin.mirror.replay) and compared
+              (real.record), mirrored by the twin (twinmode.mirror.replay) and compared
               (``etroll compare --plot``)
 
 DIR receives ``report.html`` (self-contained: inline CSS, no script, images as files beside it,
@@ -435,11 +435,11 @@ def _run_overlay(ctx: Context) -> dict:
     from real.record import config_dict, run_hardware, save_hardware_record
     from twin.controllers import make_palm_controller
     from twin.io import read_roll_file
-    from twin.mirror import replay
     from twin.procedure import PALM_STUDY
-    from twin.session import save_session
     from twin.taxels import unit
     from twin.world import PhysicsParams
+    from twinmode.mirror import replay
+    from twinmode.session import save_session
     from urdf.spec import DEFAULT_GRIPPER
 
     run, session = ctx.out / "emulated_run.h5", ctx.out / "session.h5"

@@ -11,7 +11,6 @@ import numpy as np
 from common.cli import (
     CliError,
     clean,
-    finite_float,
     nonneg_int,
     output_dir,
     output_path,
@@ -30,7 +29,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_features(sub)
     _add_classify(sub)
     _add_predict(sub)
-    _add_compare(sub)
 
 
 def _add_features(sub: argparse._SubParsersAction) -> None:
@@ -321,134 +319,4 @@ def cmd_predict(args: argparse.Namespace) -> int:
         print(f"accuracy: {out['accuracy']:.1%} over {plural(len(truth), 'roll')}")
     if out.get("accuracy_known_classes") is not None:
         print(f"accuracy on the classes the model knows: {out['accuracy_known_classes']:.1%}")
-    return 0
-
-
-def _add_compare(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("compare", help="the gap between a session's real and predicted traces",
-                       description="Compare the real and the predicted (twin) taxel traces of "
-                       "a session file: calibrated, gaps interpolated, filtered by the paper's "
-                       "moving average of 20 samples; the time offset between them by "
-                       "cross-correlation (positive: the real stream lags), then per channel "
-                       "Pearson r, RMSE / range of the real trace, and the Table II peak-time "
-                       "error and amplitude and width ratios (real / predicted).")
-    p.add_argument("session", metavar="SESSION.h5", help="a session file (etroll-session)")
-    p.add_argument("--channels", type=nonneg_int, nargs="+", default=None, metavar="CH",
-                   help="0-based channels to compare (default: the session's used channels)")
-    p.add_argument("--raw", action="store_true",
-                   help="compare the calibrated traces without the moving average")
-    p.add_argument("--no-object-check", action="store_true",
-                   help="skip the check that the real taxels fit the session's object (the twin "
-                   "mirrors the session again with each of the paper's objects: ~15 s)")
-    p.add_argument("--max-lag-s", type=finite_float, default=None, metavar="S",
-                   help="the largest time offset searched between the streams, s (default 1; "
-                   "the hardware lags far less): widen it only for a recording whose clocks "
-                   "you know to differ")
-    p.add_argument("--plot", default=None,
-                   help="overlay per channel and the two heatmaps (PNG)")
-    p.add_argument("--force", action="store_true", help="replace an existing --plot file")
-    p.add_argument("--json", action="store_true", help="print everything as JSON")
-    p.set_defaults(func=cmd_compare)
-
-
-def _json_ready(value: object) -> object:
-    """NaN and inf (a metric without a value) as null: JSON has no NaN."""
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
-
-
-def cmd_compare(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from learn.compare import (
-        FILTER_WINDOW,
-        SessionError,
-        compare_figure,
-        compare_traces,
-        load_session,
-    )
-
-    output_path(args.plot, force=args.force, suffixes=(".png",))
-    if args.max_lag_s is not None and args.max_lag_s < 0:
-        raise CliError("--max-lag-s must be >= 0")
-    try:
-        session = load_session(args.session, args.channels, filtered=not args.raw)
-    except SessionError as e:
-        raise CliError(str(e)) from None
-    res = compare_traces(session.t, session.real, session.predicted, session.rate_hz,
-                         session.channels, offset_channels=session.used_channels,
-                         max_lag_s=args.max_lag_s)
-    res["session"] = session.info()
-    if res["offset"]["ambiguous"]:
-        warn("etroll compare", f"the alignment of the two streams is ambiguous: "
-             f"{res['offset']['ambiguous']}; the figures use {res['offset']['s']:+.3f} s")
-    if not res["loaded_channels"]:
-        warn("etroll compare", "no compared taxel was loaded (none spans 0.05 N): the strip "
-             "never felt the object, and no figure below says anything")
-    for name in ("real", "predicted"):
-        if not session.rest[name]["rezeroed"]:
-            warn("etroll compare", f"the {name} stream has no rest samples at its start (it "
-                 "starts in contact): not re-zeroed, its calibration's offsets stand")
-    gaps = res["session"]["interpolated"]
-    for name in ("real", "predicted"):
-        worst = {c: n for c, n in gaps[f"{name}_per_channel"].items() if n > 0.25 * res["samples"]}
-        if worst:
-            c, n = max(worst.items(), key=lambda kv: kv[1])
-            warn("etroll compare", f"the {name} stream misses {n} of {res['samples']} samples "
-                 f"on channel {c} (interpolated)")
-    if not args.no_object_check:
-        from twin.object_check import check_object
-        from twin.session import as_record, read_session
-
-        try:
-            fit = check_object(as_record(read_session(args.session)))
-        except (ValueError, KeyError) as e:
-            warn("etroll compare", f"the object check could not run ({e})")
-        else:
-            res["object_check"] = fit.as_dict()
-            if fit.mismatch:
-                warn("etroll compare", fit.message())
-    if args.plot:
-        try:
-            compare_figure(session, res, args.plot, force=args.force)
-        except OSError as e:  # checked before the work; only a race gets here
-            raise CliError(str(e)) from None
-        res["plot"] = args.plot
-    out = clean(res)
-    if args.json:
-        print(json.dumps(_json_ready(out), indent=2))
-        return 0
-
-    def num(x: float | None, spec: str) -> str:
-        return "-" if x is None or not np.isfinite(x) else format(x, spec)
-
-    off = out["offset"]
-    how = f"moving average of {FILTER_WINDOW}" if session.filtered else "unfiltered"
-    print(f"{Path(args.session).name}: {plural(out['samples'], 'sample')} at "
-          f"{out['rate_hz']:g} Hz, {plural(len(out['channels']), 'channel')}, calibrated, {how}")
-    print(f"offset: {off['s']:+.3f} s ({off['samples']:+d} samples; positive = real lags "
-          f"predicted), correlation {num(off['correlation'], '.3f')}; "
-          f"overlap {out['overlap_samples']} samples")
-    if gaps["real_samples"] or gaps["predicted_samples"]:
-        print(f"interpolated: {gaps['real_samples']} real and {gaps['predicted_samples']} "
-              "predicted samples")
-    print(f"{'taxel':>5} {'r':>7} {'NRMSE':>7} {'peak dt s':>9} {'amp r/p':>8} "
-          f"{'width r/p':>9} {'peaks r/p':>9}")
-    for row in out["per_channel"]:
-        print(f"{row['taxel']:>5} {num(row['r'], '.3f'):>7} "
-              f"{num(row['nrmse'], '.3f'):>7} {num(row['peak_time_error_s'], '+.3f'):>9} "
-              f"{num(row['amplitude_ratio'], '.3f'):>8} {num(row['width_ratio'], '.3f'):>9} "
-              f"{row['real_peaks']:>5}/{row['predicted_peaks']}"
-              + ("" if row["loaded"] else "  not loaded: not in the median"))
-    m = out["median"]
-    print(f"{'median':>5} {num(m['r'], '.3f'):>7} {num(m['nrmse'], '.3f'):>7} "
-          f"{num(m['peak_time_error_s'], '+.3f'):>9} {num(m['amplitude_ratio'], '.3f'):>8} "
-          f"{num(m['width_ratio'], '.3f'):>9}  over {len(out['loaded_channels'])} loaded taxels")
-    if args.plot:
-        wrote(args.plot)
     return 0

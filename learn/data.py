@@ -67,7 +67,7 @@ def load_traces(path: str | os.PathLike[str], window: str = "full") -> dict:
 def load_roll_trace(path: str | os.PathLike[str], calibration=None) -> np.ndarray:
     """The filtered calibrated trace (1, T, 12) of a roll file written by ``etroll roll --out``
     (or ``etroll hw run``). ``calibration`` (a :class:`twin.sensor.Calibration`, e.g. a params
-    file's, :func:`twin.calibrate.apply_params_to_unit`): calibrate the file's raw stream with
+    file's, :func:`twin.params.apply_params_to_unit`): calibrate the file's raw stream with
     it instead of using the calibrated traces stored (which went through the project's unit);
     samples before the first reading (NaN raw) count as zero, as when the file was written."""
     from twin.io import read_roll_file

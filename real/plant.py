@@ -609,7 +609,7 @@ def lockstep_run(params: PlantParams, procedure=None, *, seed: int = 0, index: i
     and ``index`` as a roll's, within 10 mm of the midpoint at a random angle).
 
     Returns a record in the shape of :func:`twin.io.read_roll_file` (for
-    :func:`twin.mirror.replay`) with ``truth`` = {"t", "object_pos" (T, 3), "object_quat"
+    :func:`twinmode.mirror.replay`) with ``truth`` = {"t", "object_pos" (T, 3), "object_quat"
     (T, 4)} added."""
     import json
 

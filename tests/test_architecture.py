@@ -20,20 +20,26 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("common", "etroll", "twin", "urdf", "augment", "learn", "real")
+PACKAGES = ("common", "etroll", "twin", "urdf", "augment", "learn", "real", "twinmode")
 ENGINE = {"twin/world.py", "twin/render.py"}
 ENGINE_FREE = {"twin/controllers.py", "twin/procedure.py", "twin/sensor.py", "twin/taxels.py",
-               "twin/gripper.py", "twin/geometry.py", "twin/seeds.py", "twin/observer.py",
-               "twin/trace_metrics.py"}
+               "twin/gripper.py", "twin/geometry.py", "twin/seeds.py", "twin/params.py",
+               "twinmode/observer.py",
+               "twinmode/trace_metrics.py"}
 #: package -> project packages it must never import
 FORBIDDEN = {
     "common": set(PACKAGES) - {"common"},
-    "urdf": {"etroll", "twin", "augment", "learn", "real"},
-    "twin": {"etroll", "augment", "learn", "real"},
-    "augment": {"etroll", "learn", "real"},
-    "learn": {"etroll", "real"},
-    "real": {"etroll", "augment", "learn"},
+    "urdf": {"etroll", "twin", "augment", "learn", "real", "twinmode"},
+    "twin": {"etroll", "augment", "learn", "real", "twinmode"},
+    "augment": {"etroll", "learn", "real", "twinmode"},
+    "learn": {"etroll", "real", "twinmode"},
+    "real": {"etroll", "augment", "learn", "twinmode"},
+    "twinmode": {"etroll", "augment"},
 }
+#: Twin mode's modules that may reach the hardware layer: the live loop, and the commands
+#: that wire it; the rest of twin mode (mirror, observer, session, compare, calibrate, ...)
+#: knows the simulation and the session format, never the serial port.
+TWINMODE_ABOVE_REAL = {"twinmode/live.py", "twinmode/commands.py"}
 
 
 def imports(path: Path) -> set[str]:
@@ -74,6 +80,13 @@ def test_engine_free_modules_do_not_reach_the_world():
 def test_layers(pkg):
     offenders = [(rel, n) for rel, names in modules(pkg) for n in names
                  if n.split(".")[0] in FORBIDDEN[pkg]]
+    assert offenders == []
+
+
+def test_only_twin_modes_live_loop_reaches_the_hardware():
+    offenders = [rel for rel, names in modules("twinmode")
+                 if any(n.split(".")[0] == "real" for n in names)
+                 and rel not in TWINMODE_ABOVE_REAL]
     assert offenders == []
 
 

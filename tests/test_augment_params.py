@@ -16,7 +16,7 @@ from augment.dataset import load, max_samples
 from augment.generate import generate, simulate_roll
 from augment.params import CalibratedParams
 from etroll.cli import main
-from twin.calibrate import apply_params_to_unit, load_params
+from twin.params import apply_params_to_unit, load_params
 from twin.taxels import unit
 
 SEED = 5
@@ -31,7 +31,7 @@ def write_params(
     contact: str | None = None,
     gain_sd: float = 0.05,
 ) -> Path:
-    """A params file by hand (twin.calibrate's keys): by default the project's own unit (gains 1
+    """A params file by hand (twinmode.calibrate's keys): by default the project's own unit (gains 1
     relative to it, its baselines, its hole offset, kernel and relaxation)."""
     base = unit()[0]
     p = base.params

@@ -1,4 +1,4 @@
-"""twin.calibrate and ``etroll calibrate``: fitting the taxel model to a real strip.
+"""twinmode.calibrate and ``etroll calibrate``: fitting the taxel model to a real strip.
 
 Synthetic sessions (exact recovery): a palm study's sensor inputs, the "real" raw from a strip
 with known per-taxel gains, baselines and a 1.0 mm hole offset (the twin's default: 0.6 mm)
@@ -17,13 +17,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twin.calibrate import apply_params_to_unit, fit_sensor, load_params
 from twin.gripper import Finger, GripperState
-from twin.mirror import SensorInputs
+from twin.params import apply_params_to_unit, load_params
 from twin.procedure import PALM_STUDY
 from twin.roll import RollConfig, run_roll
 from twin.sensor import BarometerArray
 from twin.taxels import across_extent, line_loads, sense, unit
+from twinmode.calibrate import fit_sensor
+from twinmode.mirror import SensorInputs
 
 #: the "real" strip, relative to the twin's unit: 10-20 % gain spread, baseline offsets, the
 #: hole 1.0 mm off the package centre
@@ -49,7 +50,7 @@ def _roll(obj: str, x0_m: float):
 
 def synthetic_session(obj: str, x0_m: float, seed: int, strip: BarometerArray,
                       noise: bool = True) -> dict:
-    """A session dict as twin.mirror.replay returns it, with the "real" raw sensed by
+    """A session dict as twinmode.mirror.replay returns it, with the "real" raw sensed by
     ``strip`` from the roll's own sensor inputs."""
     roll = _roll(obj, x0_m)
     base, cal = unit()
@@ -159,7 +160,7 @@ def test_nan_samples_are_skipped(sessions):
 
 def test_the_default_prediction_is_the_twins(sessions, fitted):
     """"Before" recomputed from the inputs is what the twin predicted (to the chip's quantum)."""
-    from twin.calibrate import _default_prediction, _prepare
+    from twinmode.calibrate import _default_prediction, _prepare
 
     s = sessions["fit"]
     pred = _default_prediction(_prepare(s, unit()[0], 0), unit()[0])
@@ -237,7 +238,7 @@ def test_a_broken_params_file_is_one_clear_error(tmp_path):
 # ------------------------------------------------------------------------------ command
 @pytest.fixture(scope="module")
 def session_files(sessions, tmp_path_factory):
-    from twin.session import save_session
+    from twinmode.session import save_session
 
     d = tmp_path_factory.mktemp("sessions")
     return {k: str(save_session(d / f"{k}.h5", s, {"synthetic": True}))
@@ -251,7 +252,7 @@ def test_calibrate_refuses_a_fit_that_does_not_generalise(tmp_path, capsys):
     second half when no holdout is given, writes nothing, says so in one line and exits 1;
     --force writes it, and says it is no better."""
     from etroll.cli import main
-    from twin.session import save_session
+    from twinmode.session import save_session
 
     base, _ = unit()
     s = synthetic_session("cylinder", 0.0, 31, base)
@@ -293,7 +294,7 @@ def test_the_command_fits_the_contact_on_request(session_files, tmp_path, capsys
     came from a roll at the twin's own friction that does not slip, so it says "not
     identified" and writes the twin's friction in [contact]."""
     from etroll.cli import main
-    from twin.calibrate import load_contact
+    from twin.params import load_contact
     from urdf.spec import DEFAULT_GRIPPER
 
     out = tmp_path / "params.toml"
@@ -320,13 +321,13 @@ def test_bad_input_is_one_line_and_exit_2(session_files, tmp_path, capsys, monke
                                           message):
     import h5py
 
-    import twin.calibrate
+    import twinmode.calibrate
     from etroll.cli import main
 
     def no_fit(*a, **k):
         raise AssertionError("fitted before the inputs were checked")
 
-    monkeypatch.setattr(twin.calibrate, "fit_sensor", no_fit)
+    monkeypatch.setattr(twinmode.calibrate, "fit_sensor", no_fit)
     (tmp_path / "text.h5").write_text("not hdf5\n")
     (tmp_path / "old.toml").write_text("")
     with h5py.File(tmp_path / "roll.h5", "w") as f:
@@ -353,8 +354,8 @@ def test_end_to_end_against_the_emulated_plant(tmp_path):
     from real.record import run_hardware, save_hardware_record
     from twin.controllers import make_palm_controller
     from twin.io import read_roll_file
-    from twin.mirror import replay
-    from twin.session import save_session
+    from twinmode.mirror import replay
+    from twinmode.session import save_session
 
     def session(seed: int) -> str:
         plant = PlantParams(seed=seed, hole_offset_m=TRUE_HOLE_M, x0_m=0.0,
@@ -395,7 +396,7 @@ def test_end_to_end_against_the_emulated_plant(tmp_path):
 def test_the_profile_minimum_is_found_with_its_curvature_sd():
     """A clean quadratic in log(scale) with its minimum at 0.6: found, and its sd is the
     Gauss-Newton one (var = 2 s^2 / SSR'') computed independently here."""
-    from twin.calibrate import CONTACT_GRID, profile_minimum
+    from twinmode.calibrate import CONTACT_GRID, profile_minimum
 
     z = np.log(np.array(CONTACT_GRID))
     a, z0, f0, n = 4.0e6, math.log(0.6), 1.0e7, 5000
@@ -409,7 +410,7 @@ def test_the_profile_minimum_is_found_with_its_curvature_sd():
 
 @pytest.mark.parametrize("case", ["flat", "noise", "jumps", "edge"])
 def test_a_profile_that_does_not_tell_frictions_apart_is_not_identified(case):
-    from twin.calibrate import CONTACT_GRID, profile_minimum
+    from twinmode.calibrate import CONTACT_GRID, profile_minimum
 
     z = np.log(np.array(CONTACT_GRID))
     ssr = {"flat": np.full(z.size, 1e7),
@@ -426,9 +427,10 @@ def test_friction_is_not_identified_from_rolls_that_do_not_slip(tmp_path):
     so; the params file's [contact] table reads back with identified = false."""
     import tomllib
 
-    from twin.calibrate import fit_contact, load_contact
     from twin.io import read_roll_file
-    from twin.mirror import replay
+    from twin.params import load_contact
+    from twinmode.calibrate import fit_contact
+    from twinmode.mirror import replay
     from urdf.spec import DEFAULT_GRIPPER
 
     record = read_roll_file(Path(__file__).resolve().parent / "data" / "swap_run.h5")

@@ -1,4 +1,4 @@
-"""etroll compare: the gap between a session's real and predicted taxel traces (learn.compare).
+"""etroll compare: the gap between a session's real and predicted taxel traces (twinmode.compare).
 
 The traces come from the project's own sensor model (a short palm-study roll of the cylinder,
 sensed twice with different noise); the expectations are independent of the implementation:
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from etroll.cli import main
-from learn.compare import (
+from twinmode.compare import (
     SessionError,
     compare_session,
     compare_traces,
@@ -248,7 +248,7 @@ def test_the_lag_search_is_bounded_and_says_when_it_is_ambiguous():
     bound and the alignment is said to be ambiguous; a periodic trace (two identical peaks 3 s
     apart) is ambiguous with the search widened to 4 s; a single peak shifted by 0.2 s is
     found exactly and is not ambiguous."""
-    from learn.compare import time_offset
+    from twinmode.compare import time_offset
 
     t = np.arange(0, 20.0, 1 / RATE)
 
@@ -345,12 +345,12 @@ def test_bad_input_one_line_exit_2(sensed, tmp_path, case, args, message):
 
 
 def test_the_plot_is_checked_before_the_work(sensed, tmp_path, monkeypatch, capsys):
-    import learn.compare
+    import twinmode.compare
 
     def computed(*a, **k):
         raise AssertionError("compared before the outputs were checked")
 
-    monkeypatch.setattr(learn.compare, "compare_traces", computed)
+    monkeypatch.setattr(twinmode.compare, "compare_traces", computed)
     path = session_file(tmp_path / "s.h5", sensed)
     (tmp_path / "old.png").write_bytes(b"x")
     assert main(["compare", str(path), "--plot", str(tmp_path / "old.png")]) == 2

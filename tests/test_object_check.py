@@ -1,4 +1,4 @@
-"""The object check (twin/object_check.py): a twin told the wrong object says so, naming the
+"""The object check (twinmode/object_check.py): a twin told the wrong object says so, naming the
 object the real traces fit and by how much."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import subprocess
 import sys
 
 from real.plant import PlantParams, lockstep_run
-from twin.object_check import MARGIN, ObjectFit
+from twinmode.object_check import MARGIN, ObjectFit
 
 ETROLL = [sys.executable, "-m", "etroll"]
 
@@ -32,7 +32,7 @@ def test_a_twin_told_the_wrong_object_says_which_one_the_taxels_fit(tmp_path):
     stderr, and keeps the check in the session; the hexagon itself fits best."""
     from test_observer import _write_record
 
-    from twin.session import read_session
+    from twinmode.session import read_session
 
     rec = lockstep_run(PlantParams(object="hexagon"), seed=9)
     rec["config"]["object_name"] = "cylinder"

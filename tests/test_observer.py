@@ -1,4 +1,4 @@
-"""Twin mode's observer (twin/observer.py) against the plant's ground truth.
+"""Twin mode's observer (twinmode/observer.py) against the plant's ground truth.
 
 The sessions are the emulated robot stepped in lockstep (real.plant.lockstep_run): the same
 physics and timing on every machine, so the bounds need no margin for a busy host. The bounds
@@ -18,14 +18,14 @@ import pytest
 
 from real.plant import PlantParams, lockstep_run
 from twin.gripper import GripperState
-from twin.mirror import replay
-from twin.observer import (
+from twin.taxels import unit
+from twinmode.mirror import replay
+from twinmode.observer import (
     ObserverParams,
     RestBaseline,
     session_problems,
     strip_gap_m,
 )
-from twin.taxels import unit
 from urdf.spec import DEFAULT_GRIPPER
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -141,7 +141,7 @@ def test_observer_params_are_checked(bad):
 def test_etroll_twin_replay_records_the_observer(tmp_path):
     """``etroll twin --replay`` of a lockstep run: the session holds the observer's rows; with
     ``--no-observer`` it says it was off and applied nothing."""
-    from twin.session import read_session
+    from twinmode.session import read_session
 
     rec = lockstep_run(PlantParams(object="cylinder"), seed=7)
     run = tmp_path / "run.h5"

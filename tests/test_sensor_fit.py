@@ -266,7 +266,7 @@ def test_a_depth_only_recording_gives_gains_in_pa_per_m(tmp_path):
     assert fit.twin.gamma == pytest.approx(1.0, abs=0.03)
     assert fit.best == "gaussian"
     out = fit.save_params(tmp_path / "depth.toml")
-    from twin.calibrate import load_params
+    from twin.params import load_params
 
     array = load_params(out)  # the twin keeps its Pa/N: depth gives no force scale
     assert array.params.fwhm_along_m == pytest.approx(4.8e-3, rel=0.05)
@@ -335,7 +335,7 @@ def test_relaxation_matches_the_twins_and_handles_irregular_sampling():
 
 # ------------------------------------------------------------------------- into the twin
 def test_the_params_file_loads_and_a_roll_senses_as_the_strip_does(twelve, tmp_path):
-    from twin.calibrate import apply_params_to_unit, load_params_sd
+    from twin.params import apply_params_to_unit, load_params_sd
     from twin.procedure import PALM_STUDY
     from twin.roll import RollConfig, run_roll
     from twin.sensor import calibrate
@@ -420,7 +420,7 @@ def test_the_example_recording_is_small_and_valid():
 
 
 def test_sensor_fit_writes_params_plot_and_json(tmp_path, capsys):
-    from twin.calibrate import apply_params_to_unit
+    from twin.params import apply_params_to_unit
 
     out, png = tmp_path / "sensor.toml", tmp_path / "fit.png"
     code, text, err = run(["sensor", "fit", str(EXAMPLE), "--out", str(out), "--plot",

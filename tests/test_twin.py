@@ -15,8 +15,8 @@ import pytest
 from real.hardware import HardwareConfig
 from real.plant import EmulatedETroll, PlantParams
 from twin.gripper import Finger
-from twin.session import SessionWriter, read_session
 from twin.taxels import unit
+from twinmode.session import SessionWriter, read_session
 
 ETROLL = [sys.executable, "-m", "etroll"]
 
@@ -33,9 +33,9 @@ def _writer(path, mode, phase_names):
 
 
 def _run(mode: str, tmp_path, faults: str | None = None, duration_s: float | None = None):
-    from real.twinmode import run_twin
     from twin.controllers import make_palm_controller
     from twin.procedure import PALM_STUDY
+    from twinmode.live import run_twin
 
     path = tmp_path / f"{mode}.h5"
     emu = EmulatedETroll(PlantParams(), HardwareConfig(), faults=faults)
@@ -131,7 +131,7 @@ def _worst_in_plane_mm(record: dict, device_s, t_truth, p_truth) -> float:
     """The largest distance in the hand's plane (x, z) between the replayed mirror's object
     and the plant's own, at each tick's taxel sample (the plant's clock), mm. The observer is
     off: these tests measure what the drive log does for the twin's own physics."""
-    from twin.mirror import replay
+    from twinmode.mirror import replay
 
     ok = np.isfinite(device_s)
     at = np.clip(np.searchsorted(t_truth, device_s[ok] - 1e-7), 0, len(t_truth) - 1)
@@ -198,10 +198,10 @@ def test_twin_params_set_the_strip_and_the_mirrors_friction(tmp_path):
     """``etroll twin --replay RUN --params P``: the prediction uses the fitted strip (equal to
     the fit's own prediction on the same replay) and the mirror's physics the file's [contact]
     frictions, which the session records."""
-    from twin.calibrate import fit_sensor
     from twin.io import read_roll_file
-    from twin.mirror import replay
     from twin.world import PhysicsParams
+    from twinmode.calibrate import fit_sensor
+    from twinmode.mirror import replay
 
     record = read_roll_file(SWAP_RUN)
     fit = fit_sensor([replay(record)])
@@ -218,7 +218,7 @@ def test_twin_params_set_the_strip_and_the_mirrors_friction(tmp_path):
     assert physics["strip_friction"] == 0.8 and physics["rubber_friction"] == 1.0
     # the same mirror: the file's frictions, and the fitted strip (whose predictions the
     # observer compares with the real readings)
-    from twin.calibrate import apply_params_to_unit
+    from twin.params import apply_params_to_unit
     from twin.taxels import StreamingSensor
 
     sensor = StreamingSensor("cylinder", *apply_params_to_unit(params), None, with_drift=False,
@@ -235,7 +235,7 @@ def test_the_first_tick_places_the_object_only_with_the_strips_own_baselines():
     pressure: off by hundreds of Pa per chip and with the weather) is no contact: x0 stays at
     the midpoint. With the strip's baselines known (a params file), a taxel 400 Pa above its
     own baseline at the first tick places the object at that taxel."""
-    from twin.mirror import estimate_initial_x0
+    from twinmode.mirror import estimate_initial_x0
 
     array, _ = unit()
     at_rest = array.baselines_pa + 120.0

@@ -14,8 +14,8 @@ import pytest
 import real.tactile
 from real.hardware import HardwareConfig
 from real.plant import EmulatedETroll, PlantParams
-from twin.session import SessionWriter, read_session
 from twin.taxels import unit
+from twinmode.session import SessionWriter, read_session
 
 ETROLL = [sys.executable, "-m", "etroll"]
 
@@ -26,9 +26,9 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     port is open and closed when the reader is stopped (after letting it read what was sent).
     The gate's own record of what it let through is what the emulator sent to the twin; the
     session must hold each of them."""
-    from real.twinmode import run_twin
     from twin.controllers import make_palm_controller
     from twin.procedure import PALM_STUDY
+    from twinmode.live import run_twin
 
     gate = {"open": False}
     sent_us: list[int] = []
@@ -117,8 +117,8 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     rows = {r.tobytes() for r in stream["raw"]}
     assert all(r.tobytes() in rows for r in s["real_raw"])
     # a replay of the 100 Hz session senses at its rate, so it predicts what the live twin did
-    from twin.mirror import replay
-    from twin.session import as_record
+    from twinmode.mirror import replay
+    from twinmode.session import as_record
 
     again = replay(as_record(s))
     np.testing.assert_array_equal(again["predicted_raw"], s["predicted_raw"])

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 
 from common.cli import (
     CliError,
@@ -26,7 +25,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add_roll(sub)
     _add_palm_study(sub)
     _add_snapshot(sub)
-    _add_calibrate(sub)
     from twin.sensorfit import register as register_sensor
 
     register_sensor(sub)
@@ -92,7 +90,7 @@ def cmd_roll(args: argparse.Namespace) -> int:
     if args.params:
         from dataclasses import replace
 
-        from twin.calibrate import apply_params_to_unit, load_contact
+        from twin.params import apply_params_to_unit, load_contact
 
         try:
             array, calibration = apply_params_to_unit(args.params)
@@ -296,102 +294,3 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- calibrate
-def _add_calibrate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("calibrate", help="fit the taxel model to a real strip from twin sessions",
-                       description="Fit the sensor model's parameters (per-taxel gains and "
-                       "baselines; the strip's hole offset, kernel spread and relaxation) so "
-                       "that the twin's predicted raw traces match the real ones, from twin "
-                       "sessions (etroll twin --out), and write them to a params TOML.")
-    p.add_argument("sessions", nargs="+", metavar="SESSION.h5",
-                   help="twin session files to fit on")
-    p.add_argument("--out", required=True, help="params file to write (TOML)")
-    p.add_argument("--holdout", default=None, metavar="SESSION.h5",
-                   help="a session not used for fitting: the metrics before and after on it")
-    p.add_argument("--fit-contact", action="store_true",
-                   help="also fit the contact friction: mirror the sessions' joint states "
-                   "again at a range of frictions (about 10 replays per session, ~1.5 s each "
-                   "for a Table I roll) and say whether the traces tell frictions apart")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.add_argument("--force", action="store_true",
-                   help="replace an existing params file, and write a fit that does not improve "
-                   "on the defaults where it is checked (the holdout, or each session's second "
-                   "half)")
-    p.set_defaults(func=cmd_calibrate)
-
-
-def cmd_calibrate(args: argparse.Namespace) -> int:
-    import os
-
-    from twin.calibrate import fit_sensor, load_session, validate_fit
-
-    output_path(args.out, force=args.force, suffixes=(".toml",))
-    paths = list(args.sessions) + ([args.holdout] if args.holdout else [])
-    real = [os.path.realpath(x) for x in args.sessions]
-    if len(set(real)) != len(real):
-        raise CliError("a session is given twice")
-    if args.holdout and os.path.realpath(args.holdout) in real:
-        raise CliError(f"--holdout {args.holdout} is also a fitting session; hold out another")
-    loaded = {}
-    for path in paths:  # every input read and checked before the fit
-        if not os.path.isfile(path):
-            raise CliError(f"{path}: no such file" if not os.path.exists(path) else
-                           f"{path}: not a regular file")
-        try:
-            loaded[path] = load_session(path)
-        except ValueError as e:
-            raise CliError(str(e)) from None
-    contact = None
-    try:
-        result = fit_sensor([loaded[x] for x in args.sessions])
-        if args.fit_contact:
-            from twin.calibrate import fit_contact
-            from twin.session import as_record, read_session
-
-            records = []
-            for x in args.sessions:
-                rec = as_record(read_session(x))
-                rec["name"] = x
-                records.append(rec)
-            contact = fit_contact(records, result)
-        holdout = result.evaluate(loaded[args.holdout]) if args.holdout else None
-        check = validate_fit([loaded[x] for x in args.sessions],
-                             [loaded[args.holdout]] if args.holdout else None)
-    except ValueError as e:
-        raise CliError(str(e)) from None
-    if not check["improved"] and not args.force:
-        sys.stderr.write(f"etroll calibrate: the fit does not generalise: on {check['on']} its "
-                         f"nRMSE is {check['after']:.4f} against the defaults' "
-                         f"{check['before']:.4f}; nothing written (--force writes it anyway)\n")
-        return 1
-    written = result.save_params(args.out, force=args.force, contact=contact)
-    if args.json:
-        from common.cli import clean
-
-        out = result.to_dict()
-        if contact is not None:
-            out["contact"] = {"identified": contact.identified, "scale": contact.scale,
-                              "scale_sd": contact.scale_sd, "profile": contact.profile,
-                              "noise": contact.noise, "fit_r2": contact.fit_r2,
-                              **{k: v for k, (v, _) in contact.values().items()}}
-        if holdout is not None:
-            out["holdout"] = holdout
-        out["validation"] = check
-        out["written"] = str(written)
-
-        def no_nan(v):  # JSON has no NaN: null (an uncertainty not identified)
-            if isinstance(v, dict):
-                return {k: no_nan(x) for k, x in v.items()}
-            if isinstance(v, list):
-                return [no_nan(x) for x in v]
-            return None if isinstance(v, float) and not math.isfinite(v) else v
-
-        print(json.dumps(no_nan(clean(out)), indent=2))
-        return 0
-    print(result.table(holdout))
-    print(f"checked on {check['on']}: nRMSE {check['before']:.4f} with the defaults, "
-          f"{check['after']:.4f} fitted" + ("" if check["improved"] else
-                                            ": no better (written because of --force)"))
-    if contact is not None:
-        print(contact.summary())
-    wrote(written)
-    return 0

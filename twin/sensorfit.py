@@ -2,7 +2,7 @@
 
 Engine-free (no physics): a probe pressed at known positions along a strip, the strip's
 readings, and a fit of the barometer model to them, written as a params TOML the twin loads
-(:func:`twin.calibrate.load_params`). The recording format, the model and the mapping onto the
+(:func:`twin.params.load_params`). The recording format, the model and the mapping onto the
 twin are documented in ``docs/sensor_fit.md``; in short:
 
 * the recording (:func:`read_recording`): ``t_s``, ``x_m``, ``force_n`` and/or ``depth_m``,
@@ -62,7 +62,7 @@ STRONG_FRACTION = 0.3
 DEAD_SNR = 10.0
 #: The twin's default strip (the "default model" every comparison is against).
 TWIN = BarometerParams()
-#: tau is reported as identified when its relative sd is below this (as twin.calibrate).
+#: tau is reported as identified when its relative sd is below this (as twinmode.calibrate).
 TAU_IDENTIFIED_REL_SD = 0.3
 _P_COLUMN = re.compile(r"p(\d+)_pa")
 _LN2 = math.log(2.0)
@@ -989,7 +989,7 @@ class SensorFit:
 
     # .................................................................. onto the twin
     def twin_params(self, base_array=None) -> dict:
-        """The [sensor] values for the twin (``twin.calibrate``'s keys): the twin-kernel fit
+        """The [sensor] values for the twin (``twinmode.calibrate``'s keys): the twin-kernel fit
         mapped onto the twin's strip of ``base_array`` (default the twin's unit)."""
         from twin.taxels import unit
 
@@ -1222,7 +1222,7 @@ class SensorFit:
 
     # .................................................................. params file
     def save_params(self, path: str | os.PathLike[str], force: bool = True) -> Path:
-        """The params TOML: [sensor] as :func:`twin.calibrate.load_params` reads it, [fit]
+        """The params TOML: [sensor] as :func:`twin.params.load_params` reads it, [fit]
         with the probe's own values (informative: not read back by the twin)."""
         from common import __version__
         from common.files import write_text_atomically
@@ -1613,7 +1613,7 @@ def show_params(path: str | os.PathLike[str]) -> str:
     twin's default model; ValueError (one line) for a file the twin would refuse."""
     import tomllib
 
-    from twin.calibrate import load_params
+    from twin.params import load_params
     from twin.taxels import UNIT_SEED, unit
 
     array = load_params(path)  # validated whole, as every command taking --params does

@@ -240,7 +240,7 @@ class SimWorld:
     # ------------------------------------------------------------------ mirroring (twin mode)
     def track_finger(self, finger: Finger, theta_rad: float, theta_dot_rad_s: float) -> None:
         """Follow a measured finger angle: a position target with velocity feed-forward, held
-        by up to the stall torque (twin mode's pulling finger; see twin.mirror)."""
+        by up to the stall torque (twin mode's pulling finger; see twinmode.mirror)."""
         s = self.spec.servo
         pb.setJointMotorControl2(self.hand, self.j_finger[finger], pb.POSITION_CONTROL,
                                  targetPosition=math.pi / 2 - theta_rad,

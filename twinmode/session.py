@@ -14,7 +14,7 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
     /sensor_inputs/{theta_sensing, palm_width, object_pos, object_quat, strip_force}
                                  what the taxel model was given (for refitting the sensor)
     /object_pos, /object_quat    the simulated object's link frame (= sensor_inputs')
-    /observer/correction (T, 6)  the observer's work after each tick (twin.observer; version 3):
+    /observer/correction (T, 6)  the observer's work after each tick (twinmode.observer; version 3):
                                  the correction applied (m along the strip, rad about the
                                  prism axis), the sd of the twin object's remaining error
                                  (m, rad), the measurements used (bits: 1 gap, 2 taxels,
@@ -49,7 +49,7 @@ import h5py
 import numpy as np
 
 from twin.gripper import GripperState
-from twin.observer import OBSERVER_FIELDS
+from twinmode.observer import OBSERVER_FIELDS
 
 _NO_CORRECTION = (0.0, 0.0, np.nan, np.nan, 0, 1)
 
@@ -139,7 +139,7 @@ class SessionWriter:
 
     def add(self, state: GripperState, phase: int, real_raw, predicted_raw, inputs: tuple,
             tick_s: float = 0.0, correction=None) -> None:
-        """One tick; ``correction``: the observer's row (twin.observer.Correction.as_row)."""
+        """One tick; ``correction``: the observer's row (twinmode.observer.Correction.as_row)."""
         theta_s, width_s, pos, quat, force = inputs
         self._rows.append({
             "t": state.time_s, "phase": phase, "theta": state.theta_rad,
@@ -252,7 +252,7 @@ def note_outcome(path, ended: str | None = None, **attrs) -> None:
 
 
 def as_record(session: dict) -> dict:
-    """A session in the shape :func:`twin.mirror.replay` takes (like a roll file's)."""
+    """A session in the shape :func:`twinmode.mirror.replay` takes (like a roll file's)."""
     rec = {k: session[k] for k in ("t", "phase", "theta", "theta_dot", "torque", "palm_width",
                                    "palm_width_rate") if k in session}
     rec["taxels"] = {"raw": session["real_raw"]}
@@ -268,8 +268,8 @@ def as_record(session: dict) -> dict:
 
 def save_session(path, session: dict, config: dict, *, mode: str = "replay",
                  force: bool = True, ended: str = "complete") -> Path:
-    """Write a whole session (twin.mirror.replay's dict plus the measured states) at once;
-    ``ended``: how it ended (twin.observer.session_problems says when it is not complete)."""
+    """Write a whole session (twinmode.mirror.replay's dict plus the measured states) at once;
+    ``ended``: how it ended (twinmode.observer.session_problems says when it is not complete)."""
     n = len(session["t"])
     w = SessionWriter(path, n_taxels=session["real_raw"].shape[1], rate_hz=session["rate_hz"],
                       object_name=session["object"], mode=mode, config=config,

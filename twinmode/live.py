@@ -79,20 +79,20 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
              physics=None, rate_hz: float | None = None,
              observe: bool = True) -> tuple[object, BaseException | None]:
     """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
-    :class:`twin.session.SessionWriter`. ``rate_hz``: the loop's rate, Hz (active: the
+    :class:`twinmode.session.SessionWriter`. ``rate_hz``: the loop's rate, Hz (active: the
     procedure is run at it; passive: the polling rate; default: the procedure's, or the taxel
     rate passively, both 45 Hz). ``sensor_unit``: (BarometerArray, Calibration) of the strip
     to predict with (default the project's unit); ``physics``: the mirror's
     :class:`twin.world.PhysicsParams` (e.g. a params file's calibrated friction); ``observe``:
-    the observer pulls the twin's object towards the real one (twin.observer). A session
+    the observer pulls the twin's object towards the real one (twinmode.observer). A session
     whose twin object left the strip, or started far from the midpoint, ends
-    ``diverged: ...`` (twin.observer.session_problems), not ``complete``. Returns (the
+    ``diverged: ...`` (twinmode.observer.session_problems), not ``complete``. Returns (the
     closed session's path, the exception that
     stopped the run or None); the torque is off (active) or untouched (passive) by then."""
     from real.tactile import TaxelStreamError, TaxelStreamLost, TaxelStreamReader
-    from twin.mirror import Mirror, estimate_initial_x0, pulling_by_phase
     from twin.procedure import run_procedure
     from twin.taxels import StreamingSensor, unit
+    from twinmode.mirror import Mirror, estimate_initial_x0, pulling_by_phase
 
     if mode not in ("active", "passive"):
         raise ValueError(f"mode must be active or passive, got {mode!r}")
@@ -204,7 +204,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
                 info["reacquired"] = mirror.observer.reacquired
             mirror.close()
         if ended == "complete" and health["t"]:
-            from twin.observer import session_problems
+            from twinmode.observer import session_problems
 
             problems = session_problems(np.asarray(health["t"]), np.asarray(health["real"]),
                                         np.asarray(health["force"]), sensor.calibration,

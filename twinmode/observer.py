@@ -1,7 +1,7 @@
 """Twin mode's observer: where the real object is, from what the hardware measures, and how far
 to pull the twin's object towards it each tick.
 
-The mirror (:mod:`twin.mirror`) drives the twin's joints to the measured ones, but its object
+The mirror (:mod:`twinmode.mirror`) drives the twin's joints to the measured ones, but its object
 moves by the twin's own physics, so every difference from the real robot (friction, placement, a
 face landing a little early) accumulates. The observer closes that loop. Its state is the twin
 object's error in the hand's plane, in two coordinates: ``along`` (m), the position along the

@@ -71,13 +71,12 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.sensor import BarometerArray, BarometerParams, Calibration, calibrate, relax
+from twin.params import params_with, toml_float, toml_str
+from twin.sensor import BarometerArray, BarometerParams, relax
 
 #: A taxel counts as loaded when the twin's unit pressure on it reaches this, Pa (forty times
 #: the chip's noise): only then is its gain fitted (otherwise held at the unit's, 1).
 LOADED_PA = 200.0
-#: Range of a gain a params file may hold, relative to the unit (load_params checks it).
-GAIN_RANGE = (0.05, 20.0)
 #: Range of a *fitted* gain relative to the unit (a gain on a bound is held there): real
 #: barometer-under-rubber strips spread their neighbours' gains by up to ~40 % (docs/sources.md,
 #: the indentation recordings), so a factor of 2 either way is already generous; a fit that
@@ -96,10 +95,10 @@ NONLINEAR = ("hole_offset_m", "fwhm_along_m", "relaxation_fraction", "relaxation
 
 # ------------------------------------------------------------------------------ sessions
 def load_session(path: str | os.PathLike[str]) -> dict:
-    """A twin session file (:mod:`twin.session`) as the dict :func:`fit_sensor` takes;
+    """A twin session file (:mod:`twinmode.session`) as the dict :func:`fit_sensor` takes;
     ValueError (one line naming the file) for anything that is not a session with sensor
     inputs."""
-    from twin.session import read_session
+    from twinmode.session import read_session
 
     try:
         s = read_session(path)
@@ -203,7 +202,7 @@ def _prepare(session: dict | str | os.PathLike[str], base: BarometerArray, index
     # loaded (a used taxel LOADED_PA above its own rest) exactly when the twin's strip carries
     # force; elsewhere the twin's object is not where the real one is, and no sensor parameter
     # should bend to make up for it
-    from twin.trace_metrics import rest_samples
+    from twinmode.trace_metrics import rest_samples
 
     n_rest = rest_samples(real[:, list(used)], LOADED_PA)
     rest = np.nanmedian(real[:max(n_rest, 1)], axis=0)
@@ -221,16 +220,9 @@ def _prepare(session: dict | str | os.PathLike[str], base: BarometerArray, index
 
 
 # ------------------------------------------------------------------------------ the model
-def _params_with(base: BarometerParams, x: np.ndarray) -> BarometerParams:
-    """``base`` with the nonlinear parameters ``x`` (hole mm, fwhm mm, r, tau s)."""
-    layout = replace(base.layout, hole_offset_m=float(x[0]) * 1e-3)
-    return replace(base, layout=layout, fwhm_along_m=float(x[1]) * 1e-3,
-                   relaxation_fraction=float(x[2]), relaxation_tau_s=float(x[3]))
-
-
 def _unit_pressure(s: _Prepared, base: BarometerArray, x: np.ndarray) -> np.ndarray:
     """The twin's unit's pressure above baseline (T, C) Pa, relaxed, for parameters ``x``."""
-    params = _params_with(base.params, x)
+    params = params_with(base.params, x)
     arr = BarometerArray(params, base.gains, base.baselines_pa, params.layout.holes_along_strip())
     pressure = arr.pressure_profile(s.grid, s.load, s.across[:, 0], s.across[:, 1])
     return relax(pressure, params, s.rate_hz)
@@ -341,7 +333,7 @@ class CalibrationResult:
 
     # .......................................................................... the model
     def params(self) -> BarometerParams:
-        return _params_with(self.base_array.params, self._x())
+        return params_with(self.base_array.params, self._x())
 
     def _x(self) -> np.ndarray:
         return np.array([self.hole_offset_m * 1e3, self.fwhm_along_m * 1e3,
@@ -431,50 +423,37 @@ class CalibrationResult:
         from twin.taxels import UNIT_SEED
 
         d = self.to_dict()
-        src = source or f"etroll calibrate (twin.calibrate.fit_sensor), etroll {__version__}"
-        out = ["# E-TRoll Twin sensor parameters fitted to a real strip (twin.calibrate).",
+        src = source or f"etroll calibrate (twinmode.calibrate.fit_sensor), etroll {__version__}"
+        out = ["# E-TRoll Twin sensor parameters fitted to a real strip (twinmode.calibrate).",
                "# Units in the key names; <key>_sd: one standard deviation from the Jacobian at",
                "# the optimum (sqrt(diag((J^T J)^-1)) * residual sd; nan: not identified).",
                "# gains are relative to the twin's unit (twin.taxels.unit(seed=unit_seed)).",
                "[sensor]",
-               f"source = {_toml_str(src)}",
-               "fitted_on = [" + ", ".join(_toml_str(n) for n in self.fitted_on) + "]",
+               f"source = {toml_str(src)}",
+               "fitted_on = [" + ", ".join(toml_str(n) for n in self.fitted_on) + "]",
                f"unit_seed = {UNIT_SEED}"]
         for key in ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction",
                     "relaxation_tau_s"):
-            out += [f"{key} = {_toml_float(d[key])}", f"{key}_sd = {_toml_float(d[key + '_sd'])}"]
+            out += [f"{key} = {toml_float(d[key])}", f"{key}_sd = {toml_float(d[key + '_sd'])}"]
         for key in ("gains", "gains_sd", "baselines_pa", "baselines_pa_sd"):
-            out.append(f"{key} = [" + ", ".join(_toml_float(v) for v in d[key]) + "]")
+            out.append(f"{key} = [" + ", ".join(toml_float(v) for v in d[key]) + "]")
         out.append("loaded = [" + ", ".join("true" if v else "false" for v in d["loaded"]) + "]")
         comb_b, comb_a = self.before["combined"], self.after["combined"]
         out += ["", "[fit]  # informative: not read back",
                 f"tau_identified = {'true' if self.tau_identified else 'false'}",
-                f"residual_sd_pa = {_toml_float(self.residual_sd_pa)}",
+                f"residual_sd_pa = {toml_float(self.residual_sd_pa)}",
                 f"n_samples = {self.n_samples}",
                 f"n_rejected = {self.n_rejected}",
                 "channels = [" + ", ".join(str(c) for c in self.channels) + "]",
-                f"nrmse_before = {_toml_float(comb_b['nrmse'])}",
-                f"nrmse_after = {_toml_float(comb_a['nrmse'])}", ""]
+                f"nrmse_before = {toml_float(comb_b['nrmse'])}",
+                f"nrmse_after = {toml_float(comb_a['nrmse'])}", ""]
         if contact is not None:
-            out += ["[contact]  # friction coefficients, 1 (twin.calibrate.fit_contact)",
+            out += ["[contact]  # friction coefficients, 1 (twinmode.calibrate.fit_contact)",
                     f"identified = {'true' if contact.identified else 'false'}"]
             for key, (v, sd) in contact.values().items():
-                out += [f"{key} = {_toml_float(v)}", f"{key}_sd = {_toml_float(sd)}"]
+                out += [f"{key} = {toml_float(v)}", f"{key}_sd = {toml_float(sd)}"]
             out.append("")
         return write_text_atomically(path, "\n".join(out), force=force)
-
-
-def _toml_str(s: str) -> str:
-    return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def _toml_float(v: float) -> str:
-    v = float(v)
-    if math.isnan(v):
-        return "nan"
-    if math.isinf(v):
-        return "inf" if v > 0 else "-inf"
-    return repr(float(f"{v:.8g}"))
 
 
 # ------------------------------------------------------------------------------ metrics
@@ -559,8 +538,8 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
                channels: list[int] | None = None, reject_sd: float | None = None
                ) -> CalibrationResult:
     """Fit the strip's parameters to ``sessions`` (paths of session files, or dicts like
-    :func:`twin.mirror.replay`'s / :func:`load_session`'s: ``real_raw`` (T, C), ``inputs``
-    (a :class:`twin.mirror.SensorInputs` or its ``as_dict()``), ``object``, ``rate_hz``,
+    :func:`twinmode.mirror.replay`'s / :func:`load_session`'s: ``real_raw`` (T, C), ``inputs``
+    (a :class:`twinmode.mirror.SensorInputs` or its ``as_dict()``), ``object``, ``rate_hz``,
     optional ``used_channels`` and ``name``).
 
     ``base_array``: the twin's unit the gains are relative to and the defaults ("before");
@@ -747,176 +726,6 @@ def _uncertainty(prob: _Problem, x: np.ndarray, free: np.ndarray
     return sd_nl, sd_lin, s
 
 
-# ------------------------------------------------------------------------------ params file
-_REQUIRED = ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction", "gains", "baselines_pa")
-_OPTIONAL = ("relaxation_tau_s", "source", "fitted_on", "unit_seed", "loaded")
-_RANGES = {"hole_offset_mm": (-3.75, 3.75), "fwhm_along_mm": (0.5, 30.0),
-           "relaxation_fraction": (0.0, 0.5), "relaxation_tau_s": (0.05, 120.0)}
-
-
-def load_params(path: str | os.PathLike[str], base_array: BarometerArray | None = None
-                ) -> BarometerArray:
-    """The strip a params TOML describes, as a :class:`BarometerArray` the twin can use (the
-    gains relative to ``base_array``, default the twin's unit). Validated: every required key,
-    no unknown key, numbers finite and in range, one value per taxel; a ValueError naming the
-    file and the key otherwise."""
-    import tomllib
-
-    from twin.taxels import UNIT_SEED, unit
-
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such params file") from None
-    except IsADirectoryError:
-        raise ValueError(f"{path}: is a directory, not a params file") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise ValueError(f"{path}: not a params TOML ({e})") from None
-    extra_tables = set(data) - {"sensor", "fit", "contact"}
-    if extra_tables:
-        raise ValueError(f"{path}: unknown table(s) {sorted(extra_tables)}; expected [sensor]"
-                         " and optionally [contact]")
-    _contact_from(data, path)  # validated here too: a params file is good or refused whole
-    sensor = data.get("sensor")
-    if not isinstance(sensor, dict):
-        raise ValueError(f"{path}: no [sensor] table")
-    known = set(_REQUIRED) | set(_OPTIONAL)
-    known |= {k + "_sd" for k in (*_REQUIRED, "relaxation_tau_s")}
-    unknown = sorted(set(sensor) - known)
-    if unknown:
-        raise ValueError(f"{path}: unknown key [sensor] {unknown[0]}")
-    for k in _REQUIRED:
-        if k not in sensor:
-            raise ValueError(f"{path}: missing key [sensor] {k}")
-    if base_array is None:
-        seed = sensor.get("unit_seed", UNIT_SEED)
-        if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-            raise ValueError(f"{path}: [sensor] unit_seed must be a whole number >= 0, got "
-                             f"{seed!r}")
-        base_array = unit(seed=seed)[0]
-    bp = base_array.params
-    n = bp.n_taxels
-
-    def number(key: str) -> float:
-        v = sensor[key]
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ValueError(f"{path}: [sensor] {key} must be a finite number, got {v!r}")
-        lo, hi = _RANGES[key]
-        if not lo <= v <= hi:
-            raise ValueError(f"{path}: [sensor] {key} = {v!r} outside [{lo}, {hi}]")
-        return float(v)
-
-    def vector(key: str, lo: float, hi: float) -> np.ndarray:
-        v = sensor[key]
-        if not isinstance(v, list) or len(v) != n:
-            got = len(v) if isinstance(v, list) else type(v).__name__
-            raise ValueError(f"{path}: [sensor] {key} needs {n} values (one per taxel), got "
-                             f"{got}")
-        for i, x in enumerate(v):
-            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
-                raise ValueError(f"{path}: [sensor] {key}[{i}] must be a finite number, got "
-                                 f"{x!r}")
-            if not lo <= x <= hi:
-                raise ValueError(f"{path}: [sensor] {key}[{i}] = {x!r} outside [{lo}, {hi}]")
-        return np.asarray(v, dtype=float)
-
-    for k in [k for k in sensor if k.endswith("_sd")]:
-        v = sensor[k]
-        vals = v if isinstance(v, list) else [v]
-        if isinstance(v, list) and len(v) != n:
-            raise ValueError(f"{path}: [sensor] {k} needs {n} values, got {len(v)}")
-        if any(isinstance(x, bool) or not isinstance(x, int | float) or x < 0 for x in vals):
-            raise ValueError(f"{path}: [sensor] {k} must be >= 0 (or nan), got {v!r}")
-    if "loaded" in sensor and not (isinstance(sensor["loaded"], list) and
-                                   len(sensor["loaded"]) == n and
-                                   all(isinstance(b, bool) for b in sensor["loaded"])):
-        raise ValueError(f"{path}: [sensor] loaded needs {n} true/false values")
-    if "source" in sensor and not isinstance(sensor["source"], str):
-        raise ValueError(f"{path}: [sensor] source must be a string")
-    if "fitted_on" in sensor and not (isinstance(sensor["fitted_on"], list) and
-                                      all(isinstance(x, str) for x in sensor["fitted_on"])):
-        raise ValueError(f"{path}: [sensor] fitted_on must be a list of strings")
-    hole = number("hole_offset_mm")
-    fwhm = number("fwhm_along_mm")
-    frac = number("relaxation_fraction")
-    tau = number("relaxation_tau_s") if "relaxation_tau_s" in sensor else bp.relaxation_tau_s
-    gains = vector("gains", *GAIN_RANGE)
-    bases = vector("baselines_pa", bp.floor_pa, bp.ceiling_pa)
-    params = _params_with(bp, np.array([hole, fwhm, frac, tau]))
-    return BarometerArray(params, base_array.gains * gains, bases,
-                          params.layout.holes_along_strip())
-
-
-#: The contact parameters a params file may hold ([contact]), with their ranges (1).
-CONTACT_KEYS = {"strip_friction": (0.05, 5.0), "rubber_friction": (0.05, 5.0)}
-
-
-def _contact_from(data: dict, path) -> dict[str, tuple[float, float]]:
-    contact = data.get("contact", {})
-    if not isinstance(contact, dict):
-        raise ValueError(f"{path}: [contact] must be a table")
-    known = set(CONTACT_KEYS) | {k + "_sd" for k in CONTACT_KEYS} | {"source", "fitted_on",
-                                                                      "identified"}
-    unknown = sorted(set(contact) - known)
-    if unknown:
-        raise ValueError(f"{path}: unknown key [contact] {unknown[0]}")
-    out = {}
-    for key, (lo, hi) in CONTACT_KEYS.items():
-        if key not in contact:
-            continue
-        v, sd = contact[key], contact.get(key + "_sd", math.nan)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ValueError(f"{path}: [contact] {key} must be a finite number, got {v!r}")
-        if not lo <= v <= hi:
-            raise ValueError(f"{path}: [contact] {key} = {v!r} outside [{lo}, {hi}]")
-        if isinstance(sd, bool) or not isinstance(sd, int | float) or sd < 0:
-            raise ValueError(f"{path}: [contact] {key}_sd must be >= 0 (or nan), got {sd!r}")
-        out[key] = (float(v), float(sd))
-    return out
-
-
-def load_contact(path: str | os.PathLike[str]) -> dict[str, tuple[float, float]]:
-    """The contact parameters of a params file's ``[contact]`` table: ``{name: (value, sd)}``
-    for the keys present (``CONTACT_KEYS``, friction coefficients, 1; sd nan when not
-    identified); empty when the file has no ``[contact]``. The whole file is validated
-    (:func:`load_params`), so a file accepted here is usable for the sensor too."""
-    import tomllib
-
-    load_params(path)
-    return _contact_from(tomllib.loads(Path(path).read_text()), path)
-
-
-def apply_params_to_unit(path: str | os.PathLike[str], base_array: BarometerArray | None = None
-                         ) -> tuple[BarometerArray, Calibration]:
-    """The fitted strip and its calibration (the paper's weights, III-B, with the unit's
-    calibration noise stream), ready for :class:`twin.taxels.StreamingSensor` or
-    :func:`twin.mirror.replay`'s ``sensor``."""
-    from twin.taxels import UNIT_SEED
-
-    array = load_params(path, base_array)
-    return array, calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
-
-
-def load_params_sd(path: str | os.PathLike[str]) -> dict[str, float | np.ndarray]:
-    """The one-sd uncertainties a params file states (``<key>_sd`` in [sensor]; nan where not
-    identified or not given), in the file's units: ``hole_offset_mm``, ``fwhm_along_mm``,
-    ``relaxation_fraction``, ``relaxation_tau_s`` (floats) and ``gains``, ``baselines_pa``
-    ((n,) arrays). The file is validated whole (:func:`load_params`)."""
-    import tomllib
-
-    array = load_params(path)
-    sensor = tomllib.loads(Path(path).read_text())["sensor"]
-    n = array.params.n_taxels
-    out: dict[str, float | np.ndarray] = {}
-    for key in ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction", "relaxation_tau_s"):
-        out[key] = float(sensor.get(key + "_sd", math.nan))
-    for key in ("gains", "baselines_pa"):
-        v = sensor.get(key + "_sd", [math.nan] * n)
-        out[key] = np.asarray(v if isinstance(v, list) else [v] * n, dtype=float)
-    return out
-
-
 # ------------------------------------------------------------------------------ contact
 #: Friction scales tried for the profile (both frictions scaled together), log-spaced.
 CONTACT_GRID = (0.25, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0)
@@ -1003,16 +812,16 @@ def profile_minimum(grid, ssr, noise: float, n_samples: int
 def fit_contact(records: list[dict], sensor: CalibrationResult, *,
                 grid: tuple[float, ...] = CONTACT_GRID, base=None) -> ContactFit:
     """Fit the twin's contact friction to recorded runs (``records``: dicts
-    :func:`twin.mirror.replay` takes, e.g. :func:`twin.session.as_record` of a session, with
+    :func:`twinmode.mirror.replay` takes, e.g. :func:`twinmode.session.as_record` of a session, with
     the run's drive log when it has one) given a fitted sensor: each record is mirrored again
     with both frictions scaled by each factor of ``grid`` (and of ``CONTACT_NOISE_SCALES``, for
     the profile's noise), and the real traces compared with the fitted sensor's prediction.
     The mirror drives the pulling finger and the palm, so friction acts only through slip;
     rolls without slip do not identify it, and the result says so (``identified``). The
-    replays run without the observer (twin.observer), which would correct the very slip that
+    replays run without the observer (twinmode.observer), which would correct the very slip that
     friction decides."""
-    from twin.mirror import replay
     from twin.world import PhysicsParams
+    from twinmode.mirror import replay
     from urdf.spec import DEFAULT_GRIPPER
 
     if not records:

@@ -27,9 +27,9 @@ import math
 import numpy as np
 
 from twin.gripper import DriveEvent, Finger, GripperState
-from twin.observer import OBSERVER_FIELDS, Correction, ObjectObserver, ObserverParams
 from twin.taxels import StreamingSensor
 from twin.world import PhysicsParams, SimWorld
+from twinmode.observer import OBSERVER_FIELDS, Correction, ObjectObserver, ObserverParams
 from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
 
 
@@ -83,7 +83,7 @@ class Mirror:
             self.world.soften_finger_surfaces(self.COMPLIANT_STIFFNESS_N_M,
                                               self.COMPLIANT_DAMPING_N_S_M)
         self.sensor = sensor or StreamingSensor(self.obj)
-        #: the observer that pulls the twin's object towards the real one (twin.observer);
+        #: the observer that pulls the twin's object towards the real one (twinmode.observer);
         #: None: the object moves by the twin's physics alone
         self.observer = ObjectObserver(self.obj, self.sensor.array, self.sensor.calibration,
                                        observer, rate_hz=self.sensor.rate_hz) if observe \
@@ -320,7 +320,7 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     ``baselines_known``: whether ``sensor``'s strip baselines are the real strip's (default:
     when a sensor is given, as ``etroll twin --params`` does; see
     :func:`estimate_initial_x0`). ``observe``: pull the twin's object towards the real one
-    (:mod:`twin.observer`; the object then starts at the midpoint and the observer places
+    (:mod:`twinmode.observer`; the object then starts at the midpoint and the observer places
     it); ``observer``: its noise model."""
     import json
 

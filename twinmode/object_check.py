@@ -3,8 +3,8 @@ candidate object, its predicted taxels scored against the real ones.
 
 A twin told the wrong object still runs to the end: its joints follow the real ones whatever
 the object, and only the taxels disagree. So each candidate is mirrored through
-:func:`twin.mirror.replay` (the observer on, as ``etroll twin`` runs) and scored by the median
-NRMSE over the loaded taxels (:mod:`twin.trace_metrics`; both streams calibrated, re-zeroed on
+:func:`twinmode.mirror.replay` (the observer on, as ``etroll twin`` runs) and scored by the median
+NRMSE over the loaded taxels (:mod:`twinmode.trace_metrics`; both streams calibrated, re-zeroed on
 their own rest, filtered by the paper's moving average). The run fits the object with the
 smallest; the named object is *not* the one when another fits by at least ``MARGIN`` (its
 NRMSE at most 1 / 1.25 of the named one's). ``sureness`` says by how much: the named object's
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from twin.sensor import moving_average
-from twin.trace_metrics import loaded, nrmse, rezero
+from twinmode.trace_metrics import loaded, nrmse, rezero
 
 #: The objects of the paper (III-A), the default candidates.
 PAPER_OBJECTS = ("cylinder", "hexagon", "square")
@@ -64,7 +64,7 @@ class ObjectFit:
 
 
 def score(out: dict) -> float:
-    """The median NRMSE over the loaded used taxels of one replay (:func:`twin.mirror.replay`'s
+    """The median NRMSE over the loaded used taxels of one replay (:func:`twinmode.mirror.replay`'s
     dict), NaN when none was loaded."""
     cal = out["calibration"]
     used = list(out["used_channels"])
@@ -85,14 +85,14 @@ def score(out: dict) -> float:
 
 def check_object(record: dict, candidates=PAPER_OBJECTS, known: dict | None = None,
                  sensor_unit=None, **replay_kw) -> ObjectFit:
-    """Mirror ``record`` (what :func:`twin.mirror.replay` takes) with each candidate object and
+    """Mirror ``record`` (what :func:`twinmode.mirror.replay` takes) with each candidate object and
     score it (module docstring); ``known``: replays already made, by object name (e.g. the
     session's own: ``{named: replay_dict}``), not made again; ``sensor_unit``: the strip
     (BarometerArray, Calibration) to predict with, e.g. a params file's (default the
     project's unit); ``replay_kw`` go to every replay (params, observe, ...)."""
     import copy
 
-    from twin.mirror import replay
+    from twinmode.mirror import replay
 
     named = str(record["config"]["object_name"])
     names = list(dict.fromkeys([named, *candidates]))

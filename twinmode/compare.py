@@ -22,13 +22,13 @@ average of 20 samples (:func:`twin.sensor.moving_average`) unless ``filtered=Fal
   alignment is *ambiguous* when its best lag sits on the bound, or when another peak of the
   correlation, more than 0.2 s away, comes within 2 % of it; it is then said, not silently
   used. Everything else is computed on the overlap after shifting by it;
-* per channel: Pearson r, the NRMSE (twin.trace_metrics: RMSE / range of the real trace), and
+* per channel: Pearson r, the NRMSE (twinmode.trace_metrics: RMSE / range of the real trace), and
   from the
   Table II peak features (:func:`learn.features.peak_features`) of both traces, each real peak
   matched to the nearest predicted peak in time: the peak-time error (real - predicted, s,
   after the shift), and the amplitude and width ratios (real / predicted), averaged over the
   channel's matched peaks; NaN when the channel has no peak in the real or the predicted trace;
-* the medians of those over the *loaded* channels (twin.trace_metrics: the real trace spans
+* the medians of those over the *loaded* channels (twinmode.trace_metrics: the real trace spans
   at least 0.05 N; NaN ignored); the others are listed apart (``not_loaded``).
 
 :func:`load_session` re-zeroes each stream on its own rest samples (the ticks before the strip
@@ -51,7 +51,7 @@ from numpy.typing import ArrayLike
 from scipy.signal import argrelmax, correlate, correlation_lags
 
 from learn.features import PAPER_CHANNELS, PAPER_RATE_HZ, check_rate, peak_features
-from twin.trace_metrics import loaded, nrmse, rezero, taxel_name
+from twinmode.trace_metrics import loaded, nrmse, rezero, taxel_name
 
 SESSION_FORMAT = "etroll-session"
 #: The paper's moving average (III-C, Fig. 10), samples: twin.sensor.BarometerParams.
@@ -275,7 +275,7 @@ def compare_traces(t: ArrayLike, real_cal: ArrayLike, predicted_cal: ArrayLike,
         if bad.any():
             s, c = np.argwhere(bad)[0]
             raise ValueError(f"{name} trace is {x[s, both[c]]} at sample {s} of channel "
-                             f"{both[c]} (fill gaps first: learn.compare.fill_gaps)")
+                             f"{both[c]} (fill gaps first: twinmode.compare.fill_gaps)")
     if max_lag_s is None:
         max_lag_s = MAX_LAG_S
     if not (isinstance(max_lag_s, int | float) and math.isfinite(max_lag_s) and max_lag_s >= 0):
