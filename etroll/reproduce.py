@@ -455,7 +455,7 @@ def _run_overlay(ctx: Context) -> dict:
     save_hardware_record(rec, run, config_dict(HardwareConfig(), "palm-study", "dynamic", port))
     save_session(session, replay(read_roll_file(run)), {"replay": run.name})
     cmp = json.loads(run_cli(["compare", str(session), "--plot", str(ctx.out / "compare.png"),
-                              "--json", "--force"]))
+                              "--json", "--force", "--no-object-check"]))
     twin_array, _ = unit()
     plant_array, _ = plant.strip()
     gain_ratio = (plant_array.gains / twin_array.gains).tolist()

@@ -88,7 +88,7 @@ def test_hw_run_of_the_palm_study_gives_a_roll_file_learn_accepts(emulator, tmp_
     res = run("hw", "run", "--port", emulator.servo_port, "--taxel-port", emulator.taxel_port,
               "--latency-timer-ms", "16",
               "--object", "cylinder", "--procedure", "palm-study", "--out", str(out),
-              "--no-progress", "--json")
+              "--no-progress", "--json", "--no-object-check")
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)
     assert summary["ended"] == "complete"
@@ -126,7 +126,8 @@ def test_one_emulator_serves_run_after_run_from_the_same_start(emulator, tmp_pat
         out = tmp_path / f"run{i}.h5"
         res = run("hw", "run", "--port", emulator.servo_port, "--taxel-port",
                   emulator.taxel_port, "--latency-timer-ms", "16", "--object", "cylinder",
-                  "--procedure", "palm-study", "--out", str(out), "--no-progress", "--json")
+                  "--procedure", "palm-study", "--out", str(out), "--no-progress", "--json",
+                  "--no-object-check")
         assert res.returncode == 0, res.stderr
         assert json.loads(res.stdout)["ended"] == "complete"
         with h5py.File(out) as f:

@@ -26,15 +26,42 @@ def test_the_verdict_needs_the_margin():
     assert silent.best == "square" and not silent.mismatch
 
 
-def test_a_twin_told_the_wrong_object_says_which_one_the_taxels_fit(tmp_path):
-    """A hexagon run on the emulated robot (lockstep), recorded as if the hand held a cylinder:
-    ``etroll twin --replay`` ends the session 'diverged', names the hexagon and the margin on
-    stderr, and keeps the check in the session; the hexagon itself fits best."""
+def test_hw_run_checks_the_object_through_twin_modes_hook(tmp_path):
+    """``etroll hw run`` (real/) never imports twin mode: twin mode registers its object check
+    on the hardware layer's hook, and the check of a short hexagon run (the palm study) recorded
+    as a square names the hexagon."""
+    import argparse
+
     from test_observer import _write_record
 
+    import real.commands
+    from etroll.cli import build_parser
+    from twin.procedure import PALM_STUDY
+
+    build_parser()  # registers every package's commands, twin mode's hook among them
+    hooks = [h for h in real.commands.AFTER_RUN if h.__module__ == "twinmode.commands"]
+    assert len(hooks) == 1
+    rec = lockstep_run(PlantParams(object="hexagon"), PALM_STUDY, seed=9)
+    rec["config"]["object_name"] = "square"
+    run = tmp_path / "run.h5"
+    _write_record(rec, run)
+    out = hooks[0](str(run), argparse.Namespace(no_object_check=False))
+    check = out["object_check"]
+    assert check["named"] == "square" and check["best"] == "hexagon" and check["mismatch"]
+    assert hooks[0](str(run), argparse.Namespace(no_object_check=True)) is None
+
+
+def test_a_twin_told_the_wrong_object_says_which_one_the_taxels_fit(tmp_path):
+    """A hexagon run on the emulated robot (lockstep; the palm study, for time), recorded as if
+    the hand held a cylinder: ``etroll twin --replay`` ends the session 'diverged', names the
+    hexagon and the margin on stderr, and keeps the check in the session; the hexagon itself
+    fits best."""
+    from test_observer import _write_record
+
+    from twin.procedure import PALM_STUDY
     from twinmode.session import read_session
 
-    rec = lockstep_run(PlantParams(object="hexagon"), seed=9)
+    rec = lockstep_run(PlantParams(object="hexagon"), PALM_STUDY, seed=9)
     rec["config"]["object_name"] = "cylinder"
     run = tmp_path / "run.h5"
     _write_record(rec, run)

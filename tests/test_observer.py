@@ -141,15 +141,17 @@ def test_observer_params_are_checked(bad):
 def test_etroll_twin_replay_records_the_observer(tmp_path):
     """``etroll twin --replay`` of a lockstep run: the session holds the observer's rows; with
     ``--no-observer`` it says it was off and applied nothing."""
+    from twin.procedure import PALM_STUDY
     from twinmode.session import read_session
 
-    rec = lockstep_run(PlantParams(object="cylinder"), seed=7)
+    rec = lockstep_run(PlantParams(object="cylinder"), PALM_STUDY, seed=7)
     run = tmp_path / "run.h5"
     _write_record(rec, run)
     for flag, enabled in (([], True), (["--no-observer"], False)):
         out = tmp_path / f"s{len(flag)}.h5"
         res = subprocess.run([*ETROLL, "twin", "--replay", str(run), "--out", str(out),
-                              "--json", *flag], capture_output=True, text=True, timeout=180)
+                              "--json", "--no-object-check", *flag], capture_output=True,
+                             text=True, timeout=180)
         assert res.returncode == 0, res.stderr
         summary = json.loads(res.stdout)
         assert summary["observer"] is enabled and summary["ended"] == "complete"

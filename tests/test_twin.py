@@ -81,7 +81,8 @@ def test_live_session_predicts_the_real_taxels(live_session):
 def test_a_replay_reproduces_the_live_predictions(live_session, tmp_path):
     out = tmp_path / "replay.h5"
     res = subprocess.run([*ETROLL, "twin", "--replay", str(live_session), "--out", str(out),
-                          "--json"], capture_output=True, text=True, timeout=120)
+                          "--json", "--no-object-check"], capture_output=True, text=True,
+                         timeout=120)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["ticks"] == read_session(live_session)["ticks"]
     np.testing.assert_array_equal(read_session(out)["predicted_raw"],
@@ -210,8 +211,8 @@ def test_twin_params_set_the_strip_and_the_mirrors_friction(tmp_path):
         f.write("\n[contact]\nstrip_friction = 0.8\nrubber_friction = 1.0\n")
     out = tmp_path / "s.h5"
     res = subprocess.run([*ETROLL, "twin", "--replay", str(SWAP_RUN), "--params", str(params),
-                          "--out", str(out), "--json"], capture_output=True, text=True,
-                         timeout=120)
+                          "--out", str(out), "--json", "--no-object-check"],
+                         capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     s = read_session(out)
     physics = s["config"]["physics"]
