@@ -66,7 +66,9 @@ def record_session(work: Path, index: int, plant_seed: int, procedure, name: str
         save_hardware_record(rec, run, config_dict(HardwareConfig(), name, "dynamic",
                                                    emu.taxel_port))
     if not session.exists():
-        save_session(session, replay(read_roll_file(run)), {"replay": str(run)})
+        # calibration sessions are mirrored without the observer, the object placed at the
+        # midpoint (docs/twin.md: the observer would move the object to fit the twin's strip)
+        save_session(session, replay(read_roll_file(run), observe=False), {"replay": str(run)})
     return run, session
 
 

@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     grasped = np.asarray(record["phase"]) > 0
     out: dict = {"ticks": int(grasped.sum())}
     for drive in Mirror.DRIVES:
-        f = replay(record, drive=drive)["inputs"].strip_force_n[grasped]
+        # the drives' own physics: the observer (twinmode.observer) would move the object
+        f = replay(record, drive=drive, observe=False)["inputs"].strip_force_n[grasped]
         out[drive] = {"median_grip_n": round(float(np.median(f)), 4),
                       "jitter_n": round(float(np.sqrt(np.mean(np.diff(f, 2) ** 2))), 4),
                       "p99_jump_n": round(float(np.percentile(np.abs(np.diff(f)), 99)), 4),
