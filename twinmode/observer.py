@@ -59,7 +59,7 @@ class ObserverParams:
     #: a 20 mm range centred on the array midpoint (III-C), a uniform sd of 20 / sqrt(12) mm.
     prior_along_sd_m: float = 0.020 / math.sqrt(12.0)
     #: How fast the twin's physics drifts from the real object's: 2 mm and 3 deg over a second
-    #: (the default twin, uncorrected, drifts ~10 mm over a Table I session).
+    #: (uncorrected, the twin's object ends up to 13 mm off: benchmarks/twin_accuracy.py).
     process_along_m_per_sqrt_s: float = 2.0e-3
     process_angle_rad_per_sqrt_s: float = math.radians(3.0)
     #: The measured gap's error: an XM430 encoder step (2 pi / 4096 rad) at the 85 mm contact
@@ -104,9 +104,9 @@ class ObserverParams:
     scan_below_sd_m: float = 2.0e-3
     scan_step_along_m: float = 2.0e-3
     #: Lost: the best candidate's taxel misfit (chi^2 per used channel) above this on
-    #: ``lost_ticks`` ticks running means the real object is outside the belief (measured on
-    #: emulated sessions: <= 0.5 while tracking, 1.3-2.9 when 3-30 mm off); the observer then
-    #: starts again from the placement prior.
+    #: ``lost_ticks`` ticks running means the real object is outside the belief (assumption:
+    #: about one model sd per channel); the observer then starts again from the placement
+    #: prior.
     lost_fit: float = 1.0
     lost_ticks: int = 3
     #: Successive ticks' misfits are not independent (the sensor model's errors repeat from
