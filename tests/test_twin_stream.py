@@ -109,11 +109,13 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     assert stream["raw"].shape == (sent, 12) and np.isfinite(stream["raw"]).all()
     assert np.all(np.diff(stream["arrival_s"]) >= 0)
     assert s["taxel_stream_stats"]["dropped"] == 0 and s["taxel_stream_stats"]["gaps"] == 0
-    # the twin ran at 100 Hz: more ticks than samples, and each tick's real reading is the
-    # newest sample of the stream by then
+    # the twin ran at 100 Hz: its ticks on the 10 ms grid, more ticks than samples (how many more
+    # depends on how late a loaded machine runs the loop: the loop's rate is the twin loop
+    # benchmark's figure, not this test's), and each tick's real reading is the newest sample of
+    # the stream by then
     assert s["rate_hz"] == 100.0 and s["ended"] == "complete"
     assert np.median(np.diff(s["t"])) == pytest.approx(0.01, abs=1e-3)
-    assert s["ticks"] > 2 * sent
+    assert s["ticks"] > sent
     rows = {r.tobytes() for r in stream["raw"]}
     assert all(r.tobytes() in rows for r in s["real_raw"])
     # a replay of the 100 Hz session senses at its rate, so it predicts what the live twin did
