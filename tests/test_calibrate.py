@@ -158,6 +158,85 @@ def test_nan_samples_are_skipped(sessions):
     assert math.isfinite(r.after["combined"]["nrmse"])
 
 
+def _lagged(session: dict, samples: int) -> dict:
+    """The session with its real stream arriving ``samples`` ticks late."""
+    real = session["real_raw"]
+    out = np.full_like(real, np.nan)
+    out[samples:] = real[:-samples]
+    return {**session, "real_raw": out}
+
+
+def test_a_late_stream_is_aligned_and_the_strip_recovered_as_without_the_lag(sessions, fitted):
+    """While the strip rolls a time lag looks like a hole offset; the fit chooses the lag with
+    the offset and finds the same strip as on the stream that was not late."""
+    rate = sessions["fit"]["rate_hz"]
+    r = fit_sensor([_lagged(sessions["fit"], 3)])
+    assert r.lags_s == [pytest.approx(3 / rate)] and r.lags_on_bound == [False]
+    assert fitted.lags_s == [0.0]
+    assert abs(r.hole_offset_m - fitted.hole_offset_m) < 0.01e-3
+    np.testing.assert_allclose(r.gains[r.loaded], fitted.gains[fitted.loaded], rtol=0.005)
+    assert "alignment" in r.table() and "alignment" not in fitted.table()
+
+
+def test_an_alignment_beyond_what_the_hardware_can_lag_is_said(sessions):
+    from twinmode.calibrate import MAX_LAG_S
+
+    rate = sessions["fit"]["rate_hz"]
+    bound = round(MAX_LAG_S * rate)
+    r = fit_sensor([_lagged(sessions["fit"], 3 * bound)])
+    assert r.lags_s == [pytest.approx(bound / rate)] and r.lags_on_bound == [True]
+    assert "(on its bound)" in r.table()
+
+
+def test_the_hole_stays_in_its_package_and_a_fit_on_the_bound_is_not_identified():
+    """A strip whose holes sit 2 mm off centre cannot be a BMP280's (a 2.5 mm long package): the
+    fit stops at the package's edge and says the offset is not identified."""
+    from twinmode.calibrate import PACKAGE_HALF_LENGTH_M
+
+    base, _ = unit()
+    layout = replace(base.params.layout, hole_offset_m=2.0e-3)
+    far = BarometerArray(replace(base.params, layout=layout), base.gains * TRUE_GAINS,
+                         base.baselines_pa, layout.holes_along_strip())
+    r = fit_sensor([synthetic_session("cylinder", 0.002, 1, far)])
+    assert r.hole_offset_m == pytest.approx(PACKAGE_HALF_LENGTH_M, abs=1e-6)
+    assert r.not_identified["hole_offset_m"] == "on its bound"
+    assert "hole_offset_m" not in r.identified()
+    assert "hole offset (mm)" in r.table() and "(not identified: on its bound)" in r.table()
+
+
+def test_what_the_data_identify_is_said(fitted):
+    """Exact synthetic data identify every strip parameter and the loaded taxels' gains; the
+    taxels never loaded are not identified (their gains held at 1)."""
+    ident = fitted.identified()
+    for name in ("hole_offset_m", "fwhm_along_m", "relaxation_fraction"):
+        assert name in ident, fitted.not_identified
+    for c in range(12):
+        assert (f"taxel {c + 1} gain" in ident) == bool(fitted.loaded[c])
+    held = fit_sensor([synthetic_session("cylinder", 0.002, 1, true_strip())], fit_tau=False)
+    assert held.not_identified["relaxation_tau_s"].startswith("held")
+    assert "relaxation_tau_s" not in held.identified()
+
+
+def test_residuals_correlated_in_time_widen_the_sd():
+    """AR(1) noise (rho 0.8, sd 5 Pa) in place of white noise of the same sd: the sd of the hole
+    offset grows by sqrt((1 + rho) / (1 - rho)) = 3, and still covers the error."""
+    strip = true_strip()
+    clean = synthetic_session("cylinder", 0.002, 1, strip, noise=False)
+    rng = np.random.default_rng(7)
+    t, n = clean["real_raw"].shape
+    rho, sd = 0.8, 5.0
+    from scipy.signal import lfilter
+
+    white = rng.normal(0.0, sd, (t, n))
+    ar = lfilter([math.sqrt(1 - rho**2)], [1.0, -rho], rng.normal(0.0, sd, (t, n)), axis=0)
+    fits = {}
+    for name, noise in (("white", white), ("ar1", ar)):
+        fits[name] = fit_sensor([{**clean, "real_raw": clean["real_raw"] + noise}], fit_tau=False)
+    ratio = fits["ar1"].sd["hole_offset_m"] / fits["white"].sd["hole_offset_m"]
+    assert 2.5 < ratio < 3.5, ratio
+    assert abs(fits["ar1"].hole_offset_m - TRUE_HOLE_M) < 3 * fits["ar1"].sd["hole_offset_m"]
+
+
 def test_the_default_prediction_is_the_twins(sessions, fitted):
     """"Before" recomputed from the inputs is what the twin predicted (to the chip's quantum)."""
     from twinmode.calibrate import _default_prediction, _prepare
@@ -406,6 +485,20 @@ def test_the_profile_minimum_is_found_with_its_curvature_sd():
     assert scale == pytest.approx(0.6, rel=1e-6)
     d2 = 2 * a / 0.6**2  # d2 SSR / d scale^2 at the minimum
     assert sd == pytest.approx(math.sqrt(2 * (f0 / (n - 1)) / d2), rel=1e-6)
+
+
+def test_the_friction_grid_stays_within_what_rubber_on_pla_allows(tmp_path):
+    from twin.params import FRICTION_RANGE, load_contact
+    from twinmode.calibrate import CONTACT_GRID
+    from urdf.spec import DEFAULT_GRIPPER
+
+    for mu in (DEFAULT_GRIPPER.strip_friction, DEFAULT_GRIPPER.rubber_friction):
+        assert FRICTION_RANGE[0] - 1e-9 <= min(CONTACT_GRID) * mu
+        assert max(CONTACT_GRID) * mu <= FRICTION_RANGE[1] + 1e-9
+    bad = tmp_path / "p.toml"
+    bad.write_text("[contact]\nstrip_friction = 4.0\n")
+    with pytest.raises(ValueError, match="strip_friction"):
+        load_contact(bad)
 
 
 @pytest.mark.parametrize("case", ["flat", "noise", "jumps", "edge"])

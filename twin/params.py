@@ -149,8 +149,13 @@ def load_params(path: str | os.PathLike[str], base_array: BarometerArray | None 
                           params.layout.holes_along_strip())
 
 
+#: Friction coefficient of a finger surface against the objects' PLA, 1 (PyBullet multiplies the
+#: two surfaces' coefficients; the objects' is 1.0): from 0.3, hard or dusty rubber, to 3.0, a
+#: soft tacky cast rubber (assumption from published elastomer-on-plastic values, whose static
+#: coefficients run from about 0.3 to above 2). A fit or a params file outside is refused.
+FRICTION_RANGE = (0.3, 3.0)
 #: The contact parameters a params file may hold ([contact]), with their ranges (1).
-CONTACT_KEYS = {"strip_friction": (0.05, 5.0), "rubber_friction": (0.05, 5.0)}
+CONTACT_KEYS = {"strip_friction": FRICTION_RANGE, "rubber_friction": FRICTION_RANGE}
 
 
 def _contact_from(data: dict, path) -> dict[str, tuple[float, float]]:

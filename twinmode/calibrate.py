@@ -82,8 +82,27 @@ LOADED_PA = 200.0
 #: the indentation recordings), so a factor of 2 either way is already generous; a fit that
 #: wants more is making up for something else (an object in the wrong place).
 FIT_GAIN_RANGE = (0.5, 2.0)
-#: Bounds of the nonlinear parameters: hole offset mm, fwhm mm, relaxation fraction, tau s.
-BOUNDS = ((-3.5, 1.0, 0.0, 0.2), (3.5, 20.0, 0.3, 30.0))
+#: The barometer's package, m: Bosch BMP280 LGA, 2.0 x 2.5 mm, its vent hole near one end
+#: (datasheet; docs/sources.md). The hole lies inside the package, so its offset from the
+#: package centre along the strip is at most half the 2.5 mm length.
+PACKAGE_HALF_LENGTH_M = 1.25e-3
+#: Bounds (uniform priors) of the nonlinear parameters: hole offset mm (within the package),
+#: kernel fwhm mm (1-20 mm: the indentation recordings give 4.4-5.8 mm at 6 mm pitch,
+#: docs/sources.md; wider bounds, since the TakkStrip's rubber is another), relaxation fraction
+#: (0-0.3: 2-25 % recorded), tau s (0.2-30 s: 1.7-3.7 s recorded).
+BOUNDS = ((-PACKAGE_HALF_LENGTH_M * 1e3, 1.0, 0.0, 0.2),
+          (PACKAGE_HALF_LENGTH_M * 1e3, 20.0, 0.3, 30.0))
+#: The time alignment a calibration may apply between the real stream and the mirrored one, s:
+#: what the hardware can lag (assumption: a 45 Hz sample's period, 22 ms, plus an FTDI adapter's
+#: default 16 ms USB latency timer, plus the chips' conversion, rounded up to 0.1 s). A best
+#: alignment on this bound is reported, not widened.
+MAX_LAG_S = 0.1
+#: What "identified" means for a fitted parameter: its one sd (inflated for the residuals'
+#: correlation in time, see _uncertainty) below this, and not on a bound. Set at half the
+#: issue's recovery targets (gains within 5 %, hole offset within 0.2 mm), so two sd meet them;
+#: kernel fwhm and relaxation fraction at 5 % of their value.
+IDENTIFIED_SD = {"hole_offset_m": 0.1e-3, "fwhm_along_m_rel": 0.05,
+                 "relaxation_fraction_rel": 0.05, "gain": 0.025}
 #: Outlier rejection: residuals beyond this many robust sd of their channel (after a fit) are
 #: left out of the next fit. The mirror's first ticks can hold a simulated contact transient
 #: of kilopascals that no sensor parameter explains.
@@ -146,18 +165,39 @@ class _Prepared:
     grid: np.ndarray
     load: np.ndarray  # (T, J) N/m
     across: np.ndarray  # (T, 2) m
-    valid: np.ndarray  # (T, C) bool: finite, not pinned at the chip's range
+    valid: np.ndarray  # (T, C) bool: finite, not pinned at the chip's range, contact agrees
     used: tuple[int, ...]
-    scale_pa: float
+    ok_in: np.ndarray  # (T,) bool: the tick's sensor inputs are finite
+    twin_loaded: np.ndarray  # (T,) bool: the twin's strip carries force
+    limits_pa: tuple[float, float]  # the chip's floor and ceiling, less a quantum
+    raw: np.ndarray = None  # (T, C) the real stream as recorded (before any shift)
+    lag_samples: int = 0  # the real stream was shifted this many samples earlier (see MAX_LAG_S)
+    lag_on_bound: bool = False
     fit: np.ndarray = None  # (T, C) bool: valid and not rejected as an outlier (the fit's rows)
 
     def __post_init__(self) -> None:
+        if self.raw is None:
+            self.raw = self.real
         if self.fit is None:
             self.fit = self.valid.copy()
 
+    def shifted(self, lag: int, on_bound: bool = False) -> _Prepared:
+        """This session with its recorded real stream moved ``lag`` samples earlier (real[k] is
+        what was measured at k + lag; NaN where nothing was), its masks redone."""
+        real = np.full_like(self.raw, np.nan)
+        if lag > 0:
+            real[:-lag] = self.raw[lag:]
+        elif lag < 0:
+            real[-lag:] = self.raw[:lag]
+        else:
+            real = self.raw
+        valid = _valid_mask(real, self.used, self.ok_in, self.twin_loaded, self.limits_pa)
+        return replace(self, real=real, valid=valid, fit=None, lag_samples=int(lag),
+                       lag_on_bound=bool(on_bound))
 
-def _prepare(session: dict | str | os.PathLike[str], base: BarometerArray, index: int
-             ) -> _Prepared:
+
+def _prepare(session: dict | str | os.PathLike[str], base: BarometerArray, index: int,
+             align: bool = True) -> _Prepared:
     from twin.taxels import across_extent, line_loads
     from urdf.spec import resolve_object
 
@@ -192,31 +232,64 @@ def _prepare(session: dict | str | os.PathLike[str], base: BarometerArray, index
     q[~ok_in] = 0.0
     across = np.array([across_extent(float(y), obj.height_m, p.strip_width_m)
                        for y in pos[:, 1]])
-    eps = p.quantum_pa
-    valid = np.isfinite(real) & (real < p.ceiling_pa - eps) & (real > p.floor_pa + eps) & \
-        ok_in[:, None]
     used = tuple(int(c) for c in s.get("used_channels", p.used_channels))
     if not used or min(used) < 0 or max(used) >= n:
         raise ValueError(f"{name}: used_channels {used} outside 0..{n - 1}")
-    # only the ticks on which the mirrored contact agrees with the measured one: the real strip
-    # loaded (a used taxel LOADED_PA above its own rest) exactly when the twin's strip carries
-    # force; elsewhere the twin's object is not where the real one is, and no sensor parameter
-    # should bend to make up for it
-    from twinmode.trace_metrics import rest_samples
-
-    n_rest = rest_samples(real[:, list(used)], LOADED_PA)
-    rest = np.nanmedian(real[:max(n_rest, 1)], axis=0)
-    with warnings.catch_warnings():  # a tick with no real sample yet: not loaded
-        warnings.simplefilter("ignore", RuntimeWarning)
-        real_loaded = np.nan_to_num(np.nanmax(real[:, list(used)] - rest[list(used)], axis=1),
-                                    nan=0.0) > LOADED_PA
-    agree = real_loaded == (np.where(ok_in, force, 0.0) > 0)
-    valid &= agree[:, None]
+    limits = (p.floor_pa + p.quantum_pa, p.ceiling_pa - p.quantum_pa)
+    twin_loaded = np.where(ok_in, force, 0.0) > 0
+    valid = _valid_mask(real, used, ok_in, twin_loaded, limits)
     if valid[:, list(used)].sum() < 10:
         raise ValueError(f"{name}: fewer than 10 valid real samples on the used channels")
-    spans = [np.ptp(real[valid[:, c], c]) for c in used if valid[:, c].any()]
-    scale = max(max(spans, default=0.0), 1.0)
-    return _Prepared(name, real, rate, grid, q, across, valid, used, float(scale))
+    return _Prepared(name, real, rate, grid, q, across, valid, used, ok_in, twin_loaded, limits)
+
+
+def _valid_mask(real: np.ndarray, used: tuple[int, ...], ok_in: np.ndarray,
+                twin_loaded: np.ndarray, limits: tuple[float, float]) -> np.ndarray:
+    """(T, C): the samples a fit may use. Finite, not pinned at the chip's floor or ceiling
+    (censored), on ticks with sensor inputs, and only on the ticks on which the mirrored contact
+    agrees with the measured one: the real strip loaded (a used taxel LOADED_PA above its own
+    rest) exactly when the twin's strip carries force; elsewhere the twin's object is not where
+    the real one is, and no sensor parameter should bend to make up for it."""
+    from twinmode.trace_metrics import rest_samples
+
+    valid = np.isfinite(real) & (real > limits[0]) & (real < limits[1]) & ok_in[:, None]
+    cols = list(used)
+    n_rest = rest_samples(real[:, cols], LOADED_PA)
+    with warnings.catch_warnings():  # a tick with no real sample yet: not loaded
+        warnings.simplefilter("ignore", RuntimeWarning)
+        rest = np.nanmedian(real[:max(n_rest, 1)], axis=0)
+        real_loaded = np.nan_to_num(np.nanmax(real[:, cols] - rest[cols], axis=1),
+                                    nan=0.0) > LOADED_PA
+    return valid & (real_loaded == twin_loaded)[:, None]
+
+
+def _align(s: _Prepared, base: BarometerArray, xs: list[np.ndarray] | None = None
+           ) -> _Prepared:
+    """The session moved by the lag (samples, within +-MAX_LAG_S) that the sensor model explains
+    best: least squares with each channel's gain and baseline projected out, minimised over
+    the strip parameter vectors ``xs`` as well (default: the twin's own). While the strip
+    rolls, a hole offset and a time lag both shift a taxel's peak; the two rolling directions
+    of a session part them (a lag shifts both the same way in time, an offset in opposite
+    ways), so the lag is chosen jointly with the offset, not before it."""
+    bound = int(round(MAX_LAG_S * s.rate_hz))
+    if bound < 1:
+        return s
+    xs = [_x_of(base.params)] if xs is None else xs
+    free = {c: True for c in range(base.params.n_taxels)}
+    costs = []
+    for lag in range(-bound, bound + 1):
+        cand = s.shifted(lag)
+        if cand.valid[:, list(cand.used)].sum() < 10:
+            costs.append(math.inf)
+            continue
+        prob = _Problem([cand], base, list(cand.used), False, free)
+        best = math.inf
+        for x in xs:
+            r = prob.residuals(x)
+            best = min(best, float(np.mean(r ** 2)) if r.size else math.inf)
+        costs.append(best)
+    lag = int(np.argmin(costs)) - bound
+    return s.shifted(lag, on_bound=abs(lag) == bound) if lag else s
 
 
 # ------------------------------------------------------------------------------ the model
@@ -330,6 +403,22 @@ class CalibrationResult:
     base_array: BarometerArray = field(repr=False)
     drift_pa_per_s: dict = field(default_factory=dict)
     n_rejected: int = 0  # valid samples left out of the fit as outliers (see REJECT_SD)
+    #: per strip parameter (NONLINEAR): "" when the data identify it, else why not
+    not_identified: dict[str, str] = field(default_factory=dict)
+    #: per taxel: whether the data identify its gain (loaded, sd below IDENTIFIED_SD, not on a
+    #: bound of FIT_GAIN_RANGE)
+    gains_identified: np.ndarray | None = None
+    #: per session fitted: the alignment applied (s, the real stream moved earlier) and whether
+    #: it is on MAX_LAG_S
+    lags_s: list[float] = field(default_factory=list)
+    lags_on_bound: list[bool] = field(default_factory=list)
+
+    def identified(self) -> list[str]:
+        """Names of what the data identify: strip parameters, then ``taxel N gain``."""
+        out = [k for k in NONLINEAR if not self.not_identified.get(k)]
+        if self.gains_identified is not None:
+            out += [f"taxel {c + 1} gain" for c in np.flatnonzero(self.gains_identified)]
+        return out
 
     # .......................................................................... the model
     def params(self) -> BarometerParams:
@@ -348,13 +437,15 @@ class CalibrationResult:
     def evaluate(self, session: dict | str | os.PathLike[str]) -> dict:
         """Metrics before (``base_array``) and after (the fit) on a session, e.g. a holdout
         not used for fitting: ``{"name", "before": {...}, "after": {...}}``."""
-        s = _prepare(session, self.base_array, 0)
-        return {"name": s.name, "before": _metrics(s, _default_prediction(s, self.base_array)),
+        s = _align(_prepare(session, self.base_array, 0), self.base_array, [self._x()])
+        return {"name": s.name, "lag_s": s.lag_samples / s.rate_hz,
+                "before": _metrics(s, _default_prediction(s, self.base_array)),
                 "after": _metrics(s, self.predict(s))}
 
     def predict(self, session) -> np.ndarray:
         """Predicted raw (T, C) Pa with the fitted parameters (no drift, no noise)."""
-        s = session if isinstance(session, _Prepared) else _prepare(session, self.base_array, 0)
+        s = session if isinstance(session, _Prepared) else \
+            _align(_prepare(session, self.base_array, 0), self.base_array, [self._x()])
         return self.baselines_pa + self.gains * _unit_pressure(s, self.base_array, self._x())
 
     # .......................................................................... reporting
@@ -375,25 +466,40 @@ class CalibrationResult:
                 "residual_sd_pa": self.residual_sd_pa, "n_samples": self.n_samples,
                 "n_rejected": self.n_rejected,
                 "fitted_on": self.fitted_on, "before": self.before, "after": self.after,
-                "optimizer": self.optimizer}
+                "optimizer": self.optimizer, "identified": self.identified(),
+                "not_identified": {k: v for k, v in self.not_identified.items() if v},
+                "gains_identified": [] if self.gains_identified is None else
+                [bool(b) for b in self.gains_identified],
+                "lags_s": list(self.lags_s), "lags_on_bound": list(self.lags_on_bound)}
 
     def table(self, holdout: dict | None = None) -> str:
         """A plain-text report: the parameters with their sd, then nRMSE per channel."""
         d = self.to_dict()
         p0 = self.base_array.params
+        def why(name: str) -> str:
+            reason = self.not_identified.get(name, "")
+            return f"  (not identified: {reason})" if reason else ""
+
         lines = ["strip parameters        twin default     fitted (+- 1 sd)",
                  f"hole offset (mm)        {p0.layout.hole_offset_m * 1e3:12.3f}     "
-                 f"{d['hole_offset_mm']:.3f} +- {d['hole_offset_mm_sd']:.3f}",
+                 f"{d['hole_offset_mm']:.3f} +- {d['hole_offset_mm_sd']:.3f}"
+                 + why("hole_offset_m"),
                  f"kernel fwhm along (mm)  {p0.fwhm_along_m * 1e3:12.3f}     "
-                 f"{d['fwhm_along_mm']:.3f} +- {d['fwhm_along_mm_sd']:.3f}",
+                 f"{d['fwhm_along_mm']:.3f} +- {d['fwhm_along_mm_sd']:.3f}"
+                 + why("fwhm_along_m"),
                  f"relaxation fraction     {p0.relaxation_fraction:12.4f}     "
-                 f"{d['relaxation_fraction']:.4f} +- {d['relaxation_fraction_sd']:.4f}",
+                 f"{d['relaxation_fraction']:.4f} +- {d['relaxation_fraction_sd']:.4f}"
+                 + why("relaxation_fraction"),
                  f"relaxation tau (s)      {p0.relaxation_tau_s:12.3f}     "
                  f"{d['relaxation_tau_s']:.3f} +- {d['relaxation_tau_s_sd']:.3f}"
-                 + ("" if self.tau_identified else "  (not identified: held)"),
+                 + why("relaxation_tau_s"),
                  f"residual sd {self.residual_sd_pa:.1f} Pa over {self.n_samples} samples "
-                 f"({self.n_rejected} outliers left out)",
-                 ""]
+                 f"({self.n_rejected} outliers left out)"]
+        if any(self.lags_s):
+            lines.append("alignment (real stream moved earlier, s): " + ", ".join(
+                f"{lag:+.3f}" + (" (on its bound)" if b else "")
+                for lag, b in zip(self.lags_s, self.lags_on_bound, strict=True)))
+        lines.append("")
         sets = [("fit", self.before["combined"], self.after["combined"])]
         if holdout is not None:
             sets.append(("holdout", holdout["before"], holdout["after"]))
@@ -401,16 +507,29 @@ class CalibrationResult:
             f"{name + ' before':>14} {name + ' after':>13}" for name, _, _ in sets)
         lines.append(head)
         for c in range(self.gains.size):
-            mark = "" if self.loaded[c] else "*"
+            mark = "*" if not self.loaded[c] else "" if self.gains_identified is None or \
+                self.gains_identified[c] else "?"
             row = (f"{c + 1:5d} {self.gains[c]:6.3f} +- {self.gains_sd[c]:5.3f}{mark:1} "
                    f"{self.baselines_pa[c]:10.1f} +- {self.baselines_pa_sd[c]:6.1f}   ")
             row += "  ".join(f"{b['nrmse_per_channel'][c]:14.4f} {a['nrmse_per_channel'][c]:13.4f}"
-                             for _, b, a in sets)
+                             if b["loaded"][c] else f"{'not loaded':>28}" for _, b, a in sets)
             lines.append(row + ("" if c in self.channels else "  (not used)"))
         lines.append("all " + " " * 41 + "  ".join(f"{b['nrmse']:14.4f} {a['nrmse']:13.4f}"
                                                      for _, b, a in sets))
-        lines.append("nRMSE: RMSE / the session's largest real swing on the used channels; "
-                     "* gain not determined by the data (taxel hardly loaded)")
+        lines.append("nRMSE (twinmode.trace_metrics): RMSE / range of the taxel's real trace;")
+        lines.append("'all': the median over the loaded taxels in use")
+        lines.append("* gain held at the unit's (taxel hardly loaded)")
+        lines.append(f"? gain fitted, not identified (sd over {IDENTIFIED_SD['gain']:.3f}, "
+                     "or on a bound)")
+        words = {"hole_offset_m": "hole offset", "fwhm_along_m": "kernel fwhm",
+                 "relaxation_fraction": "relaxation fraction", "relaxation_tau_s": "tau"}
+        gains = [] if self.gains_identified is None else \
+            [c + 1 for c in np.flatnonzero(self.gains_identified)]
+        told = [words[k] for k in NONLINEAR if not self.not_identified.get(k)]
+        told += [f"the gains of taxels {', '.join(map(str, gains))}"] if gains else []
+        untold = [words[k] for k in NONLINEAR if self.not_identified.get(k)]
+        lines.append("the data identify: " + (", ".join(told) or "nothing")
+                     + ("; not: " + ", ".join(untold) if untold else ""))
         return "\n".join(lines)
 
     # .......................................................................... params file
@@ -441,6 +560,8 @@ class CalibrationResult:
         comb_b, comb_a = self.before["combined"], self.after["combined"]
         out += ["", "[fit]  # informative: not read back",
                 f"tau_identified = {'true' if self.tau_identified else 'false'}",
+                "identified = [" + ", ".join(toml_str(n) for n in self.identified()) + "]",
+                "lags_s = [" + ", ".join(toml_float(v) for v in self.lags_s) + "]",
                 f"residual_sd_pa = {toml_float(self.residual_sd_pa)}",
                 f"n_samples = {self.n_samples}",
                 f"n_rejected = {self.n_rejected}",
@@ -465,27 +586,36 @@ def _default_prediction(s: _Prepared, base: BarometerArray) -> np.ndarray:
 
 
 def _metrics(s: _Prepared, predicted: np.ndarray) -> dict:
-    n = s.real.shape[1]
-    rmse = np.full(n, np.nan)
-    for c in range(n):
-        v = s.valid[:, c]
-        if v.any():
-            rmse[c] = float(np.sqrt(np.mean((s.real[v, c] - predicted[v, c]) ** 2)))
-    used = list(s.used)
-    overall = float(np.sqrt(np.nanmean(rmse[used] ** 2)))
-    return {"nrmse": overall / s.scale_pa, "nrmse_per_channel": (rmse / s.scale_pa).tolist(),
-            "rmse_pa": overall, "rmse_pa_per_channel": rmse.tolist(), "scale_pa": s.scale_pa}
+    """The shared definitions (twinmode.trace_metrics): per channel, RMSE / range of the real
+    trace over the compared (valid) samples; a channel is loaded when that range reaches
+    LOADED_PA; the session's figure is the median over its loaded used channels."""
+    from twinmode.trace_metrics import loaded, nrmse
+
+    real = np.where(s.valid, s.real, np.nan)
+    pred = np.where(s.valid, predicted, np.nan)
+    per = nrmse(real, pred)
+    with warnings.catch_warnings():  # a channel with no valid sample: NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        rmse = np.sqrt(np.nanmean((real - pred) ** 2, axis=0))
+    is_loaded = loaded(real, LOADED_PA)
+    counted = [c for c in s.used if is_loaded[c] and math.isfinite(per[c])]
+    return {"nrmse": float(np.median(per[counted])) if counted else math.nan,
+            "nrmse_per_channel": per.tolist(), "rmse_pa_per_channel": rmse.tolist(),
+            "loaded": [bool(v) for v in is_loaded], "counted": counted}
 
 
 def _combine(per_session: list[dict]) -> dict:
-    """Sessions pooled: root mean square of the sessions' values (each normalised by its own
-    scale)."""
-    def rms(key):
-        return np.sqrt(np.nanmean(np.square([m[key] for m in per_session]), axis=0))
-
-    return {"nrmse": float(rms("nrmse")), "nrmse_per_channel": rms("nrmse_per_channel").tolist(),
-            "rmse_pa": float(rms("rmse_pa")),
-            "rmse_pa_per_channel": rms("rmse_pa_per_channel").tolist()}
+    """Sessions pooled: the median over every session's loaded used channels; per channel, the
+    median over the sessions that loaded it."""
+    pooled = [m["nrmse_per_channel"][c] for m in per_session for c in m["counted"]]
+    per = np.array([m["nrmse_per_channel"] for m in per_session], dtype=float)
+    mask = np.array([[m["loaded"][c] for c in range(per.shape[1])] for m in per_session])
+    with warnings.catch_warnings():  # a channel no session loaded: NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        per_channel = np.nanmedian(np.where(mask, per, np.nan), axis=0)
+    return {"nrmse": float(np.median(pooled)) if pooled else math.nan,
+            "nrmse_per_channel": per_channel.tolist(),
+            "loaded": mask.any(axis=0).tolist(), "n_counted": len(pooled)}
 
 
 # ------------------------------------------------------------------------------ the fit
@@ -561,6 +691,12 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
     if not sessions:
         raise ValueError("fit_sensor needs at least one session")
     prepared = [_prepare(s, base_array, i) for i, s in enumerate(sessions)]
+    x_default = np.clip(_x_of(base_array.params), BOUNDS[0], BOUNDS[1])
+    # each session's time alignment, within what the hardware can lag, chosen jointly with the
+    # hole offset over the coarse start grid below
+    hole_grid = np.linspace(BOUNDS[0][0], BOUNDS[1][0], 11)
+    prepared = [_align(s, base_array, [np.r_[h, x_default[1:]] for h in hole_grid])
+                for s in prepared]
     n = base_array.params.n_taxels
     if channels is None:
         common = set(prepared[0].used)
@@ -570,7 +706,6 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
     channels = [int(c) for c in channels]
     if not channels or min(channels) < 0 or max(channels) >= n:
         raise ValueError(f"channels {channels} outside 0..{n - 1}")
-    x_default = np.clip(_x_of(base_array.params), BOUNDS[0], BOUNDS[1])
     peak0 = np.max([np.abs(p).max(axis=0) for p in
                     (_unit_pressure(s, base_array, x_default) for s in prepared)], axis=0)
     free_gain = {c: bool(peak0[c] >= LOADED_PA) for c in range(n)}
@@ -602,7 +737,7 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
 
     prob = _Problem(prepared, base_array, channels, fit_drift, free_gain)
     # a coarse start over the hole offset (the one parameter with far local minima), then fit
-    starts = np.arange(BOUNDS[0][0], BOUNDS[1][0] + 1e-9, 0.5)
+    starts = hole_grid
     costs = []
     for h in starts:
         x = x_default.copy()
@@ -620,6 +755,7 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
         x_opt, sol, free = solve(prob, x_opt)
     tau_identified = bool(free[3])
     sd_nl, sd_lin, s_res = _uncertainty(prob, x_opt, free)
+    not_identified = _why_not_identified(x_opt, sd_nl, free, lo, hi)
 
     # linear parameters of every channel (the unused ones with the strip parameters held)
     gains, bases = np.ones(n), base_array.baselines_pa.astype(float).copy()
@@ -638,6 +774,8 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
         if fit_drift:
             drift[c] = beta[2:].tolist()
     loaded = np.array([free_gain[c] and c in lin for c in range(n)])
+    gains_identified = loaded & (gains_sd < IDENTIFIED_SD["gain"]) & \
+        (gains > FIT_GAIN_RANGE[0]) & (gains < FIT_GAIN_RANGE[1])
 
     result = CalibrationResult(
         hole_offset_m=float(x_opt[0]) * 1e-3, fwhm_along_m=float(x_opt[1]) * 1e-3,
@@ -651,12 +789,35 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
         optimizer={"success": bool(sol.success), "message": str(sol.message),
                    "nfev": int(sol.nfev), "cost": float(sol.cost)},
         base_array=base_array, drift_pa_per_s=drift,
-        n_rejected=int(sum((s.valid & ~s.fit)[:, channels].sum() for s in prepared)))
+        n_rejected=int(sum((s.valid & ~s.fit)[:, channels].sum() for s in prepared)),
+        not_identified=not_identified, gains_identified=gains_identified,
+        lags_s=[s.lag_samples / s.rate_hz for s in prepared],
+        lags_on_bound=[s.lag_on_bound for s in prepared])
     before = [_metrics(s, _default_prediction(s, base_array)) for s in prepared]
     after = [_metrics(s, result.predict(s)) for s in prepared]
     result.before = {"sessions": before, "combined": _combine(before)}
     result.after = {"sessions": after, "combined": _combine(after)}
     return result
+
+
+def _why_not_identified(x: np.ndarray, sd: np.ndarray, free: np.ndarray, lo: np.ndarray,
+                        hi: np.ndarray) -> dict[str, str]:
+    """Per strip parameter: "" when identified (fitted, off its bounds, sd under
+    IDENTIFIED_SD), else the reason, in words."""
+    limits = (IDENTIFIED_SD["hole_offset_m"] * 1e3, IDENTIFIED_SD["fwhm_along_m_rel"] * x[1],
+              IDENTIFIED_SD["relaxation_fraction_rel"] * x[2], TAU_IDENTIFIED_REL_SD * x[3])
+    out = {}
+    for i, name in enumerate(NONLINEAR):
+        span = hi[i] - lo[i]
+        if not free[i]:
+            out[name] = "held at the twin's value (the data do not tell it)"
+        elif x[i] <= lo[i] + 1e-3 * span or x[i] >= hi[i] - 1e-3 * span:
+            out[name] = "on its bound"
+        elif not sd[i] < limits[i]:
+            out[name] = f"sd {sd[i]:.3g} over the {limits[i]:.3g} that identifies it"
+        else:
+            out[name] = ""
+    return out
 
 
 def _reject_outliers(prob: _Problem, x: np.ndarray, k_sd: float) -> int:
@@ -717,7 +878,11 @@ def _uncertainty(prob: _Problem, x: np.ndarray, free: np.ndarray
     jac = np.column_stack(cols)
     ssr = float(np.sum(r0**2))
     s = math.sqrt(ssr / max(r0.size - jac.shape[1], 1))
-    cov = np.linalg.pinv(jac.T @ jac) * s * s
+    # residuals correlated in time (model error) carry fewer independent samples than rows:
+    # the variances grow by (1 + rho) / (1 - rho), rho the residuals' lag-1 autocorrelation
+    # (an AR(1) approximation), so an sd is not a lower bound only
+    rho = _lag1_autocorrelation(prob, r0)
+    cov = np.linalg.pinv(jac.T @ jac) * s * s * (1.0 + rho) / (1.0 - rho)
     sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     sd_nl = np.full(4, np.nan)
     sd_nl[free] = sd[:int(free.sum())]
@@ -726,8 +891,27 @@ def _uncertainty(prob: _Problem, x: np.ndarray, free: np.ndarray
     return sd_nl, sd_lin, s
 
 
+def _lag1_autocorrelation(prob: _Problem, r: np.ndarray) -> float:
+    """The residuals' lag-1 autocorrelation, pooled over channels and sessions (each channel's
+    rows are its sessions' samples in time order), clipped to [0, 0.99]."""
+    num = den = 0.0
+    offset = 0
+    for c in prob.channels:
+        for sess in prob.sessions:
+            m = int(sess.fit[:, c].sum())
+            block = r[offset:offset + m]
+            offset += m
+            if block.size > 1:
+                block = block - block.mean()
+                num += float(block[1:] @ block[:-1])
+                den += float(block @ block)
+    return float(np.clip(num / den, 0.0, 0.99)) if den > 0 else 0.0
+
+
 # ------------------------------------------------------------------------------ contact
-#: Friction scales tried for the profile (both frictions scaled together), log-spaced.
+#: Friction scales tried for the profile (both frictions scaled together), log-spaced: on the
+#: twin's strip 1.2 and rubber 1.5 they span 0.3-3.0, what rubber on PLA allows
+#: (twin.params.FRICTION_RANGE), and a fit between them stays in it.
 CONTACT_GRID = (0.25, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0)
 #: Scales a hair from 1 whose spread of residuals is the profile's own noise: the mirror's
 #: physics is chaotic at the level of its contact solver, so two nearly equal frictions give
