@@ -388,3 +388,49 @@ def test_a_short_trace_with_more_channels_than_samples():
     x = np.random.default_rng(2).normal(size=(5, 12))
     res = compare_traces(np.arange(5) / RATE, x, x, RATE, list(range(12)))
     assert res["offset"]["samples"] == 0 and res["median"]["r"] == pytest.approx(1.0)
+
+
+# ---------------------------------------------------------------------------- the noise floor
+def test_each_figure_is_shown_beside_its_noise_floor(sensed, tmp_path, capsys):
+    """--floor: a second session's real stream against this one's. Against itself the floor is
+    r 1 and NRMSE 0; against the same stream plus white noise of sd sigma (N, unfiltered) its
+    NRMSE is sigma over the channel's range, as the definition says."""
+    _, a, _, _ = sensed
+    path = session_file(tmp_path / "a.h5", sensed)
+    assert main(["compare", str(path), "--floor", str(path), "--json", "--raw",
+                 "--no-object-check"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for row in res["per_channel"]:
+        if row["loaded"]:
+            assert row["floor_r"] == pytest.approx(1.0) and row["floor_nrmse"] == 0.0
+    assert res["floor"]["median"]["nrmse"] == 0.0 and res["floor"]["offset_s"] == 0.0
+    sigma_n = 0.02
+    rng = np.random.default_rng(11)
+    noisy = a.raw_pa + rng.normal(0.0, 1.0, a.raw_pa.shape) * sigma_n * \
+        a.calibration.slope_pa_per_n
+    other = session_file(tmp_path / "b.h5", sensed, real_raw=noisy)
+    assert main(["compare", str(path), "--floor", str(other), "--json", "--raw",
+                 "--no-object-check"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    x = (a.raw_pa - a.calibration.intercept_pa) / a.calibration.slope_pa_per_n
+    for row in res["per_channel"]:
+        if row["loaded"]:
+            span = np.ptp(x[:, row["channel"]])
+            assert row["floor_nrmse"] == pytest.approx(sigma_n / span, rel=0.15)
+    assert main(["compare", str(path), "--floor", str(other), "--no-object-check"]) == 0
+    out = capsys.readouterr().out
+    assert "r (floor)" in out and "NRMSE (floor)" in out and "noise floor: b.h5" in out
+    assert main(["compare", str(path), "--no-object-check"]) == 0
+    assert "noise floor: not measured (--floor" in capsys.readouterr().out
+
+
+def test_a_floor_from_another_rate_is_one_line(sensed, tmp_path):
+    roll, a, b, _ = sensed
+    path = session_file(tmp_path / "a.h5", sensed)
+    cal = a.calibration
+    other = write_session(tmp_path / "b.h5", roll.t_s * 0.5, a.raw_pa, b.raw_pa,
+                          cal.slope_pa_per_n, cal.intercept_pa, a.used_channels, 2 * RATE)
+    res = run_cli(str(path), "--floor", str(other), "--no-object-check")
+    assert res.returncode == 2
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "a noise floor needs the same rate" in lines[0], res.stderr

@@ -329,11 +329,20 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
                    help="the largest time offset searched between the streams, s (default 1; "
                    "the hardware lags far less): widen it only for a recording whose clocks "
                    "you know to differ")
+    p.add_argument("--floor", default=None, metavar="OTHER.h5",
+                   help="a second session of the same hand, object and procedure: its real "
+                   "stream against this one's gives each figure's noise floor, shown beside "
+                   "it (what no twin can beat; docs/twin.md says how to read the two)")
     p.add_argument("--plot", default=None,
                    help="overlay per channel and the two heatmaps (PNG)")
     p.add_argument("--force", action="store_true", help="replace an existing --plot file")
     p.add_argument("--json", action="store_true", help="print everything as JSON")
     p.set_defaults(func=cmd_compare)
+
+
+def _median(values: list[float]) -> float:
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.median(finite)) if finite else math.nan
 
 
 def _json_ready(value: object) -> object:
@@ -356,6 +365,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         compare_figure,
         compare_traces,
         load_session,
+        noise_floor,
     )
 
     output_path(args.plot, force=args.force, suffixes=(".png",))
@@ -363,12 +373,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise CliError("--max-lag-s must be >= 0")
     try:
         session = load_session(args.session, args.channels, filtered=not args.raw)
+        other = None if args.floor is None else \
+            load_session(args.floor, session.channels, filtered=not args.raw)
+        floor = None if other is None else noise_floor(session, other, args.max_lag_s)
     except SessionError as e:
         raise CliError(str(e)) from None
     res = compare_traces(session.t, session.real, session.predicted, session.rate_hz,
                          session.channels, offset_channels=session.used_channels,
                          max_lag_s=args.max_lag_s)
     res["session"] = session.info()
+    if floor is not None:
+        by_channel = {row["channel"]: row for row in floor["per_channel"]}
+        for row in res["per_channel"]:
+            row["floor_r"] = by_channel[row["channel"]]["r"]
+            row["floor_nrmse"] = by_channel[row["channel"]]["nrmse"]
+        # the floor's medians over the taxels this session's figures count
+        counted = [by_channel[c] for c in res["loaded_channels"]]
+        res["floor"] = {"session": floor["session"], "offset_s": floor["offset"]["s"],
+                        "median": {m: _median([row[m] for row in counted])
+                                   for m in ("r", "nrmse")}}
     if res["offset"]["ambiguous"]:
         warn("etroll compare", f"the alignment of the two streams is ambiguous: "
              f"{res['offset']['ambiguous']}; the figures use {res['offset']['s']:+.3f} s")
@@ -422,18 +445,37 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if gaps["real_samples"] or gaps["predicted_samples"]:
         print(f"interpolated: {gaps['real_samples']} real and {gaps['predicted_samples']} "
               "predicted samples")
-    print(f"{'taxel':>5} {'r':>7} {'NRMSE':>7} {'peak dt s':>9} {'amp r/p':>8} "
+    fl = out.get("floor")
+
+    def pair(row: dict, key: str) -> str:  # the figure, and its floor when there is one
+        text = num(row[key], ".3f")
+        if fl is None:
+            return f"{text:>7}"
+        return f"{text:>7} {'(' + num(row['floor_' + key], '.3f') + ')':>8}"
+
+    head = ("r", "NRMSE") if fl is None else ("r (floor)", "NRMSE (floor)")
+    width = 7 if fl is None else 16
+    print(f"{'taxel':>5} {head[0]:>{width}} {head[1]:>{width}} {'peak dt s':>9} {'amp r/p':>8} "
           f"{'width r/p':>9} {'peaks r/p':>9}")
     for row in out["per_channel"]:
-        print(f"{row['taxel']:>5} {num(row['r'], '.3f'):>7} "
-              f"{num(row['nrmse'], '.3f'):>7} {num(row['peak_time_error_s'], '+.3f'):>9} "
+        print(f"{row['taxel']:>5} {pair(row, 'r')} {pair(row, 'nrmse')} "
+              f"{num(row['peak_time_error_s'], '+.3f'):>9} "
               f"{num(row['amplitude_ratio'], '.3f'):>8} {num(row['width_ratio'], '.3f'):>9} "
               f"{row['real_peaks']:>5}/{row['predicted_peaks']}"
               + ("" if row["loaded"] else "  not loaded: not in the median"))
-    m = out["median"]
-    print(f"{'median':>5} {num(m['r'], '.3f'):>7} {num(m['nrmse'], '.3f'):>7} "
+    m = dict(out["median"])
+    if fl is not None:
+        m.update({"floor_r": fl["median"]["r"], "floor_nrmse": fl["median"]["nrmse"]})
+    print(f"{'median':>5} {pair(m, 'r')} {pair(m, 'nrmse')} "
           f"{num(m['peak_time_error_s'], '+.3f'):>9} {num(m['amplitude_ratio'], '.3f'):>8} "
           f"{num(m['width_ratio'], '.3f'):>9}  over {len(out['loaded_channels'])} loaded taxels")
+    if fl is None:
+        print("noise floor: not measured (--floor OTHER.h5, a second session of the same hand "
+              "and object, gives it)")
+    else:
+        print(f"noise floor: {Path(fl['session']).name}'s real stream against this one's "
+              f"(offset {fl['offset_s']:+.3f} s); a figure at its floor is as good as any twin "
+              "can do")
     if args.plot:
         wrote(args.plot)
     return 0

@@ -465,6 +465,34 @@ def compare_session(path: str | os.PathLike[str], channels: Sequence[int] | None
     return out
 
 
+def noise_floor(session: Session, other: Session, max_lag_s: float | None = None
+                ) -> dict[str, Any]:
+    """The figures two sessions of the same hand and object give each other: ``session``'s
+    real stream compared with ``other``'s real stream as :func:`compare_traces` compares it
+    with the twin's (the same alignment search, over the shorter session's length). A twin
+    whose figures reach these is as close to the real hand as the hand is to itself on
+    another run: no parameter can do better. Raises :class:`SessionError` for sessions that
+    cannot be set side by side (another rate, strip or set of used channels)."""
+    if other.rate_hz != session.rate_hz:
+        raise SessionError(f"{other.path}: {other.rate_hz:g} Hz, but {session.path} is at "
+                           f"{session.rate_hz:g} Hz: a noise floor needs the same rate")
+    if other.real.shape[1] != session.real.shape[1] or \
+            other.used_channels != session.used_channels:
+        raise SessionError(f"{other.path}: another strip (channels or used channels differ "
+                           f"from {session.path})")
+    missing = [c for c in session.channels if c not in other.channels]
+    if missing:
+        raise SessionError(f"{other.path}: read without channels {missing}")
+    n = min(session.t.size, other.t.size)
+    if n < MIN_SAMPLES:
+        raise SessionError(f"{other.path}: too short for a noise floor ({other.t.size} ticks)")
+    out = compare_traces(session.t[:n], session.real[:n], other.real[:n], session.rate_hz,
+                         session.channels, offset_channels=session.used_channels,
+                         max_lag_s=max_lag_s)
+    out["session"] = other.path
+    return out
+
+
 def write_session(path: str | os.PathLike[str], t_s: ArrayLike, real_raw_pa: ArrayLike,
                   predicted_raw_pa: ArrayLike, calibration_slope: ArrayLike,
                   calibration_intercept: ArrayLike, used_channels: Sequence[int] = PAPER_CHANNELS,
