@@ -16,6 +16,21 @@ the twin's physics alone). Per session:
 - the observer's own compute per tick (the replay's wall time with the observer less
   without, over the ticks), ms.
 
+Per cell, what a researcher's loop gives (``etroll compare``'s figures, on session files written
+as ``etroll twin --replay`` writes them):
+
+- the default twin's median r and NRMSE on each session (observer on);
+- the noise floor: each pair of sessions' real streams against each other
+  (:func:`twinmode.compare.noise_floor`, ``etroll compare --floor``);
+- calibration: ``etroll calibrate``'s fit (:func:`twinmode.calibrate.fit_sensor`) on the
+  first session mirrored without the observer (as docs/twin.md says to), whether its own check
+  would refuse it (:func:`twinmode.calibrate.validate_fit`), what it recovered against the
+  plant's true gains and hole offset, and the calibrated twin (the other sessions mirrored
+  again with the fitted strip, observer on) beside the default twin on those same sessions.
+
+The sessions of a cell share one strip (the plant's gains drawn from ``--strip-seed``), as the
+sessions of one hand do; the plant seed moves the placement, the noise and the drift.
+
 Plants: ``default`` (the emulator's default plant file), ``far`` (examples/far_plant.toml:
 30 % gain spread, 2 mm hole offset) and two whose physics differ in kind from the twin's:
 ``soft`` (examples/soft_plant.toml: softer rubber, a heavier object with rounded edges) and
@@ -23,7 +38,10 @@ Plants: ``default`` (the emulator's default plant file), ``far`` (examples/far_p
 302, 303 by default: the observer's noise model was set looking at seeds 11-14, 101-103 and
 201-203, never at these.
 Targets (issue 18): p95 position error <= 1 mm and angle error <= 3 deg on every object and
-plant.
+plant; on the plants whose differences the twin can represent (``default``: gains, a hole inside
+its package), calibrated held-out NRMSE at most half the default's, gains within 5 % and the
+hole offset within 0.2 mm; on every plant the calibrated twin no worse than the default; the
+calibrated twin's sessions within 0.02 NRMSE of each other.
 
     python benchmarks/twin_accuracy.py [--sessions 3] [--objects cylinder,hexagon,square]
                                        [--plants default,far,soft,sloppy] [--json-out FILE]
@@ -55,8 +73,16 @@ from urdf.spec import resolve_object  # noqa: E402
 PLANTS = {"default": None, "far": ROOT / "examples" / "far_plant.toml",
           "soft": ROOT / "examples" / "soft_plant.toml",
           "sloppy": ROOT / "examples" / "sloppy_plant.toml"}
+#: Plants whose differences from the twin a sensor calibration can represent: ``far``'s holes
+#: sit 2 mm off their packages' centres, outside a BMP280's 2.5 mm package (the fit's bound);
+#: ``soft`` and ``sloppy`` differ in physics no sensor parameter holds.
+REPRESENTABLE = {"default": True, "far": False, "soft": False, "sloppy": False}
 TARGET_P95_MM = 1.0
 TARGET_ANGLE_DEG = 3.0
+TARGET_CAL_RATIO = 0.5  # calibrated held-out NRMSE / default's, representable plants
+TARGET_GAIN_REL = 0.05
+TARGET_HOLE_MM = 0.2
+TARGET_SPREAD = 0.02  # NRMSE between the calibrated twin's sessions
 
 
 def angle_about_y(quat: np.ndarray) -> np.ndarray:
@@ -78,9 +104,19 @@ def errors(out: dict, truth: dict, object_name: str) -> tuple[np.ndarray, np.nda
     return pos, np.degrees(np.abs((da + sym / 2) % sym - sym / 2))
 
 
-def session(object_name: str, plant_name: str, seed: int) -> dict:
+def plant_params(object_name: str, plant_name: str, seed: int, strip_seed: int):
+    """The plant of a cell's session: its file's parameters, the object, the session's seed,
+    and the cell's one strip (gains drawn with ``strip_seed``)."""
+    from twin.taxels import unit
+
     params, _ = load_plant_file(PLANTS[plant_name])
-    params = dataclasses.replace(params, object=object_name)
+    strip, _ = dataclasses.replace(params, seed=strip_seed).strip()
+    gains = tuple(float(g) for g in strip.gains / unit()[0].gains)
+    return dataclasses.replace(params, object=object_name, seed=seed, taxel_gains=gains)
+
+
+def session(object_name: str, plant_name: str, seed: int, strip_seed: int) -> tuple[dict, dict]:
+    params = plant_params(object_name, plant_name, seed, strip_seed)
     rec = lockstep_run(params, seed=seed)
     row: dict = {"object": object_name, "plant": plant_name, "seed": seed,
                  "x0_mm": rec["config"]["x0_m"] * 1e3,
@@ -99,14 +135,97 @@ def session(object_name: str, plant_name: str, seed: int) -> dict:
                     "angle_p95_deg": float(np.percentile(ang, 95))}
         if observe:
             row[key]["reacquired"] = int(out["reacquired"])
+        row["_" + key] = out
     row["observer_ms_per_tick"] = (walls[True] - walls[False]) / len(rec["t"]) * 1e3
-    return row
+    return row, rec
+
+
+def compared(out: dict, path: Path) -> dict:
+    """``etroll compare``'s medians (over loaded taxels) of a mirrored session, written as
+    ``etroll twin --replay`` writes it."""
+    from twinmode.compare import compare_session
+    from twinmode.session import save_session
+
+    save_session(path, out, {"benchmark": "twin_accuracy"}, force=True)
+    m = compare_session(path)["median"]
+    return {"r": float(m["r"]), "nrmse": float(m["nrmse"])}
+
+
+def calibration_figures(object_name: str, plant_name: str, rows: list[dict], recs: list[dict],
+                        strip_seed: int, work: Path) -> dict:
+    """The researcher's loop on a cell: default figures, noise floor, calibrate on the first
+    session, the calibrated twin on the others, and what the fit recovered."""
+    from twin.sensor import calibrate
+    from twin.taxels import UNIT_SEED, StreamingSensor
+    from twinmode.calibrate import fit_sensor, validate_fit
+    from twinmode.compare import load_session, noise_floor
+
+    paths = [work / f"default_{i}.h5" for i in range(len(rows))]
+    default = [compared(r["_observer"], p) for r, p in zip(rows, paths, strict=True)]
+    floors = []
+    for i in range(len(paths)):
+        for j in range(i + 1, len(paths)):
+            fl = noise_floor(load_session(paths[i]), load_session(paths[j]))
+            floors.append(float(fl["median"]["nrmse"]))
+    fit_on = dict(rows[0]["_physics_only"], name="session 1 (no observer)")
+    fit = fit_sensor([fit_on])
+    check = validate_fit([fit_on])
+    array = fit.array()
+    cal = calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
+    calibrated = []
+    for i, rec in enumerate(recs[1:], start=1):
+        sensor = StreamingSensor(object_name, array, cal, None, with_drift=False,
+                                 rate_hz=float(rec["rate_hz"]))
+        calibrated.append(compared(replay(rec, sensor=sensor), work / f"calibrated_{i}.h5"))
+    truth = plant_params(object_name, plant_name, 0, strip_seed)
+    true_gains = np.asarray(truth.taxel_gains)
+    idx = [c for c in fit.channels if fit.loaded[c]]
+    gain_err = [abs(fit.gains[c] / true_gains[c] - 1) for c in idx]
+    held = default[1:]
+    out = {
+        "default_r": [round(d["r"], 3) for d in default],
+        "default_nrmse": [round(d["nrmse"], 4) for d in default],
+        "floor_nrmse": [round(f, 4) for f in floors],
+        "fit_refused": not bool(check["improved"]),
+        "fit_check_nrmse": [round(check["before"], 4), round(check["after"], 4)],
+        "identified": fit.identified(),
+        "hole_true_mm": truth.hole_offset_m * 1e3,
+        "hole_fitted_mm": round(fit.hole_offset_m * 1e3, 3),
+        "hole_error_mm": round(abs(fit.hole_offset_m - truth.hole_offset_m) * 1e3, 3),
+        "gain_error_max": round(float(max(gain_err)), 4) if gain_err else None,
+        "gain_channels": [c + 1 for c in idx],
+        "heldout_default_nrmse": [round(d["nrmse"], 4) for d in held],
+        "heldout_calibrated_nrmse": [round(c["nrmse"], 4) for c in calibrated],
+        "heldout_default_r": [round(d["r"], 3) for d in held],
+        "heldout_calibrated_r": [round(c["r"], 3) for c in calibrated],
+        "representable": REPRESENTABLE[plant_name],
+    }
+    if calibrated:
+        d = float(np.median([x["nrmse"] for x in held]))
+        c = float(np.median([x["nrmse"] for x in calibrated]))
+        spread = float(np.ptp([x["nrmse"] for x in calibrated]))
+        out["calibrated_over_default"] = round(c / d, 3) if d > 0 else None
+        out["calibrated_spread_nrmse"] = round(spread, 4)
+        met = {"never_worse": all(x["nrmse"] <= y["nrmse"] for x, y in
+                                  zip(calibrated, held, strict=True)),
+               "spread": spread <= TARGET_SPREAD}
+        if REPRESENTABLE[plant_name]:
+            met.update({"halved": c <= TARGET_CAL_RATIO * d,
+                        "gains": bool(gain_err) and max(gain_err) <= TARGET_GAIN_REL,
+                        "hole": out["hole_error_mm"] <= TARGET_HOLE_MM})
+        met = {k: bool(v) for k, v in met.items()}
+        out["calibration_targets_met"] = met
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sessions", type=int, default=3)
     ap.add_argument("--first-seed", type=int, default=301)
+    ap.add_argument("--strip-seed", type=int, default=300,
+                    help="the seed of the cell's one strip (the plant's gains)")
+    ap.add_argument("--no-calibration", action="store_true",
+                    help="the object's tracking only (no compare, floor or calibration)")
     ap.add_argument("--objects", default="cylinder,hexagon,square")
     ap.add_argument("--plants", default="default,far,soft,sloppy")
     ap.add_argument("--json-out", default=None, help="also write every line to this file")
@@ -135,9 +254,37 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"unknown object {o!r}")
     lines = []
     started = time.strftime("%Y-%m-%d")
+    import shutil
+    import tempfile
+
+    work = Path(tempfile.mkdtemp(prefix="twin_accuracy_"))
+    try:
+        run_cells(args, objects, plants, lines, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    summary = {"figure": "twin object error, all cells", "date": started,
+               "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+               "cells": len(lines), "cells_met": sum(c["target_met"] for c in lines),
+               "target_cells_met": "all",
+               "target_met": all(c["target_met"] for c in lines),
+               "command": "python benchmarks/twin_accuracy.py " + " ".join(argv or sys.argv[1:])}
+    lines.append(summary)
+    print(json.dumps(summary), flush=True)
+    if args.json_out:
+        Path(args.json_out).write_text("".join(json.dumps(x) + "\n" for x in lines))
+    if args.markdown_out:
+        Path(args.markdown_out).write_text(markdown(lines))
+    return 0
+
+
+def run_cells(args: argparse.Namespace, objects: list[str], plants: list[str], lines: list,
+              work: Path) -> None:
+    """Every cell (object x plant), printed as its JSON line and appended to ``lines``."""
     for obj in objects:
         for plant in plants:
-            rows = [session(obj, plant, args.first_seed + i) for i in range(args.sessions)]
+            done = [session(obj, plant, args.first_seed + i, args.strip_seed)
+                    for i in range(args.sessions)]
+            rows, recs = [d[0] for d in done], [d[1] for d in done]
             worst_p95 = max(r["observer"]["pos_p95_mm"] for r in rows)
             worst_ang = max(r["observer"]["angle_p95_deg"] for r in rows)
             cell = {
@@ -160,21 +307,11 @@ def main(argv: list[str] | None = None) -> int:
                 "target_met": bool(worst_p95 <= TARGET_P95_MM
                                    and worst_ang <= TARGET_ANGLE_DEG),
             }
+            if not args.no_calibration:
+                cell["calibration"] = calibration_figures(obj, plant, rows, recs,
+                                                          args.strip_seed, work)
             lines.append(cell)
             print(json.dumps(cell), flush=True)
-    summary = {"figure": "twin object error, all cells", "date": started,
-               "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-               "cells": len(lines), "cells_met": sum(c["target_met"] for c in lines),
-               "target_cells_met": "all",
-               "target_met": all(c["target_met"] for c in lines),
-               "command": "python benchmarks/twin_accuracy.py " + " ".join(argv or sys.argv[1:])}
-    lines.append(summary)
-    print(json.dumps(summary), flush=True)
-    if args.json_out:
-        Path(args.json_out).write_text("".join(json.dumps(x) + "\n" for x in lines))
-    if args.markdown_out:
-        Path(args.markdown_out).write_text(markdown(lines))
-    return 0
 
 
 def markdown(lines: list[dict]) -> str:
@@ -198,7 +335,42 @@ def markdown(lines: list[dict]) -> str:
     out.append("")
     out.append(f"Worst session of each cell; {s['cells_met']} of {s['cells']} cells meet the "
                f"target ({s['date']}, {s['machine']}: `{s['command'].strip()}`).")
+    cal = [c for c in lines if "calibration" in c]
+    if cal:
+        out += ["", markdown_calibration(cal, s)]
     return "\n".join(out) + "\n"
+
+
+def markdown_calibration(cells: list[dict], summary: dict) -> str:
+    """The researcher's loop per cell: held-out NRMSE default / calibrated (medians over the
+    held-out sessions), the noise floor, what the fit recovered, and which targets hold."""
+    def med(v: list) -> str:
+        return f"{float(np.median(v)):.3f}" if v else "-"
+
+    out = ["| object | plant | NRMSE default | NRMSE calibrated | calibrated / default | "
+           "noise floor | calibrated spread | hole error, mm | worst gain error | "
+           "fit refused | targets met |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in cells:
+        k = c["calibration"]
+        met = k.get("calibration_targets_met", {})
+        missed = [name for name, ok in met.items() if not ok]
+        gain = "-" if k["gain_error_max"] is None else f"{100 * k['gain_error_max']:.1f} %"
+        out.append(
+            f"| {c['object']} | {c['plant']}{'' if k['representable'] else ' (not representable)'}"
+            f" | {med(k['heldout_default_nrmse'])} | {med(k['heldout_calibrated_nrmse'])} | "
+            f"{k.get('calibrated_over_default', '-')} | {med(k['floor_nrmse'])} | "
+            f"{k.get('calibrated_spread_nrmse', '-')} | {k['hole_error_mm']:.2f} "
+            f"(true {k['hole_true_mm']:.1f}) | {gain} | {'yes' if k['fit_refused'] else 'no'} | "
+            + ("all" if met and not missed else "not: " + ", ".join(missed) if met else "-")
+            + " |")
+    out.append("")
+    out.append("NRMSE: `etroll compare`'s median over loaded taxels, on the sessions the fit did "
+               "not see; noise floor: the sessions' real streams against each other (`etroll "
+               "compare --floor`); targets: halved, gains within 5 % and hole within 0.2 mm on "
+               "representable plants, never worse and spread <= 0.02 everywhere "
+               f"({summary['date']}, {summary['machine']}).")
+    return "\n".join(out)
 
 
 if __name__ == "__main__":

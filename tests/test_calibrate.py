@@ -422,53 +422,70 @@ def test_bad_input_is_one_line_and_exit_2(session_files, tmp_path, capsys, monke
 
 
 # ------------------------------------------------------------------------------ end to end
-def test_end_to_end_against_the_emulated_plant(tmp_path):
-    """A palm study on the hardware path against an in-process emulated E-TRoll whose strip has
-    known gains and a 1.0 mm hole offset, mirrored by the twin; fitted on that session, checked
-    on a second run (another noise seed) not fitted. The plant's object starts where the
-    mirror assumes it (x0 = 0): an error in the mirror's initial pose shifts the fitted hole
-    offset by as much (the fit cannot tell them apart)."""
-    from real.hardware import HardwareConfig
-    from real.plant import EmulatedETroll, PlantParams
-    from real.record import run_hardware, save_hardware_record
-    from twin.controllers import make_palm_controller
-    from twin.io import read_roll_file
+def _plant_session(seed: int, observe: bool = False, x0_known: bool = True) -> dict:
+    """A palm study of the emulated E-TRoll (real.plant, stepped in lockstep with its host, so
+    deterministic) whose strip has known gains and a 1.0 mm hole offset, the object placed at
+    the array midpoint (x0 = 0, as a jig would), mirrored by the twin."""
+    from real.plant import PlantParams, lockstep_run
     from twinmode.mirror import replay
-    from twinmode.session import save_session
 
-    def session(seed: int) -> str:
-        plant = PlantParams(seed=seed, hole_offset_m=TRUE_HOLE_M, x0_m=0.0,
-                            taxel_gains=tuple(TRUE_GAINS))
-        emu = EmulatedETroll(plant, HardwareConfig(), seed=seed)
-        try:
-            servo_port, taxel_port = emu.start()
-            rec, error = run_hardware(emu.host_config(), taxel_port, "cylinder",
-                                      PALM_STUDY, make_palm_controller("dynamic"),
-                                      procedure_name="palm-study")
-        finally:
-            emu.stop()
-        assert error is None, error
-        run = tmp_path / f"run{seed}.h5"
-        save_hardware_record(rec, run, {"seed": seed})
-        # mirrored without the observer: it would move the twin's object to make the twin's
-        # default strip fit the real readings, and so hide part of what calibration fits
-        # (docs/twin.md); the placement here is known (x0 = 0), as a calibration run's is
-        return str(save_session(tmp_path / f"session{seed}.h5",
-                                replay(read_roll_file(run), observe=False),
-                                {"replay": str(run)}))
+    plant = PlantParams(seed=seed, hole_offset_m=TRUE_HOLE_M, x0_m=0.0,
+                        taxel_gains=tuple(TRUE_GAINS))
+    rec = lockstep_run(plant, PALM_STUDY, seed=seed, x0_m=0.0, angle0_rad=0.0)
+    out = replay(rec, observe=observe, x0_m=0.0 if x0_known else None)
+    out["name"] = f"plant session {seed}"
+    return out
 
-    fit_on, holdout = session(11), session(12)
+
+def test_end_to_end_against_the_emulated_plant():
+    """Fitted on one session started at a known placement and mirrored without the observer,
+    checked on a second (another noise seed) not fitted: the issue's targets, gains within
+    5 %, the hole offset within 0.2 mm and the held-out NRMSE at least halved."""
+    fit_on, holdout = _plant_session(11), _plant_session(12)
+    assert fit_on["placement_known"]
     r = fit_sensor([fit_on])
     loaded = np.flatnonzero(r.loaded)
     assert len(loaded) >= 4
-    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) < 0.10), r.gains
-    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3, r.hole_offset_m
+    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) <= 0.05), r.gains
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) <= 0.2e-3, r.hole_offset_m
+    assert "hole_offset_m" in r.identified()
     ev = r.evaluate(holdout)
-    # The issue asked the held-out NRMSE at least halved. The in-process emulator runs in real
-    # time, so each run's timing differs: after / before was 0.19, 0.47, 0.47 and 0.51 over four
-    # runs with the 2 mm contact-breaking threshold (halved on most runs, not all; README).
-    # The bound here is what the fit achieves every time, not the issue's target.
-    assert ev["after"]["nrmse"] <= 0.6 * ev["before"]["nrmse"], ev
+    assert ev["after"]["nrmse"] <= 0.5 * ev["before"]["nrmse"], ev
+
+
+def test_a_track_placed_by_the_taxels_does_not_identify_the_hole_offset(tmp_path, capsys):
+    """A hole offset moves every taxel's response as moving the object does. On a session the
+    observer placed (or one without a known start), the fit holds the offset at the twin's and
+    says why; ``etroll twin --x0-mm 0 --no-observer`` writes a session that identifies it."""
+    from etroll.cli import main
+    from twinmode.session import save_session
+
+    observed = _plant_session(11, observe=True)
+    assert not observed["placement_known"]
+    r = fit_sensor([observed])
+    assert r.hole_offset_m == pytest.approx(unit()[0].params.layout.hole_offset_m)
+    assert r.not_identified["hole_offset_m"].startswith("held at the twin's")
+    assert "x0-mm" in r.not_identified["hole_offset_m"]
+    assert "hole_offset_m" not in r.identified()
+    assert fit_sensor([observed], fit_hole=True).not_identified.get("hole_offset_m") != \
+        r.not_identified["hole_offset_m"]
+    # the command line: a session file of a known placement, mirrored again from a session
+    base = save_session(tmp_path / "observed.h5", observed, {})
+    from twinmode.session import read_session
+
+    assert read_session(base)["placement_known"] == 0
+    known = tmp_path / "known.h5"
+    assert main(["twin", "--replay", str(base), "--x0-mm", "0", "--no-observer",
+                 "--no-object-check", "--out", str(known), "--json"]) == 0
+    capsys.readouterr()
+    s = read_session(known)
+    assert s["placement_known"] == 1 and s["config"]["x0_known_mm"] == 0.0
+    fitted = fit_sensor([str(known)])
+    assert "hole_offset_m" in fitted.identified()
+    assert abs(fitted.hole_offset_m - TRUE_HOLE_M) <= 0.2e-3
+    assert main(["twin", "--replay", str(base), "--x0-mm", "80", "--out",
+                 str(tmp_path / "off.h5")]) == 2
+    assert "--x0-mm 80 is off the strip" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------ contact

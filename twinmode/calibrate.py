@@ -143,7 +143,9 @@ def load_session(path: str | os.PathLike[str]) -> dict:
                          "mirror the run again")
     out = {"name": str(path), "real_raw": s["real_raw"], "predicted_raw": s["predicted_raw"],
            "inputs": {n: s[f"sensor_inputs/{n}"] for n in names}, "object": str(s["object"]),
-           "rate_hz": float(s["rate_hz"])}
+           "rate_hz": float(s["rate_hz"]),
+           # written before the attribute existed: the track is not known to be the truth
+           "placement_known": bool(s.get("placement_known", 0))}
     if "used_channels" in s.get("taxels", {}):
         out["used_channels"] = tuple(int(c) for c in s["taxels"]["used_channels"])
     return out
@@ -665,8 +667,8 @@ def validate_fit(sessions: list[dict], holdout: list[dict] | None = None, **fit_
 
 def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
                fit_tau: bool | None = None, fit_drift: bool = False,
-               channels: list[int] | None = None, reject_sd: float | None = None
-               ) -> CalibrationResult:
+               channels: list[int] | None = None, reject_sd: float | None = None,
+               fit_hole: bool | None = None) -> CalibrationResult:
     """Fit the strip's parameters to ``sessions`` (paths of session files, or dicts like
     :func:`twinmode.mirror.replay`'s / :func:`load_session`'s: ``real_raw`` (T, C), ``inputs``
     (a :class:`twinmode.mirror.SensorInputs` or its ``as_dict()``), ``object``, ``rate_hz``,
@@ -680,7 +682,19 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
     (default: the sessions' common used channels). ``reject_sd``: samples whose residual
     after a fit exceeds this many robust sd (1.4826 MAD) of their channel's residuals are left
     out and the fit redone (default ``REJECT_SD``; 0 keeps every sample); the metrics still
-    count them. Raises ValueError for bad sessions."""
+    count them. ``fit_hole``: True fits the hole offset, False holds it at the twin's, None
+    (default) fits it only when every session's object track is known (``placement_known``,
+    see below). Raises ValueError for bad sessions.
+
+    Why the hole needs a known track: both strips' holes sit the same way round, so a hole
+    offset moves every taxel's response along the strip exactly as moving the object the other
+    way does. A session whose object was placed by the taxels (the observer, or
+    :func:`twinmode.mirror.estimate_initial_x0`) was placed with the twin's hole offset, and
+    fitting the offset on it only finds that again. A session that started at a known
+    placement and was mirrored without the observer (``etroll twin --x0-mm X --no-observer``)
+    does not: on it the offset is identified. A session dict without ``placement_known`` is
+    taken as known (its object poses are the truth, as a simulated roll's); a session file
+    without the attribute (written before it existed) as not known."""
     from scipy.optimize import least_squares
 
     if base_array is None:
@@ -690,11 +704,25 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
     reject_sd = REJECT_SD if reject_sd is None else float(reject_sd)
     if not sessions:
         raise ValueError("fit_sensor needs at least one session")
-    prepared = [_prepare(s, base_array, i) for i, s in enumerate(sessions)]
+    loaded_sessions = [load_session(s) if not isinstance(s, dict) else s for s in sessions]
+    prepared = [_prepare(s, base_array, i) for i, s in enumerate(loaded_sessions)]
     x_default = np.clip(_x_of(base_array.params), BOUNDS[0], BOUNDS[1])
+    unknown = [p.name for p, s in zip(prepared, loaded_sessions, strict=True)
+               if not s.get("placement_known", True)]
+    hole_reason = ""
+    if fit_hole is None:
+        fit_hole = not unknown
+        if unknown:
+            hole_reason = ("held at the twin's: it moves the taxels' responses as the object's "
+                           f"place along the strip does, and {unknown[0]}"
+                           + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else "")
+                           + " placed the object by the taxels (a session started at a known "
+                           "placement, etroll twin --x0-mm X --no-observer, identifies it)")
+    elif not fit_hole:
+        hole_reason = "held at the twin's (asked)"
     # each session's time alignment, within what the hardware can lag, chosen jointly with the
     # hole offset over the coarse start grid below
-    hole_grid = np.linspace(BOUNDS[0][0], BOUNDS[1][0], 11)
+    hole_grid = np.linspace(BOUNDS[0][0], BOUNDS[1][0], 11) if fit_hole else x_default[:1]
     prepared = [_align(s, base_array, [np.r_[h, x_default[1:]] for h in hole_grid])
                 for s in prepared]
     n = base_array.params.n_taxels
@@ -723,13 +751,13 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
         return x, sol
 
     def solve(prob: _Problem, x0: np.ndarray):
-        free = np.array([True, True, True, fit_tau is not False])
+        free = np.array([fit_hole, True, True, fit_tau is not False])
         x_opt, sol = run(prob, free, x0)
         if fit_tau is None:  # tau kept only when the data identify it
             sd_try = _uncertainty(prob, x_opt, free)[0]
             on_bound = x_opt[3] <= lo[3] * 1.01 or x_opt[3] >= hi[3] * 0.99
             if on_bound or not sd_try[3] < TAU_IDENTIFIED_REL_SD * x_opt[3]:
-                free = np.array([True, True, True, False])
+                free = np.array([fit_hole, True, True, False])
                 x_start = x_opt.copy()
                 x_start[3] = x_default[3]
                 x_opt, sol = run(prob, free, x_start)
@@ -756,6 +784,8 @@ def fit_sensor(sessions: list, base_array: BarometerArray | None = None, *,
     tau_identified = bool(free[3])
     sd_nl, sd_lin, s_res = _uncertainty(prob, x_opt, free)
     not_identified = _why_not_identified(x_opt, sd_nl, free, lo, hi)
+    if hole_reason:
+        not_identified["hole_offset_m"] = hole_reason
 
     # linear parameters of every channel (the unused ones with the strip parameters held)
     gains, bases = np.ones(n), base_array.baselines_pa.astype(float).copy()

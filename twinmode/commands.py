@@ -85,6 +85,11 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    help="let the twin's object move by the twin's physics alone (default: the "
                    "observer pulls it towards where the joints and the taxels say the real "
                    "object is; docs/twin.md)")
+    p.add_argument("--x0-mm", type=finite_float, default=None, metavar="MM",
+                   help="the object's known placement along the strip from the array midpoint, "
+                   "mm (a jig put it there): the twin's object starts there. With --no-observer "
+                   "the session's track then does not come from the taxels, and etroll "
+                   "calibrate can fit the hole offset on it (docs/twin.md)")
     p.add_argument("--out", required=True, help="session file to write (HDF5)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--no-progress", action="store_true")
@@ -102,6 +107,10 @@ def cmd_twin(args: argparse.Namespace) -> int:
 
 def _twin(args: argparse.Namespace) -> int:
     output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
+    if args.x0_mm is not None and abs(args.x0_mm) > 50.0:
+        raise CliError(f"--x0-mm {args.x0_mm:g} is off the strip (the array spans about "
+                       "+-45 mm from its midpoint): give the placement within 50 mm")
+    args.x0_m = None if args.x0_mm is None else args.x0_mm * 1e-3
     args.sensor_unit = args.physics = None
     if args.params:
         from twin.params import apply_params_to_unit, load_contact
@@ -132,10 +141,11 @@ def _twin(args: argparse.Namespace) -> int:
 
 
 def _params_config(args: argparse.Namespace) -> dict:
-    """What a session says of the parameters it was mirrored with."""
+    """What a session says of the parameters it was mirrored with (and a known placement)."""
+    out: dict = {} if getattr(args, "x0_mm", None) is None else {"x0_known_mm": args.x0_mm}
     if not args.params:
-        return {}
-    out: dict = {"params": str(args.params)}
+        return out
+    out["params"] = str(args.params)
     if args.physics is not None:
         out["physics"] = {k: v for k, v in vars(args.physics).items() if v is not None}
     return out
@@ -182,7 +192,7 @@ def _twin_replay(args: argparse.Namespace) -> int:
             sensor = StreamingSensor(obj, *args.sensor_unit, None, with_drift=False,
                                      rate_hz=float(record["rate_hz"]))
         session = replay(record, sensor=sensor, params=args.physics,
-                         observe=not args.no_observer)
+                         observe=not args.no_observer, x0_m=args.x0_m)
     except (ValueError, KeyError, OSError) as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CliError(f"{args.replay}: not a recorded run or session ({first})") from None
@@ -248,7 +258,8 @@ def _twin_live(args: argparse.Namespace) -> int:
                                                                **_params_config(args)},
                              phase_names=phase_names, calibration=calibration,
                              used_channels=used, x0_m=x0, force=args.force,
-                             flush_every=per_second)
+                             flush_every=per_second,
+                             placement_known=args.x0_m is not None and args.no_observer)
 
     bar = None
     if not args.no_progress and not args.json:
@@ -276,7 +287,7 @@ def _twin_live(args: argparse.Namespace) -> int:
                                duration_s=args.duration_s, taxel_baud=args.taxel_baud,
                                on_tick=on_tick, sensor_unit=args.sensor_unit,
                                rate_hz=args.rate_hz, physics=args.physics,
-                               observe=not args.no_observer)
+                               observe=not args.no_observer, x0_m=args.x0_m)
     finally:
         if bar is not None:
             bar.close()

@@ -76,7 +76,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
              Callable, *, mode: str = "active", procedure=None, palm=None,
              duration_s: float | None = None, taxel_baud: int = 115200,
              on_tick: Callable[[int, dict], None] | None = None, sensor_unit=None,
-             physics=None, rate_hz: float | None = None,
+             physics=None, rate_hz: float | None = None, x0_m: float | None = None,
              observe: bool = True) -> tuple[object, BaseException | None]:
     """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
     :class:`twinmode.session.SessionWriter`. ``rate_hz``: the loop's rate, Hz (active: the
@@ -84,7 +84,9 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
     rate passively, both 45 Hz). ``sensor_unit``: (BarometerArray, Calibration) of the strip
     to predict with (default the project's unit); ``physics``: the mirror's
     :class:`twin.world.PhysicsParams` (e.g. a params file's calibrated friction); ``observe``:
-    the observer pulls the twin's object towards the real one (twinmode.observer). A session
+    the observer pulls the twin's object towards the real one (twinmode.observer); ``x0_m``:
+    the object's known placement along the strip, m (default: placed by the observer, or by
+    twinmode.mirror.estimate_initial_x0 without it). A session
     whose twin object left the strip, or started far from the midpoint, ends
     ``diverged: ...`` (twinmode.observer.session_problems), not ``complete``. Returns (the
     closed session's path, the exception that
@@ -151,7 +153,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
             real = np.asarray(sample.pressures_pa) if sample is not None else \
                 np.full(array.params.n_taxels, np.nan)
             if mirror is None:  # the first tick: the same start as a replay of this session
-                x0 = 0.0 if observe else estimate_initial_x0(
+                x0 = x0_m if x0_m is not None else 0.0 if observe else estimate_initial_x0(
                     real, array, baselines_known=sensor_unit is not None)
                 mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor, params=physics,
                                 events=gripper.drive_events if mode == "active" else None,

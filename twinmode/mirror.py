@@ -313,7 +313,7 @@ def pulling_by_phase(phase_names) -> list[Finger]:
 def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingSensor | None
            = None, rng: np.random.Generator | None = None, drive: str = "current",
            resync: bool = False, baselines_known: bool | None = None, observe: bool = True,
-           observer: ObserverParams | None = None) -> dict:
+           observer: ObserverParams | None = None, x0_m: float | None = None) -> dict:
     """Mirror a recorded run (:func:`twin.io.read_roll_file` of an ``etroll hw run`` file):
     the predicted raw taxel readings at every tick, the simulated object pose, and the
     measured (real) readings beside them. Noise-free unless ``rng`` is given.
@@ -321,7 +321,9 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     when a sensor is given, as ``etroll twin --params`` does; see
     :func:`estimate_initial_x0`). ``observe``: pull the twin's object towards the real one
     (:mod:`twinmode.observer`; the object then starts at the midpoint and the observer places
-    it); ``observer``: its noise model."""
+    it); ``observer``: its noise model. ``x0_m``: the object's known placement along the
+    strip from the array midpoint, m (a jig put it there; ``etroll twin --x0-mm``): the twin's
+    object starts there, and the session says its placement was known."""
     import json
 
     from twin.taxels import unit
@@ -350,8 +352,16 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     real = np.asarray(record["taxels"]["raw"], dtype=float)
     phase = np.asarray(record["phase"], dtype=int)
     # the rule the live twin follows: what was known at the first tick (causal)
-    x0 = 0.0 if observe else estimate_initial_x0(real[0] if len(real) else None, sensor.array,
-                                                  baselines_known=baselines_known)
+    if x0_m is not None:
+        if not (isinstance(x0_m, int | float) and math.isfinite(x0_m)
+                and abs(x0_m) <= 0.05):
+            raise ValueError(f"x0_m must be a finite placement within 50 mm of the array "
+                             f"midpoint, m; got {x0_m!r}")
+        x0 = float(x0_m)
+    else:
+        x0 = 0.0 if observe else estimate_initial_x0(real[0] if len(real) else None,
+                                                      sensor.array,
+                                                      baselines_known=baselines_known)
     predicted = np.zeros_like(real)
     inputs = SensorInputs.empty(len(t))
     corrections = np.zeros((len(t), len(OBSERVER_FIELDS)))
@@ -373,5 +383,9 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,
             "observer": corrections if observe else None, "reacquired": reacquired,
+            # the object's track along the strip is known (a known placement, the twin's
+            # physics from there) rather than placed by the taxels (the observer, or
+            # estimate_initial_x0): only then can a calibration tell a hole offset from it
+            "placement_known": x0_m is not None and not observe,
             "phase_names": phase_names, **({"drive_events": list(events)} if events is not None
                                            else {})}

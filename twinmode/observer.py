@@ -46,7 +46,8 @@ import numpy as np
 
 from twin.geometry import surface_frames
 from twin.gripper import Finger, GripperState
-from twin.taxels import across_extent, line_loads
+from twin.sensor import circle_gap_profile, gap_profile, profile_grid, surface_pressure
+from twin.taxels import across_extent, boundary_from_pose
 from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
 
 
@@ -255,6 +256,15 @@ class ObjectObserver:
                                      + 10.0 * float(np.median(calibration.slope_pa_per_n))
                                      * 1e-3)
         self._vertices = None if self.obj.is_cylinder else self.obj.polygon_xz()
+        # stage 0's grid along the strip (twin.taxels.line_loads'), and the same grid padded by
+        # the belief's range each side: a candidate's load pattern is its angle's, moved
+        g = DEFAULT_GRIPPER
+        mid = g.taxels.midpoint_along_finger_m
+        self._grid = profile_grid(array.params, g.strip_start_m - mid, g.strip_end_m - mid)
+        self._step = float(self._grid[1] - self._grid[0])
+        self._pad = int(math.ceil(p.grid_half_range_along_m / self._step)) + 1
+        self._ext_grid = self._grid[0] + (np.arange(self._grid.size + 2 * self._pad)
+                                          - self._pad) * self._step
         #: the best candidate's taxel misfit at the last update, per used channel (chi^2 / n)
         self.last_fit = math.nan
         self._lost_run = 0
@@ -285,6 +295,30 @@ class ObjectObserver:
         world = np.einsum("kij,vj->kvi", Rotation.from_quat(quat).as_matrix(), local)
         d = world @ normal
         return d.max(axis=1) - d.min(axis=1)
+
+    def _candidate_loads(self, ii: np.ndarray, jj: np.ndarray, pos: np.ndarray,
+                         quats_a: np.ndarray, twin: GripperState, force_n: float,
+                         width_m: float) -> np.ndarray:
+        """Stage 0 (twin.taxels.line_loads) for the candidates (alongs[ii], angles[jj]): (K, J)
+        N/m on the strip's grid. Moving the object along the strip moves its load pattern with
+        it, so the pattern is computed once per angle, on the padded grid, and shifted by the
+        candidate's offset in whole grid steps (0.25 mm: half the belief's cells)."""
+        uj, inv = np.unique(jj, return_inverse=True)
+        n_u = uj.size
+        along, normal = boundary_from_pose(
+            self.obj, np.full(n_u, float(twin.theta_rad[Finger.SENSING])),
+            np.full(n_u, float(twin.palm_width_m)), np.repeat(pos[None, :], n_u, axis=0),
+            quats_a[uj])
+        if self.obj.is_cylinder:
+            gap = circle_gap_profile(along[:, 0], self.obj.inscribed_diameter_m / 2,
+                                     self._ext_grid)
+        else:
+            gap = gap_profile(along, normal, self._ext_grid)
+        q_ext = surface_pressure(gap, np.full(n_u, force_n), width_m, self._step,
+                                 self.array.params.foundation_modulus_n_m3)
+        shift = np.rint(self.alongs[ii] / self._step).astype(int)
+        cols = (self._pad - shift)[:, None] + np.arange(self._grid.size)[None, :]
+        return q_ext[inv.reshape(-1)[:, None], cols]
 
     def _contact_along(self, pos: np.ndarray, quat: np.ndarray, origin: np.ndarray,
                        normal: np.ndarray, along: np.ndarray) -> np.ndarray:
@@ -434,17 +468,13 @@ class ObjectObserver:
                                   axis=0)
                 ii, jj = pairs[:, 0], pairs[:, 1]
                 k = len(ii)
-            cand_pos = pos[None, :] + self.alongs[ii][:, None] * along_axis
-            cand_quat = quats_a[jj]
-            th = np.full(k, float(twin.theta_rad[Finger.SENSING]))
-            wd = np.full(k, float(twin.palm_width_m))
-            grid, q = line_loads(self.obj, self.array.params, th, wd, cand_pos, cand_quat,
-                                 # the pattern's shape: a twin object off the strip still has
-                                 # one (its amplitude: below)
-                                 np.full(k, max(float(strip_force_n), 1.0)))
             lo, hi = across_extent(float(pos[1]), self.obj.height_m,
                                    self.array.params.strip_width_m)
-            pred = self.array.pressure_profile(grid, q, lo, hi)[:, self.used] \
+            # the pattern's shape: a twin object off the strip still has one (its amplitude:
+            # below)
+            q = self._candidate_loads(ii, jj, pos, quats_a, twin, max(float(strip_force_n), 1.0),
+                                      hi - lo)
+            pred = self.array.pressure_profile(self._grid, q, lo, hi)[:, self.used] \
                 / self.calibration.slope_pa_per_n[self.used]  # (K, n) N
             r = real_n
             sd = p.taxel_sd_n + p.taxel_sd_rel * float(r.max())

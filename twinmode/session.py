@@ -5,7 +5,8 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
 
     attrs: format="etroll-session", version, rate_hz (the twin loop's), object, x0_m, mode
            (live-active, live-passive, replay), config (JSON), phase_names (JSON), ended, ticks,
-           object_pose_frame, package_version
+           object_pose_frame, package_version, placement_known (1: started at a known
+           placement, mirrored without the observer; absent in older files: 0)
     /t, /phase, /theta, /theta_dot, /torque, /palm_width, /palm_width_rate
                                  the measured joint states (as a roll file: a session replays)
     /real/raw          (T, C) Pa  the real taxel stream at each tick: the newest sample
@@ -83,7 +84,7 @@ class SessionWriter:
     def __init__(self, path: str | os.PathLike[str], *, n_taxels: int, rate_hz: float,
                  object_name: str, mode: str, config: dict, phase_names, calibration,
                  used_channels, x0_m: float = 0.0, force: bool = True,
-                 flush_every: int = 45) -> None:
+                 flush_every: int = 45, placement_known: bool = False) -> None:
         from common import __version__
         from common.files import check_output
         from twin.io import OBJECT_POSE_FRAME
@@ -97,6 +98,10 @@ class SessionWriter:
         f.attrs["rate_hz"] = float(rate_hz)
         f.attrs["object"] = object_name
         f.attrs["x0_m"] = float(x0_m)
+        # 1: the object started at a known placement and moved by the twin's physics alone
+        # (mirrored without the observer), so its track along the strip does not come from the
+        # taxels; only such sessions let a calibration fit the hole offset
+        f.attrs["placement_known"] = int(bool(placement_known))
         f.attrs["mode"] = mode
         f.attrs["config"] = json.dumps(config)
         f.attrs["phase_names"] = json.dumps(list(phase_names))
@@ -275,7 +280,8 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
                       object_name=session["object"], mode=mode, config=config,
                       phase_names=session["phase_names"], calibration=session["calibration"],
                       used_channels=session["used_channels"], x0_m=session["x0_m"], force=force,
-                      flush_every=max(n, 1))
+                      flush_every=max(n, 1),
+                      placement_known=bool(session.get("placement_known", False)))
     inp = session["inputs"]
     corr = session.get("observer")
     for k in range(n):
