@@ -66,9 +66,12 @@ def record_session(work: Path, index: int, plant_seed: int, procedure, name: str
         save_hardware_record(rec, run, config_dict(HardwareConfig(), name, "dynamic",
                                                    emu.taxel_port))
     if not session.exists():
-        # calibration sessions are mirrored without the observer, the object placed at the
-        # midpoint (docs/twin.md: the observer would move the object to fit the twin's strip)
-        save_session(session, replay(read_roll_file(run), observe=False), {"replay": str(run)})
+        # calibration sessions: the object placed at the midpoint (a known placement, x0 = 0)
+        # and mirrored from there without the observer (etroll twin --x0-mm 0 --no-observer),
+        # so the track does not come from the taxels and the hole offset is identified
+        # (docs/twin.md)
+        save_session(session, replay(read_roll_file(run), observe=False, x0_m=0.0),
+                     {"replay": str(run), "x0_known_mm": 0.0})
     return run, session
 
 

@@ -20,13 +20,20 @@ Per cell, what a researcher's loop gives (``etroll compare``'s figures, on sessi
 as ``etroll twin --replay`` writes them):
 
 - the default twin's median r and NRMSE on each session (observer on);
-- the noise floor: each pair of sessions' real streams against each other
-  (:func:`twinmode.compare.noise_floor`, ``etroll compare --floor``);
-- calibration: ``etroll calibrate``'s fit (:func:`twinmode.calibrate.fit_sensor`) on the
-  first session mirrored without the observer (as docs/twin.md says to), whether its own check
-  would refuse it (:func:`twinmode.calibrate.validate_fit`), what it recovered against the
-  plant's true gains and hole offset, and the calibrated twin (the other sessions mirrored
-  again with the fitted strip, observer on) beside the default twin on those same sessions.
+- the noise floor: two sessions of the same placement (a jig at the midpoint, two plant seeds:
+  their noise and drift differ) compared real stream against real stream
+  (:func:`twinmode.compare.noise_floor`, ``etroll compare --floor``); and, apart, the spread
+  between the cell's sessions, whose placements differ (what a twin that did not know the
+  placement would be up against);
+- calibration, as docs/twin.md says to do it: a calibration session with the object placed
+  by a jig at the array midpoint (the plant's x0 = 0, face down), mirrored from that known
+  placement without the observer (``etroll twin --x0-mm 0 --no-observer``: only then is the
+  hole offset identified); ``etroll calibrate``'s fit on it
+  (:func:`twinmode.calibrate.fit_sensor`), whether its own check would refuse it
+  (:func:`twinmode.calibrate.validate_fit`), what it recovered against the plant's true
+  gains and hole offset, and the calibrated twin (every session mirrored again with the fitted
+  strip, observer on) beside the default twin on the same sessions: NRMSE, r, and the object's
+  position error.
 
 The sessions of a cell share one strip (the plant's gains drawn from ``--strip-seed``), as the
 sessions of one hand do; the plant seed moves the placement, the noise and the drift.
@@ -152,9 +159,9 @@ def compared(out: dict, path: Path) -> dict:
 
 
 def calibration_figures(object_name: str, plant_name: str, rows: list[dict], recs: list[dict],
-                        strip_seed: int, work: Path) -> dict:
-    """The researcher's loop on a cell: default figures, noise floor, calibrate on the first
-    session, the calibrated twin on the others, and what the fit recovered."""
+                        strip_seed: int, work: Path, calibration_seed: int) -> dict:
+    """The researcher's loop on a cell: default figures, noise floor, calibrate on a session of
+    known placement, the calibrated twin on the cell's sessions, and what the fit recovered."""
     from twin.sensor import calibrate
     from twin.taxels import UNIT_SEED, StreamingSensor
     from twinmode.calibrate import fit_sensor, validate_fit
@@ -162,30 +169,45 @@ def calibration_figures(object_name: str, plant_name: str, rows: list[dict], rec
 
     paths = [work / f"default_{i}.h5" for i in range(len(rows))]
     default = [compared(r["_observer"], p) for r, p in zip(rows, paths, strict=True)]
-    floors = []
+    spread = []
     for i in range(len(paths)):
         for j in range(i + 1, len(paths)):
             fl = noise_floor(load_session(paths[i]), load_session(paths[j]))
-            floors.append(float(fl["median"]["nrmse"]))
-    fit_on = dict(rows[0]["_physics_only"], name="session 1 (no observer)")
+            spread.append(float(fl["median"]["nrmse"]))
+    jigs = [lockstep_run(plant_params(object_name, plant_name, seed, strip_seed), seed=seed,
+                         x0_m=0.0, angle0_rad=0.0)
+            for seed in (calibration_seed, calibration_seed + 1)]
+    jig_out = [replay(j, observe=False, x0_m=0.0) for j in jigs]
+    jig_paths = [work / f"jig_{i}.h5" for i in range(2)]
+    for out, path in zip(jig_out, jig_paths, strict=True):
+        compared(out, path)
+    floor = noise_floor(load_session(jig_paths[0]), load_session(jig_paths[1]))
+    fit_on = dict(jig_out[0], name="calibration session")
     fit = fit_sensor([fit_on])
     check = validate_fit([fit_on])
     array = fit.array()
     cal = calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
-    calibrated = []
-    for i, rec in enumerate(recs[1:], start=1):
+    calibrated, tracked = [], []
+    for i, rec in enumerate(recs):
         sensor = StreamingSensor(object_name, array, cal, None, with_drift=False,
                                  rate_hz=float(rec["rate_hz"]))
-        calibrated.append(compared(replay(rec, sensor=sensor), work / f"calibrated_{i}.h5"))
+        out = replay(rec, sensor=sensor)
+        calibrated.append(compared(out, work / f"calibrated_{i}.h5"))
+        pos, ang = errors(out, rec["truth"], object_name)
+        tracked.append((float(np.percentile(pos, 95)), float(np.percentile(ang, 95))))
     truth = plant_params(object_name, plant_name, 0, strip_seed)
     true_gains = np.asarray(truth.taxel_gains)
-    idx = [c for c in fit.channels if fit.loaded[c]]
+    # the gains the fit says the data identify (the others it reports as not identified)
+    idx = [c for c in fit.channels if fit.gains_identified[c]]
     gain_err = [abs(fit.gains[c] / true_gains[c] - 1) for c in idx]
-    held = default[1:]
+    unidentified = [c for c in fit.channels if fit.loaded[c] and not fit.gains_identified[c]]
+    held = default
     out = {
         "default_r": [round(d["r"], 3) for d in default],
         "default_nrmse": [round(d["nrmse"], 4) for d in default],
-        "floor_nrmse": [round(f, 4) for f in floors],
+        "floor_nrmse": round(float(floor["median"]["nrmse"]), 4),
+        "floor_r": round(float(floor["median"]["r"]), 4),
+        "placement_spread_nrmse": [round(f, 4) for f in spread],
         "fit_refused": not bool(check["improved"]),
         "fit_check_nrmse": [round(check["before"], 4), round(check["after"], 4)],
         "identified": fit.identified(),
@@ -193,12 +215,18 @@ def calibration_figures(object_name: str, plant_name: str, rows: list[dict], rec
         "hole_fitted_mm": round(fit.hole_offset_m * 1e3, 3),
         "hole_error_mm": round(abs(fit.hole_offset_m - truth.hole_offset_m) * 1e3, 3),
         "gain_error_max": round(float(max(gain_err)), 4) if gain_err else None,
-        "gain_channels": [c + 1 for c in idx],
+        "gain_taxels": [c + 1 for c in idx],
+        "gain_taxels_not_identified": [c + 1 for c in unidentified],
+        "gain_error_not_identified": [round(float(abs(fit.gains[c] / true_gains[c] - 1)), 4)
+                                      for c in unidentified],
         "heldout_default_nrmse": [round(d["nrmse"], 4) for d in held],
         "heldout_calibrated_nrmse": [round(c["nrmse"], 4) for c in calibrated],
         "heldout_default_r": [round(d["r"], 3) for d in held],
         "heldout_calibrated_r": [round(c["r"], 3) for c in calibrated],
         "representable": REPRESENTABLE[plant_name],
+        "calibrated_observer_pos_p95_mm": [round(p, 3) for p, _ in tracked],
+        "calibrated_observer_angle_p95_deg": [round(a, 2) for _, a in tracked],
+        "calibration_seed": calibration_seed,
     }
     if calibrated:
         d = float(np.median([x["nrmse"] for x in held]))
@@ -224,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first-seed", type=int, default=301)
     ap.add_argument("--strip-seed", type=int, default=300,
                     help="the seed of the cell's one strip (the plant's gains)")
+    ap.add_argument("--calibration-seed", type=int, default=400,
+                    help="the plant seed of each cell's calibration session (placed by a jig)")
     ap.add_argument("--no-calibration", action="store_true",
                     help="the object's tracking only (no compare, floor or calibration)")
     ap.add_argument("--objects", default="cylinder,hexagon,square")
@@ -309,7 +339,8 @@ def run_cells(args: argparse.Namespace, objects: list[str], plants: list[str], l
             }
             if not args.no_calibration:
                 cell["calibration"] = calibration_figures(obj, plant, rows, recs,
-                                                          args.strip_seed, work)
+                                                          args.strip_seed, work,
+                                                          args.calibration_seed)
             lines.append(cell)
             print(json.dumps(cell), flush=True)
 
@@ -348,9 +379,9 @@ def markdown_calibration(cells: list[dict], summary: dict) -> str:
         return f"{float(np.median(v)):.3f}" if v else "-"
 
     out = ["| object | plant | NRMSE default | NRMSE calibrated | calibrated / default | "
-           "noise floor | calibrated spread | hole error, mm | worst gain error | "
-           "fit refused | targets met |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "noise floor | calibrated spread | hole error, mm | worst identified gain error | "
+           "position p95 calibrated, mm | fit refused | targets met |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for c in cells:
         k = c["calibration"]
         met = k.get("calibration_targets_met", {})
@@ -359,16 +390,20 @@ def markdown_calibration(cells: list[dict], summary: dict) -> str:
         out.append(
             f"| {c['object']} | {c['plant']}{'' if k['representable'] else ' (not representable)'}"
             f" | {med(k['heldout_default_nrmse'])} | {med(k['heldout_calibrated_nrmse'])} | "
-            f"{k.get('calibrated_over_default', '-')} | {med(k['floor_nrmse'])} | "
+            f"{k.get('calibrated_over_default', '-')} | {k['floor_nrmse']:.3f} | "
             f"{k.get('calibrated_spread_nrmse', '-')} | {k['hole_error_mm']:.2f} "
-            f"(true {k['hole_true_mm']:.1f}) | {gain} | {'yes' if k['fit_refused'] else 'no'} | "
+            f"(true {k['hole_true_mm']:.1f}) | {gain} | "
+            f"{max(k['calibrated_observer_pos_p95_mm']):.2f} | "
+            f"{'yes' if k['fit_refused'] else 'no'} | "
             + ("all" if met and not missed else "not: " + ", ".join(missed) if met else "-")
             + " |")
     out.append("")
-    out.append("NRMSE: `etroll compare`'s median over loaded taxels, on the sessions the fit did "
-               "not see; noise floor: the sessions' real streams against each other (`etroll "
-               "compare --floor`); targets: halved, gains within 5 % and hole within 0.2 mm on "
-               "representable plants, never worse and spread <= 0.02 everywhere "
+    out.append("NRMSE: `etroll compare`'s median over loaded taxels, on the cell's sessions (the "
+               "fit saw only its own calibration session, placed by a jig); noise floor: two jig "
+               "sessions' real streams against each other (`etroll compare --floor`); position "
+               "p95: the worst session's, the calibrated twin with its observer; targets: "
+               "halved, identified gains within 5 % and hole within 0.2 mm on representable "
+               "plants, never worse and spread <= 0.02 everywhere "
                f"({summary['date']}, {summary['machine']}).")
     return "\n".join(out)
 

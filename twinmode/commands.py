@@ -341,9 +341,10 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
                    "the hardware lags far less): widen it only for a recording whose clocks "
                    "you know to differ")
     p.add_argument("--floor", default=None, metavar="OTHER.h5",
-                   help="a second session of the same hand, object and procedure: its real "
-                   "stream against this one's gives each figure's noise floor, shown beside "
-                   "it (what no twin can beat; docs/twin.md says how to read the two)")
+                   help="a second session of the same hand, object, procedure and placement "
+                   "(a jig): its real stream against this one's gives each figure's noise "
+                   "floor, shown beside it (what no twin can beat; sessions placed differently "
+                   "measure the placement instead; docs/twin.md says how to read the two)")
     p.add_argument("--plot", default=None,
                    help="overlay per channel and the two heatmaps (PNG)")
     p.add_argument("--force", action="store_true", help="replace an existing --plot file")

@@ -94,9 +94,12 @@ class ObserverParams:
     #: measured on rolls).
     max_width_step_m: float = 0.1e-3
     #: The belief's grid: along the strip +-20 mm (the placement's 10 mm and a margin) at
-    #: 0.5 mm, and the angle at 2 deg over one period of the object's symmetry.
+    #: 0.25 mm (stage 0's own grid step, so a candidate's load pattern moves by whole steps;
+    #: against 0.5 mm it took a calibrated cylinder's p50 from 0.27 to 0.18 mm and its NRMSE
+    #: from 0.013 to 0.009, measured on the twin_accuracy plant, seed 301), and the angle at
+    #: 2 deg over one period of the object's symmetry.
     grid_half_range_along_m: float = 20e-3
-    grid_step_along_m: float = 0.5e-3
+    grid_step_along_m: float = 0.25e-3
     grid_step_angle_rad: float = math.radians(2.0)
     #: The taxel model is run on this many of the most probable cells a tick (its cost).
     taxel_candidates: int = 48
