@@ -25,10 +25,12 @@ as ``etroll twin --replay`` writes them):
   (:func:`twinmode.compare.noise_floor`, ``etroll compare --floor``); and, apart, the spread
   between the cell's sessions, whose placements differ (what a twin that did not know the
   placement would be up against);
-- calibration, as docs/twin.md says to do it: a calibration session with the object placed
-  by a jig at the array midpoint (the plant's x0 = 0, face down), mirrored from that known
-  placement without the observer (``etroll twin --x0-mm 0 --no-observer``: only then is the
-  hole offset identified); ``etroll calibrate``'s fit on it
+- calibration, as docs/twin.md says to do it: a calibration session with the cylinder placed
+  by a jig at the array midpoint (the plant's x0 = 0), mirrored from that known placement
+  without the observer (``etroll twin --x0-mm 0 --no-observer``: only then is the hole offset
+  identified; the cylinder, because the twin's physics alone follows it to 0.1 mm from a known
+  start, where a prism's faces drift apart). The strip is the hand's, not the object's: one
+  calibration per plant serves every object. ``etroll calibrate``'s fit on it
   (:func:`twinmode.calibrate.fit_sensor`), whether its own check would refuse it
   (:func:`twinmode.calibrate.validate_fit`), what it recovered against the plant's true
   gains and hole offset, and the calibrated twin (every session mirrored again with the fitted
@@ -158,13 +160,30 @@ def compared(out: dict, path: Path) -> dict:
     return {"r": float(m["r"]), "nrmse": float(m["nrmse"])}
 
 
+_CALIBRATIONS: dict = {}
+
+
+def plant_calibration(plant_name: str, strip_seed: int, calibration_seed: int):
+    """The plant's calibration (one per plant, kept for its other objects): ``fit_sensor`` on a
+    cylinder session placed by a jig and mirrored from there without the observer, and
+    ``validate_fit``'s check of it (would ``etroll calibrate`` refuse it?)."""
+    from twinmode.calibrate import fit_sensor, validate_fit
+
+    key = (plant_name, strip_seed, calibration_seed)
+    if key not in _CALIBRATIONS:
+        jig = lockstep_run(plant_params("cylinder", plant_name, calibration_seed, strip_seed),
+                           seed=calibration_seed, x0_m=0.0, angle0_rad=0.0)
+        fit_on = dict(replay(jig, observe=False, x0_m=0.0), name="calibration session")
+        _CALIBRATIONS[key] = (fit_sensor([fit_on]), validate_fit([fit_on]))
+    return _CALIBRATIONS[key]
+
+
 def calibration_figures(object_name: str, plant_name: str, rows: list[dict], recs: list[dict],
                         strip_seed: int, work: Path, calibration_seed: int) -> dict:
     """The researcher's loop on a cell: default figures, noise floor, calibrate on a session of
     known placement, the calibrated twin on the cell's sessions, and what the fit recovered."""
     from twin.sensor import calibrate
     from twin.taxels import UNIT_SEED, StreamingSensor
-    from twinmode.calibrate import fit_sensor, validate_fit
     from twinmode.compare import load_session, noise_floor
 
     paths = [work / f"default_{i}.h5" for i in range(len(rows))]
@@ -174,17 +193,14 @@ def calibration_figures(object_name: str, plant_name: str, rows: list[dict], rec
         for j in range(i + 1, len(paths)):
             fl = noise_floor(load_session(paths[i]), load_session(paths[j]))
             spread.append(float(fl["median"]["nrmse"]))
-    jigs = [lockstep_run(plant_params(object_name, plant_name, seed, strip_seed), seed=seed,
-                         x0_m=0.0, angle0_rad=0.0)
-            for seed in (calibration_seed, calibration_seed + 1)]
-    jig_out = [replay(j, observe=False, x0_m=0.0) for j in jigs]
+    # the noise floor: two sessions of this object at the same (jig) placement
     jig_paths = [work / f"jig_{i}.h5" for i in range(2)]
-    for out, path in zip(jig_out, jig_paths, strict=True):
-        compared(out, path)
+    for seed, path in zip((calibration_seed, calibration_seed + 1), jig_paths, strict=True):
+        jig = lockstep_run(plant_params(object_name, plant_name, seed, strip_seed), seed=seed,
+                           x0_m=0.0, angle0_rad=0.0)
+        compared(replay(jig, observe=False, x0_m=0.0), path)
     floor = noise_floor(load_session(jig_paths[0]), load_session(jig_paths[1]))
-    fit_on = dict(jig_out[0], name="calibration session")
-    fit = fit_sensor([fit_on])
-    check = validate_fit([fit_on])
+    fit, check = plant_calibration(plant_name, strip_seed, calibration_seed)
     array = fit.array()
     cal = calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
     calibrated, tracked = [], []

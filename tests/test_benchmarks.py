@@ -53,7 +53,7 @@ SMOKE = {
     "compression_filters.py": (["--per-class", "1"], {"array", "kb_per_roll",
                                                        "generator_vs_smallest"}),
     "physics_bands.py": (["--per-class", "3", "--cv-seeds", "1"], set()),
-    "augment_startup.py": (["--rolls", "30", "3000", "--window", "10", "--workers", "1"],
+    "augment_startup.py": (["--rolls", "30", "3000", "--window", "5", "--workers", "1"],
                            {"rolls_requested", "target_met"}),
     "dataset_bytes.py": (["--per-class", "1", "--workers", "1"],
                          {"rolls", "kb_per_roll", "kb_per_roll_by_dataset"}),

@@ -59,6 +59,43 @@ def test_the_observer_keeps_the_twins_object_on_the_real_one(tracked):
     assert np.percentile(pos0, 50) > np.percentile(pos, 50)
 
 
+def test_the_calibrated_twin_follows_the_cylinder_within_the_target():
+    """The loop docs/twin.md gives: calibrate on a cylinder session placed by a jig (x0 = 0;
+    here a palm study) and mirrored from there without the observer, then mirror a Table I
+    session placed by the paper's
+    rule with the calibrated strip and the observer. The issue's targets for a plant whose
+    differences the twin can represent (the default plant: gains, a hole inside its package):
+    hole offset within 0.2 mm of the plant's, the twin's object within 1 mm (p95) and 3 deg of
+    the plant's, and a prediction no worse than the default twin's."""
+    from pathlib import Path
+    from tempfile import TemporaryDirectory
+
+    from twin_accuracy import compared, plant_params
+
+    from twin.procedure import PALM_STUDY
+    from twin.sensor import calibrate
+    from twin.taxels import UNIT_SEED, StreamingSensor
+    from twinmode.calibrate import fit_sensor
+
+    jig = lockstep_run(plant_params("cylinder", "default", 400, 300), PALM_STUDY, seed=400,
+                       x0_m=0.0, angle0_rad=0.0)
+    fit = fit_sensor([replay(jig, observe=False, x0_m=0.0)])
+    truth = plant_params("cylinder", "default", 400, 300)
+    assert abs(fit.hole_offset_m - truth.hole_offset_m) <= 0.2e-3
+    array = fit.array()
+    cal = calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
+    rec = lockstep_run(plant_params("cylinder", "default", 301, 300), seed=301)
+    sensor = StreamingSensor("cylinder", array, cal, None, with_drift=False,
+                             rate_hz=float(rec["rate_hz"]))
+    calibrated, default = replay(rec, sensor=sensor), replay(rec)
+    pos, ang = errors(calibrated, rec["truth"], "cylinder")
+    assert np.percentile(pos, 95) <= 1.0 and np.percentile(ang, 95) <= 3.0
+    with TemporaryDirectory() as tmp:
+        nrmse = [compared(out, Path(tmp) / f"{i}.h5")["nrmse"]
+                 for i, out in enumerate((calibrated, default))]
+    assert nrmse[0] <= nrmse[1], nrmse
+
+
 def test_a_lockstep_run_is_deterministic_and_quantised_like_the_servos():
     a = lockstep_run(PlantParams(object="hexagon"), seed=5)
     b = lockstep_run(PlantParams(object="hexagon"), seed=5)
