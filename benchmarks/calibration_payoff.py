@@ -1,78 +1,51 @@
-"""What calibrating the twin buys: Table III models trained on generated data with the default
-parameters, with the calibrated ones, and randomised around them, each tested on rolls recorded
-from the emulated E-TRoll through the hardware path (`etroll hw run`). The plant stands in for
-the real robot: its strip has other per-taxel gains, a 0.9 mm hole offset (the twin's: 0.6 mm),
-more noise, less friction and a servo dead time (real/plant.py).
+"""What calibrating the twin buys a classifier: Table III models trained on generated data with
+the default parameters, with each plant's calibrated ones, and randomised around them, each
+tested on rolls of every emulated plant.
 
-    python benchmarks/collect_emulated_rolls.py --per-class 10 --out-dir emulated_rolls
-    python benchmarks/calibration_payoff.py --test-dir emulated_rolls [--per-class 30]
+The plants stand in for real robots (benchmarks/twin_accuracy.py's: ``default``, ``far``,
+``soft``, ``sloppy``); their rolls are the emulated robot stepped in lockstep with its host
+(:func:`real.plant.lockstep_run`: the plant's own physics, strip, noise and placement, the joints
+at the XM430's resolution), so the figures do not depend on how busy the machine is.
 
-1. Calibration sessions: ``--sessions`` Table I cylinder runs on the same emulated robot (plant
-   seed) as the test rolls, each mirrored by the twin (``etroll twin --replay``); the strip is
-   fitted on all but the last (``etroll calibrate``, with ``--fit-contact``) and checked on the
-   last, held out.
-2. Three training sets of ``--per-class`` rolls per object (``etroll augment``, one seed):
-   the defaults; ``--params`` (the calibrated strip and contact); ``--params --params-spread K``.
-3. Each Table III model (features -> scaler -> PCA 95 % -> model) is trained on each set and
-   tested on the test rolls. The test rolls' traces are calibrated as the user of each twin
-   would: with the project's unit's calibration for the default twin (what ``etroll hw run``
-   stored), with the calibrated strip's (``twin.params.apply_params_to_unit``) otherwise.
+1. Each plant is calibrated as docs/twin.md says: a cylinder placed by a jig at the array
+   midpoint, mirrored from there without the observer, ``etroll calibrate``'s fit
+   (:func:`benchmarks.twin_accuracy.plant_calibration`), written as a params file.
+2. Training sets of ``--per-class`` rolls per object (``etroll augment``, one seed): the
+   defaults; ``--params`` (the plant's calibrated strip); ``--params --params-spread K``.
+3. Test rolls: ``--test-per-class`` Table I rolls per object of each plant, the object placed
+   by the paper's rule (its own seeds). Their raw streams are calibrated as the user of each
+   twin would: with the project's unit's calibration for the default twin (what ``etroll hw
+   run`` stores), with the calibrated strip's (``twin.params.apply_params_to_unit``) otherwise.
+4. Each Table III model (features -> scaler -> PCA 95 % -> model) is trained on each set and
+   tested on each plant's rolls.
 
-Prints two JSON lines: the calibration (fitted against the plant's values, the held-out
-normalised RMSE before and after) and the payoff (accuracy per training set and model on the
-test rolls); ``--markdown`` adds the table on standard error. ``--work-dir`` keeps the
-sessions, params and datasets (a rerun reuses what exists).
-``--quick``: a smoke run (one palm-study session, 2 rolls per class, the session's own run as
-the only test roll).
+    python benchmarks/calibration_payoff.py [--per-class 30] [--test-per-class 10]
+        [--plants default,far,soft,sloppy] [--spread 10] [--markdown-out FILE] [--quick]
+
+Prints one JSON line per plant (the calibration against the plant's values, and the accuracy
+per training set and model), then a summary. Target (issue 18): on every plant, the calibrated
+twin's Random Subspace KNN at least as accurate as the default twin's. ``--quick``: a smoke run
+(the default plant, 2 training and 1 test roll per class).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import platform
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
 OBJECTS = ("cylinder", "hexagon", "square")
-
-
-def record_session(work: Path, index: int, plant_seed: int, procedure, name: str,
-                   plant_file: str | None = None) -> tuple[Path, Path]:
-    """One run on the emulated robot (hardware path) and its mirrored session."""
-    from dataclasses import replace
-
-    from real.hardware import HardwareConfig
-    from real.plant import EmulatedETroll, PlantParams, load_plant_file
-    from real.record import config_dict, run_hardware, save_hardware_record
-    from twin.controllers import make_palm_controller
-    from twin.io import read_roll_file
-    from twinmode.mirror import replay
-    from twinmode.session import save_session
-
-    run, session = work / f"calibration_run_{index}.h5", work / f"session_{index}.h5"
-    if not run.exists():
-        base = load_plant_file(plant_file)[0] if plant_file else PlantParams()
-        plant = replace(base, object="cylinder", x0_m=0.0, angle0_rad=0.0, seed=plant_seed)
-        with EmulatedETroll(plant, HardwareConfig(), seed=1000 + index) as emu:
-            rec, error = run_hardware(emu.host_config(), emu.taxel_port, "cylinder", procedure,
-                                      make_palm_controller("dynamic"), procedure_name=name)
-        if error is not None:
-            raise SystemExit(f"calibration run {index} failed: {error}")
-        save_hardware_record(rec, run, config_dict(HardwareConfig(), name, "dynamic",
-                                                   emu.taxel_port))
-    if not session.exists():
-        # calibration sessions: the object placed at the midpoint (a known placement, x0 = 0)
-        # and mirrored from there without the observer (etroll twin --x0-mm 0 --no-observer),
-        # so the track does not come from the taxels and the hole offset is identified
-        # (docs/twin.md)
-        save_session(session, replay(read_roll_file(run), observe=False, x0_m=0.0),
-                     {"replay": str(run), "x0_known_mm": 0.0})
-    return run, session
+BEST = "Random Subspace KNN"  # the paper's best model
 
 
 def run_cli(argv: list[str]) -> str:
@@ -90,129 +63,153 @@ def run_cli(argv: list[str]) -> str:
     return out.getvalue()
 
 
+def test_rolls(plant: str, per_class: int, strip_seed: int, first_seed: int) -> tuple[list, list]:
+    """(raw streams, object names) of ``per_class`` Table I rolls per object of the plant."""
+    from twin_accuracy import plant_params
+
+    from real.plant import lockstep_run
+
+    raws, names = [], []
+    for k, obj in enumerate(OBJECTS):
+        for i in range(per_class):
+            seed = first_seed + 100 * k + i
+            rec = lockstep_run(plant_params(obj, plant, seed, strip_seed), seed=seed, index=i)
+            raws.append(np.asarray(rec["taxels"]["raw"], dtype=float))
+            names.append(obj)
+    return raws, names
+
+
+def accuracy(train_path: Path, raws: list, names: list, calibration, seed: int) -> dict:
+    """Each Table III model trained on a dataset, its accuracy on the test streams."""
+    from learn.data import load_any, raw_trace
+    from learn.features import PeakFeatures
+    from learn.models import make_pipelines
+
+    train = load_any([train_path])
+    labels = list(train["label_names"])
+    traces = [raw_trace(r, calibration)[0] for r in raws]
+    n = max(t.shape[0] for t in traces)
+    x_test = np.full((len(traces), n, traces[0].shape[1]), np.nan)
+    for i, t in enumerate(traces):
+        x_test[i, : t.shape[0]] = t
+    y_test = np.array([labels.index(o) for o in names])
+    feats = PeakFeatures(fs=train["rate_hz"], channels=train["used_channels"])
+    out = {}
+    for model, pipe in make_pipelines(seed, feats, n_train=len(train["y"])).items():
+        pipe.fit(train["X"], train["y"])
+        out[model] = round(float(np.mean(pipe.predict(x_test) == y_test)), 4)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--test-dir", help="emulated hardware rolls (collect_emulated_rolls.py)")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--per-class", type=int, default=30, help="training rolls per object")
-    ap.add_argument("--sessions", type=int, default=2, help="calibration sessions (>= 2: the "
-                    "last is held out)")
+    ap.add_argument("--test-per-class", type=int, default=10, help="test rolls per object and "
+                    "plant")
+    ap.add_argument("--plants", default="default,far,soft,sloppy")
     ap.add_argument("--spread", type=float, default=10.0, help="K of --params-spread: the "
-                    "Jacobian sds are lower bounds, so the randomised set spreads K of them")
-    ap.add_argument("--plant-seed", type=int, default=7, help="the emulated robot (as the "
-                    "test rolls')")
-    ap.add_argument("--plant", default=None, help="the plant file the test rolls were recorded "
-                    "with (collect_emulated_rolls.py --plant)")
+                    "randomised set spreads K of the fit's sds")
+    ap.add_argument("--strip-seed", type=int, default=300, help="the plants' strips "
+                    "(twin_accuracy.py's)")
+    ap.add_argument("--calibration-seed", type=int, default=400)
+    ap.add_argument("--test-seed", type=int, default=5000, help="the test rolls' first seed")
     ap.add_argument("--seed", type=int, default=0, help="training sets' seed")
-    ap.add_argument("--work-dir", default=None, help="keep sessions, params and datasets here")
-    ap.add_argument("--markdown", action="store_true", help="also the table in Markdown, on "
-                    "standard error")
+    ap.add_argument("--work-dir", default=None, help="keep params and datasets here (a rerun "
+                    "reuses what exists)")
+    ap.add_argument("--markdown-out", default=None, help="also write the table (markdown)")
     ap.add_argument("--quick", action="store_true", help="smoke run")
     args = ap.parse_args(argv)
-    if not args.quick and not args.test_dir:
-        ap.error("--test-dir is required (or --quick)")
-    if args.sessions < (1 if args.quick else 2):
-        ap.error("--sessions must be >= 2 (the last is held out)")
-    from learn.data import load_any, load_roll_files
-    from learn.features import PeakFeatures
-    from learn.models import PAPER_TABLE_III, make_pipelines
+    from twin_accuracy import PLANTS, plant_calibration, plant_params
+
+    plants = ["default"] if args.quick else args.plants.split(",")
+    for p in plants:
+        if p not in PLANTS:
+            ap.error(f"unknown plant {p!r}: choose from {', '.join(PLANTS)}")
+    per_class = 2 if args.quick else args.per_class
+    test_per_class = 1 if args.quick else args.test_per_class
+    if per_class < 2 or test_per_class < 1:
+        ap.error("--per-class must be >= 2 and --test-per-class >= 1")
     from twin.params import apply_params_to_unit
-    from twin.procedure import PALM_STUDY, TABLE_I
+    from twin.taxels import unit
 
     tmp = tempfile.TemporaryDirectory() if args.work_dir is None else None
     work = Path(args.work_dir or tmp.name)
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    procedure, name = (PALM_STUDY, "palm-study") if args.quick else (TABLE_I, "table1")
-    n_sessions = 1 if args.quick else args.sessions
-    runs, sessions = zip(*[record_session(work, i, args.plant_seed, procedure, name, args.plant)
-                           for i in range(n_sessions)], strict=True)
-    fit_on = list(sessions) if args.quick else list(sessions[:-1])
-    params, report = work / "params.toml", work / "calibration.json"
-    if not params.exists() or not report.exists():
-        holdout = [] if args.quick else ["--holdout", str(sessions[-1])]
-        report.write_text(run_cli(["calibrate", *map(str, fit_on), *holdout, "--out",
-                                   str(params), "--fit-contact", "--json", "--force"]))
-    cal = json.loads(report.read_text())
-    held = cal.get("holdout", {})
-    from real.plant import PlantParams, load_plant_file
-    from twin.taxels import unit
 
-    plant = load_plant_file(args.plant)[0] if args.plant else PlantParams()
-    plant = replace(plant, seed=args.plant_seed)
-    twin_unit = unit()[0]
-    true_gains = plant.strip()[0].gains / twin_unit.gains
-    fitted = np.asarray(cal["gains"])
-    used = list(twin_unit.params.used_channels)
-    gain_err = float(np.max(np.abs(fitted[used] / true_gains[used] - 1)))
-    nb = held.get("before", {}).get("nrmse", cal["before"]["combined"]["nrmse"])
-    na = held.get("after", {}).get("nrmse", cal["after"]["combined"]["nrmse"])
-    print(json.dumps({
-        "figure": "calibration", "sessions_fitted": len(fit_on),
-        "hole_offset_mm": cal["hole_offset_mm"], "hole_offset_mm_sd": cal["hole_offset_mm_sd"],
-        "plant_hole_offset_mm": plant.hole_offset_m * 1e3,
-        "twin_hole_offset_mm": twin_unit.params.layout.hole_offset_m * 1e3,
-        "gains": cal["gains"], "plant_gains": [round(float(g), 4) for g in true_gains],
-        "gain_error_max_used": round(gain_err, 4),
-        "nrmse_before": nb, "nrmse_after": na, "on": "holdout" if held else "fit",
-        "contact_identified": cal["contact"]["identified"],
-        "target_nrmse_after_over_before": 0.5, "target_met": bool(na <= 0.5 * nb)}))
-    t_cal = time.perf_counter() - t0
+    def dataset(name: str, extra: list[str]) -> Path:
+        out = work / f"train_{name}.h5"
+        if not out.exists():
+            run_cli(["augment", "--per-class", str(per_class), "--seed", str(args.seed),
+                     "--out", str(out), "--no-progress", "--json", *extra])
+        return out
 
-    per_class = 2 if args.quick else args.per_class
-    sets = {"default": [], "calibrated": ["--params", str(params)],
-            "randomised": ["--params", str(params), "--params-spread", f"{args.spread:g}"]}
-    for key, extra in sets.items():
-        out = work / f"train_{key}.h5"
-        if out.exists():
-            continue
-        run_cli(["augment", "--per-class", str(per_class), "--seed", str(args.seed), "--out",
-                 str(out), "--no-progress", "--json", *extra])
-    t_gen = time.perf_counter() - t0 - t_cal
-
-    if args.quick:
-        test_paths = [str(runs[0])]
-    else:
-        test_paths = sorted(str(p) for p in Path(args.test_dir).glob("*.h5"))
-        if not test_paths:
-            raise SystemExit(f"{args.test_dir}: no roll files")
-    _, calibrated_cal = apply_params_to_unit(params)
-    tests = {"default": load_roll_files(test_paths),
-             "calibrated": load_roll_files(test_paths, calibration=calibrated_cal)}
-    results = {}
-    for key in sets:
-        train = load_any([work / f"train_{key}.h5"])
-        test = tests["default" if key == "default" else "calibrated"]
-        names = list(train["label_names"])
-        y_test = np.array([names.index(test["label_names"][i]) for i in test["y"]])
-        feats = PeakFeatures(fs=train["rate_hz"], channels=train["used_channels"])
-        acc = {}
-        for model_name, pipe in make_pipelines(args.seed, feats,
-                                               n_train=len(train["y"])).items():
-            pipe.fit(train["X"], train["y"])
-            acc[model_name] = float(np.mean(pipe.predict(test["X"]) == y_test))
-        results[key] = acc
-    best = "Random Subspace KNN"  # the paper's best
-    print(json.dumps({
-        "figure": "payoff", "train_rolls_per_set": 3 * per_class, "test_rolls": len(test_paths),
-        "test_per_class": {c: sum(Path(p).name.startswith(c) for p in test_paths)
-                           for c in OBJECTS},
-        "accuracy": results, "spread_k": args.spread,
-        "seconds": round(time.perf_counter() - t0, 1), "calibration_s": round(t_cal, 1),
-        "generation_s": round(t_gen, 1), "params": str(params),
-        "target_calibrated_at_least_default": best,
-        "target_met": results["calibrated"][best] >= results["default"][best]}))
-    if args.markdown:
-        print("| model | paper (3-fold CV) | " + " | ".join(f"trained on {k}" for k in sets)
-              + " |", file=sys.stderr)
-        print("|" + "---|" * (2 + len(sets)), file=sys.stderr)
-        for model_name, paper in PAPER_TABLE_III.items():
-            print(f"| {model_name} | {paper:.3f} | " + " | ".join(
-                f"{results[k][model_name]:.3f}" for k in sets) + " |", file=sys.stderr)
+    default_set = dataset("default", [])
+    lines = []
+    for plant in plants:
+        fit, check = plant_calibration(plant, args.strip_seed, args.calibration_seed)
+        params = work / f"params_{plant}.toml"
+        fit.save_params(params, source="benchmarks/calibration_payoff.py")
+        truth = plant_params("cylinder", plant, 0, args.strip_seed)
+        true_gains = np.asarray(truth.taxel_gains)
+        ident = [c for c in fit.channels if fit.gains_identified[c]]
+        sets = {"default": default_set,
+                "calibrated": dataset(f"calibrated_{plant}", ["--params", str(params)]),
+                "randomised": dataset(f"randomised_{plant}", ["--params", str(params),
+                                                              "--params-spread",
+                                                              f"{args.spread:g}"])}
+        raws, names = test_rolls(plant, test_per_class, args.strip_seed, args.test_seed)
+        calibrations = {"default": unit()[1], "calibrated": apply_params_to_unit(params)[1]}
+        acc = {name: accuracy(path, raws, names,
+                              calibrations["default" if name == "default" else "calibrated"],
+                              args.seed)
+               for name, path in sets.items()}
+        line = {
+            "figure": "calibration payoff", "plant": plant,
+            "hole_offset_mm": round(fit.hole_offset_m * 1e3, 3),
+            "plant_hole_offset_mm": truth.hole_offset_m * 1e3,
+            "gain_error_max_identified": round(float(max(
+                abs(fit.gains[c] / true_gains[c] - 1) for c in ident)), 4) if ident else None,
+            "fit_refused": not bool(check["improved"]), "identified": fit.identified(),
+            "train_rolls_per_set": 3 * per_class, "test_rolls": len(names),
+            "accuracy": acc, "spread_k": args.spread,
+            "target": f"{BEST}: calibrated >= default",
+            "target_met": bool(acc["calibrated"][BEST] >= acc["default"][BEST]),
+        }
+        lines.append(line)
+        print(json.dumps(line), flush=True)
+    summary = {"figure": "calibration payoff, all plants", "date": time.strftime("%Y-%m-%d"),
+               "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+               "plants": len(lines), "plants_met": sum(x["target_met"] for x in lines),
+               "target_met": all(x["target_met"] for x in lines),
+               "seconds": round(time.perf_counter() - t0, 1),
+               "command": "python benchmarks/calibration_payoff.py "
+               + " ".join(argv if argv is not None else sys.argv[1:])}
+    print(json.dumps(summary), flush=True)
+    if args.markdown_out:
+        Path(args.markdown_out).write_text(markdown(lines, summary))
     if tmp is not None:
         tmp.cleanup()
     return 0
 
 
+def markdown(lines: list[dict], summary: dict) -> str:
+    from learn.models import PAPER_TABLE_III
+
+    sets = ("default", "calibrated", "randomised")
+    out = ["| plant | model | paper (3-fold CV) | " + " | ".join(f"trained {s}" for s in sets)
+           + " |", "| --- | --- | --- | " + " | ".join("---" for _ in sets) + " |"]
+    for line in lines:
+        for model, paper in PAPER_TABLE_III.items():
+            out.append(f"| {line['plant']} | {model} | {paper:.3f} | " + " | ".join(
+                f"{line['accuracy'][s][model]:.3f}" for s in sets) + " |")
+    out.append("")
+    out.append(f"Test rolls per plant: {lines[0]['test_rolls']} (lockstep, placed by the "
+               f"paper's rule); training sets of {lines[0]['train_rolls_per_set']} rolls; "
+               f"{summary['plants_met']} of {summary['plants']} plants meet the target "
+               f"({summary['date']}, {summary['machine']}: `{summary['command'].strip()}`).")
+    return "\n".join(out) + "\n"
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -77,13 +77,24 @@ def load_roll_trace(path: str | os.PathLike[str], calibration=None) -> np.ndarra
         raise ValueError(f"{path}: roll file has no taxel traces")
     if calibration is None:
         cal = np.asarray(r["taxels"]["calibrated"], dtype=float)
-    else:
-        raw = np.asarray(r["taxels"]["raw"], dtype=float)
-        if raw.ndim != 2 or raw.shape[1] != np.size(calibration.slope_pa_per_n):
-            raise ValueError(f"{path}: raw traces {raw.shape} do not fit a calibration of "
-                             f"{np.size(calibration.slope_pa_per_n)} taxels")
-        cal = calibration.apply(raw)
-        cal = np.where(np.isfinite(cal), cal, 0.0)
+        return _filtered(cal, cal.shape[0])[None]
+    try:
+        return raw_trace(r["taxels"]["raw"], calibration)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+def raw_trace(raw_pa: np.ndarray, calibration) -> np.ndarray:
+    """A raw taxel stream (T, C) Pa as classifier input (1, T, C): calibrated with
+    ``calibration`` (a :class:`twin.sensor.Calibration`), samples before the first reading
+    (NaN) as zero, then the paper's moving average; what :func:`load_roll_trace` does to a roll
+    file's raw stream, for a recording in memory (e.g. :func:`real.plant.lockstep_run`'s)."""
+    raw = np.asarray(raw_pa, dtype=float)
+    if raw.ndim != 2 or raw.shape[1] != np.size(calibration.slope_pa_per_n):
+        raise ValueError(f"raw traces {raw.shape} do not fit a calibration of "
+                         f"{np.size(calibration.slope_pa_per_n)} taxels")
+    cal = calibration.apply(raw)
+    cal = np.where(np.isfinite(cal), cal, 0.0)
     return _filtered(cal, cal.shape[0])[None]
 
 
