@@ -194,12 +194,19 @@ def calibration_figures(object_name: str, plant_name: str, rows: list[dict], rec
             fl = noise_floor(load_session(paths[i]), load_session(paths[j]))
             spread.append(float(fl["median"]["nrmse"]))
     # the noise floor: two sessions of this object at the same (jig) placement
+    from twin.procedure import ProcedureError
+
     jig_paths = [work / f"jig_{i}.h5" for i in range(2)]
-    for seed, path in zip((calibration_seed, calibration_seed + 1), jig_paths, strict=True):
-        jig = lockstep_run(plant_params(object_name, plant_name, seed, strip_seed), seed=seed,
-                           x0_m=0.0, angle0_rad=0.0)
-        compared(replay(jig, observe=False, x0_m=0.0), path)
-    floor = noise_floor(load_session(jig_paths[0]), load_session(jig_paths[1]))
+    floor, floor_failed = None, None
+    try:
+        for seed, path in zip((calibration_seed, calibration_seed + 1), jig_paths,
+                              strict=True):
+            jig = lockstep_run(plant_params(object_name, plant_name, seed, strip_seed),
+                               seed=seed, x0_m=0.0, angle0_rad=0.0)
+            compared(replay(jig, observe=False, x0_m=0.0), path)
+        floor = noise_floor(load_session(jig_paths[0]), load_session(jig_paths[1]))
+    except ProcedureError as e:  # the plant itself failed the procedure from the jig's pose
+        floor_failed = f"the jig session (plant seed {seed}) failed: {e}"
     fit, check = plant_calibration(plant_name, strip_seed, calibration_seed)
     array = fit.array()
     cal = calibrate(array, np.random.default_rng([UNIT_SEED, 1]))
@@ -221,8 +228,9 @@ def calibration_figures(object_name: str, plant_name: str, rows: list[dict], rec
     out = {
         "default_r": [round(d["r"], 3) for d in default],
         "default_nrmse": [round(d["nrmse"], 4) for d in default],
-        "floor_nrmse": round(float(floor["median"]["nrmse"]), 4),
-        "floor_r": round(float(floor["median"]["r"]), 4),
+        "floor_nrmse": None if floor is None else round(float(floor["median"]["nrmse"]), 4),
+        "floor_r": None if floor is None else round(float(floor["median"]["r"]), 4),
+        **({"floor_failed": floor_failed} if floor_failed else {}),
         "placement_spread_nrmse": [round(f, 4) for f in spread],
         "fit_refused": not bool(check["improved"]),
         "fit_check_nrmse": [round(check["before"], 4), round(check["after"], 4)],
@@ -298,6 +306,16 @@ def main(argv: list[str] | None = None) -> int:
             resolve_object(o)
         except (KeyError, ValueError):
             ap.error(f"unknown object {o!r}")
+    from common.files import OutputError, check_output
+
+    for out in (args.json_out, args.markdown_out):  # before the work
+        if out:
+            try:
+                check_output(out)
+            except OutputError as e:
+                ap.error(str(e))
+    if args.json_out:
+        Path(args.json_out).write_text("")
     lines = []
     started = time.strftime("%Y-%m-%d")
     import shutil
@@ -359,6 +377,9 @@ def run_cells(args: argparse.Namespace, objects: list[str], plants: list[str], l
                                                           args.calibration_seed)
             lines.append(cell)
             print(json.dumps(cell), flush=True)
+            if args.json_out:  # as it goes: a crash keeps the cells done
+                with open(args.json_out, "a") as f:
+                    f.write(json.dumps(cell) + "\n")
 
 
 def markdown(lines: list[dict]) -> str:
@@ -406,7 +427,8 @@ def markdown_calibration(cells: list[dict], summary: dict) -> str:
         out.append(
             f"| {c['object']} | {c['plant']}{'' if k['representable'] else ' (not representable)'}"
             f" | {med(k['heldout_default_nrmse'])} | {med(k['heldout_calibrated_nrmse'])} | "
-            f"{k.get('calibrated_over_default', '-')} | {k['floor_nrmse']:.3f} | "
+            f"{k.get('calibrated_over_default', '-')} | "
+            f"{'-' if k['floor_nrmse'] is None else format(k['floor_nrmse'], '.3f')} | "
             f"{k.get('calibrated_spread_nrmse', '-')} | {k['hole_error_mm']:.2f} "
             f"(true {k['hole_true_mm']:.1f}) | {gain} | "
             f"{max(k['calibrated_observer_pos_p95_mm']):.2f} | "

@@ -28,6 +28,12 @@ from twinmode.mirror import SensorInputs
 
 #: the "real" strip, relative to the twin's unit: 10-20 % gain spread, baseline offsets, the
 #: hole 1.0 mm off the package centre
+#: What the fit recovers from synthetic sessions (the twin's own model, the chip's 5 Pa noise),
+#: as README's calibration section claims it: the hole offset within 0.005 mm, the gains within
+#: 0.5 %, the kernel's FWHM within 0.01 mm (several times the fit's sds: 0.001 mm, 0.1 %).
+HOLE_TOL_M = 0.005e-3
+GAIN_TOL = 0.005
+FWHM_TOL_M = 0.01e-3
 TRUE_GAINS = np.array([1.12, 0.85, 1.18, 0.88, 1.15, 0.83, 1.19, 0.86, 1.13, 0.84, 1.17, 0.89])
 TRUE_OFFSETS_PA = np.array([150, -220, 310, -90, 40, -260, 180, 120, -330, 270, -60, 200.0])
 TRUE_HOLE_M = 1.0e-3
@@ -75,7 +81,10 @@ def synthetic_session(obj: str, x0_m: float, seed: int, strip: BarometerArray,
             "phase_names": roll.phase_names, "real_raw": real, "predicted_raw": predicted,
             "inputs": inputs, "object_pos": roll.object_pos_m,
             "object_quat": roll.object_quat_xyzw, "x0_m": x0_m, "object": obj,
-            "calibration": cal, "used_channels": p.used_channels, "rate_hz": roll.rate_hz}
+            "calibration": cal, "used_channels": p.used_channels, "rate_hz": roll.rate_hz,
+            # the object poses are the roll's own: the track is known (what a session file
+            # must say for the hole offset to be fitted)
+            "placement_known": True}
 
 
 @pytest.fixture(scope="module")
@@ -95,9 +104,9 @@ def test_the_fit_recovers_the_strip(fitted):
     r = fitted
     loaded = np.flatnonzero(r.loaded)
     assert len(loaded) >= 5  # the cylinder rolls over at least five taxels
-    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) < 0.10)
-    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
-    assert abs(r.fwhm_along_m - unit()[0].params.fwhm_along_m) < 0.3e-3
+    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) <= GAIN_TOL)
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) <= HOLE_TOL_M
+    assert abs(r.fwhm_along_m - unit()[0].params.fwhm_along_m) <= FWHM_TOL_M
     base = unit()[0].baselines_pa
     assert np.all(np.abs(r.baselines_pa - (base + TRUE_OFFSETS_PA)) < 5.0)  # every taxel
     assert np.all(r.gains[~r.loaded] == 1.0)  # not loaded: the unit's gain, said so
@@ -120,19 +129,16 @@ def test_the_fit_at_least_halves_the_error_on_a_holdout(sessions, fitted, offset
         r = fit_sensor([synthetic_session("cylinder", 0.002, 1, strip)])
         holdout = synthetic_session("hexagon", -0.003, 2, strip)
     ev = r.evaluate(holdout)
-    # The issue asked the held-out NRMSE at least halved. The in-process emulator runs in real
-    # time, so each run's timing differs: after / before was 0.19, 0.47, 0.47 and 0.51 over four
-    # runs with the 2 mm contact-breaking threshold (halved on most runs, not all; README).
-    # The bound here is what the fit achieves every time, not the issue's target.
-    assert ev["after"]["nrmse"] <= 0.6 * ev["before"]["nrmse"], ev
+    # the issue's target: the held-out NRMSE at least halved
+    assert ev["after"]["nrmse"] <= 0.5 * ev["before"]["nrmse"], ev
     assert len(ev["after"]["nrmse_per_channel"]) == 12
 
 
 def test_a_wider_kernel_is_recovered():
     strip = true_strip(fwhm_m=7.5e-3)
     r = fit_sensor([synthetic_session("cylinder", 0.002, 3, strip)])
-    assert abs(r.fwhm_along_m - 7.5e-3) < 0.3e-3
-    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
+    assert abs(r.fwhm_along_m - 7.5e-3) <= FWHM_TOL_M
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) <= HOLE_TOL_M
 
 
 def test_nan_samples_are_skipped(sessions):
@@ -153,8 +159,8 @@ def test_nan_samples_are_skipped(sessions):
     assert 0.5 * np.isfinite(real[:, used]).sum() < r.n_samples
     assert r.n_samples == int(np.isfinite(real[agree][:, used]).sum())
     loaded = np.flatnonzero(r.loaded)
-    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) < 0.10)
-    assert abs(r.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
+    assert np.all(np.abs(r.gains[loaded] / TRUE_GAINS[loaded] - 1) <= GAIN_TOL)
+    assert abs(r.hole_offset_m - TRUE_HOLE_M) <= HOLE_TOL_M
     assert math.isfinite(r.after["combined"]["nrmse"])
 
 
@@ -360,7 +366,7 @@ def test_the_command_fits_reports_and_writes(session_files, tmp_path, capsys):
     assert "hole offset (mm)" in text and "holdout after" in text
     assert text.strip().splitlines()[-1] == f"written to {out}"
     array = load_params(out)
-    assert abs(array.params.layout.hole_offset_m - TRUE_HOLE_M) < 0.5e-3
+    assert abs(array.params.layout.hole_offset_m - TRUE_HOLE_M) <= HOLE_TOL_M
     assert main(["calibrate", session_files["fit"], "--holdout", session_files["holdout"],
                  "--out", str(out), "--json", "--force"]) == 0
     res = json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(c))
