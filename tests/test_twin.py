@@ -146,8 +146,9 @@ def test_the_mirror_keeps_the_squeeze_through_a_role_swap():
     """A recorded run with a role swap (tests/data/record_swap_run.py made it on the emulated
     plant, with the twin's friction and pose, and kept the plant's ground truth). A swap turns
     each finger's torque off for ~15 ms while its mode changes; with the run's drive log the
-    mirror holds those joints as the gearbox does and its object stays within 1.2 mm of the
-    plant's (about 1 mm is the swap's own transient, which 45 Hz states cannot resolve).
+    mirror holds those joints as the gearbox does and its object stays within 0.7 mm of the
+    plant's (README: 0.63 mm; the replay is deterministic, the margin is the physics engine's
+    floating point across machines).
     Without the log (the old mirror: the pushing finger's measured current, read just after
     the switch, applied over the whole interval) the squeeze goes and the object slides
     ~10 mm."""
@@ -161,7 +162,7 @@ def test_the_mirror_keeps_the_squeeze_through_a_role_swap():
     with_log = _worst_in_plane_mm(record, device_s, t_truth, p_truth)
     without = _worst_in_plane_mm({k: v for k, v in record.items() if k != "drive_events"},
                                  device_s, t_truth, p_truth)
-    assert with_log < 1.2, with_log
+    assert with_log < 0.7, with_log
     assert without > 5.0, without
 
 
