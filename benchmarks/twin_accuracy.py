@@ -388,21 +388,35 @@ def markdown(lines: list[dict]) -> str:
         return f"{max(c[key]):.2f}"
 
     out = ["| object | plant | sessions | position p50, mm (on / off) | p95, mm (on / off) | "
-           "angle p95, deg (on / off) | observer ms a tick | target met |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "angle p95, deg (on / off) | calibrated: p95 mm, angle p95 deg | observer ms a tick "
+           "| target met (default / calibrated) |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    cal_met = 0
     for c in lines:
         if "object" not in c:
             continue
+        k = c.get("calibration")
+        if k:
+            p95, ang = max(k["calibrated_observer_pos_p95_mm"]), \
+                max(k["calibrated_observer_angle_p95_deg"])
+            met = p95 <= TARGET_P95_MM and ang <= TARGET_ANGLE_DEG
+            cal_met += met
+            cal = f"{p95:.2f}, {ang:.2f}"
+        else:
+            cal, met = "-", None
         out.append(f"| {c['object']} | {c['plant']} | {c['sessions']} | "
                    f"{worst(c, 'observer_pos_p50_mm')} / {worst(c, 'physics_only_pos_p50_mm')} | "
                    f"{worst(c, 'observer_pos_p95_mm')} / {worst(c, 'physics_only_pos_p95_mm')} | "
                    f"{worst(c, 'observer_angle_p95_deg')} / "
-                   f"{worst(c, 'physics_only_angle_p95_deg')} | "
-                   f"{c['observer_ms_per_tick']:.1f} | {'yes' if c['target_met'] else 'no'} |")
+                   f"{worst(c, 'physics_only_angle_p95_deg')} | {cal} | "
+                   f"{c['observer_ms_per_tick']:.1f} | {'yes' if c['target_met'] else 'no'} / "
+                   f"{'-' if met is None else 'yes' if met else 'no'} |")
     s = lines[-1]
     out.append("")
     out.append(f"Worst session of each cell; {s['cells_met']} of {s['cells']} cells meet the "
-               f"target ({s['date']}, {s['machine']}: `{s['command'].strip()}`).")
+               f"target with the default twin, {cal_met} with the calibrated twin (p95 "
+               f"<= {TARGET_P95_MM:g} mm and <= {TARGET_ANGLE_DEG:g} deg; {s['date']}, "
+               f"{s['machine']}: `{s['command'].strip()}`).")
     cal = [c for c in lines if "calibration" in c]
     if cal:
         out += ["", markdown_calibration(cal, s)]
