@@ -63,20 +63,29 @@ def run_cli(argv: list[str]) -> str:
     return out.getvalue()
 
 
-def test_rolls(plant: str, per_class: int, strip_seed: int, first_seed: int) -> tuple[list, list]:
-    """(raw streams, object names) of ``per_class`` Table I rolls per object of the plant."""
+def test_rolls(plant: str, per_class: int, strip_seed: int, first_seed: int
+               ) -> tuple[list, list, list]:
+    """(raw streams, object names, failed runs) of ``per_class`` Table I rolls per object of the
+    plant. A run the plant itself cannot finish (the object jammed or lost: its phase timed
+    out) is left out and listed, as ``etroll hw run`` would have failed it."""
     from twin_accuracy import plant_params
 
     from real.plant import lockstep_run
+    from twin.procedure import ProcedureError
 
-    raws, names = [], []
+    raws, names, failed = [], [], []
     for k, obj in enumerate(OBJECTS):
         for i in range(per_class):
             seed = first_seed + 100 * k + i
-            rec = lockstep_run(plant_params(obj, plant, seed, strip_seed), seed=seed, index=i)
+            try:
+                rec = lockstep_run(plant_params(obj, plant, seed, strip_seed), seed=seed,
+                                   index=i)
+            except ProcedureError as e:
+                failed.append(f"{obj} seed {seed}: {e}")
+                continue
             raws.append(np.asarray(rec["taxels"]["raw"], dtype=float))
             names.append(obj)
-    return raws, names
+    return raws, names, failed
 
 
 def accuracy(train_path: Path, raws: list, names: list, calibration, seed: int) -> dict:
@@ -158,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                 "randomised": dataset(f"randomised_{plant}", ["--params", str(params),
                                                               "--params-spread",
                                                               f"{args.spread:g}"])}
-        raws, names = test_rolls(plant, test_per_class, args.strip_seed, args.test_seed)
+        raws, names, failed = test_rolls(plant, test_per_class, args.strip_seed, args.test_seed)
         calibrations = {"default": unit()[1], "calibrated": apply_params_to_unit(params)[1]}
         acc = {name: accuracy(path, raws, names,
                               calibrations["default" if name == "default" else "calibrated"],
@@ -172,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
                 abs(fit.gains[c] / true_gains[c] - 1) for c in ident)), 4) if ident else None,
             "fit_refused": not bool(check["improved"]), "identified": fit.identified(),
             "train_rolls_per_set": 3 * per_class, "test_rolls": len(names),
+            "test_rolls_failed": failed,
             "accuracy": acc, "spread_k": args.spread,
             "target": f"{BEST}: calibrated >= default",
             "target_met": bool(acc["calibrated"][BEST] >= acc["default"][BEST]),
@@ -204,8 +214,10 @@ def markdown(lines: list[dict], summary: dict) -> str:
             out.append(f"| {line['plant']} | {model} | {paper:.3f} | " + " | ".join(
                 f"{line['accuracy'][s][model]:.3f}" for s in sets) + " |")
     out.append("")
+    failed = sum(len(x["test_rolls_failed"]) for x in lines)
     out.append(f"Test rolls per plant: {lines[0]['test_rolls']} (lockstep, placed by the "
                f"paper's rule); training sets of {lines[0]['train_rolls_per_set']} rolls; "
+               f"{failed} test runs the plants could not finish left out; "
                f"{summary['plants_met']} of {summary['plants']} plants meet the target "
                f"({summary['date']}, {summary['machine']}: `{summary['command'].strip()}`).")
     return "\n".join(out) + "\n"
