@@ -146,11 +146,27 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    def dataset(name: str, extra: list[str]) -> Path:
+    def dataset(name: str, extra: list[str], params: Path | None = None) -> Path:
+        """A training set, reused from --work-dir only when it was made from the same
+        arguments and the same params file (its digest is kept beside it)."""
+        import hashlib
+
         out = work / f"train_{name}.h5"
-        if not out.exists():
+        key = json.dumps({"per_class": per_class, "seed": args.seed, "extra": extra,
+                          "params": params.read_text() if params else None})
+        digest = hashlib.sha256(key.encode()).hexdigest()
+        stamp = out.with_suffix(".key")
+        if not (out.exists() and stamp.exists() and stamp.read_text() == digest):
+            if out.is_file():  # made from other parameters: this benchmark's own, stale
+                import shutil
+
+                out.unlink()
+                shards = out.with_name(out.name + ".shards")
+                if shards.is_dir() and not shards.is_symlink():
+                    shutil.rmtree(shards)
             run_cli(["augment", "--per-class", str(per_class), "--seed", str(args.seed),
                      "--out", str(out), "--no-progress", "--json", *extra])
+            stamp.write_text(digest)
         return out
 
     default_set = dataset("default", [])
@@ -163,10 +179,11 @@ def main(argv: list[str] | None = None) -> int:
         true_gains = np.asarray(truth.taxel_gains)
         ident = [c for c in fit.channels if fit.gains_identified[c]]
         sets = {"default": default_set,
-                "calibrated": dataset(f"calibrated_{plant}", ["--params", str(params)]),
+                "calibrated": dataset(f"calibrated_{plant}", ["--params", str(params)],
+                                      params),
                 "randomised": dataset(f"randomised_{plant}", ["--params", str(params),
                                                               "--params-spread",
-                                                              f"{args.spread:g}"])}
+                                                              f"{args.spread:g}"], params)}
         raws, names, failed = test_rolls(plant, test_per_class, args.strip_seed, args.test_seed)
         calibrations = {"default": unit()[1], "calibrated": apply_params_to_unit(params)[1]}
         acc = {name: accuracy(path, raws, names,
