@@ -32,12 +32,17 @@ def test_classify_json_and_figures(small_dataset, tmp_path, capsys):
                  "--save-model", str(model)]) == 0
     res = json.loads(capsys.readouterr().out)
     assert set(res["models"]) == set(res["paper"]["models"])
-    assert all(0.0 <= a <= 1.0 for a in res["models"].values())
+    # cross-validated over 9 rolls: every accuracy is a count of 9 (the JSON keeps 4 digits),
+    # and the best model's is its confusion matrix's diagonal (checked below)
+    assert all(abs(a * 9 - round(a * 9)) < 0.01 for a in res["models"].values())
     assert res["n_features"] == 80 and res["pca_components"] >= 1
     assert res["paper"]["models"]["Random Subspace KNN"] == 0.956
     for name in ("confusion.png", "peaks.png", "results.json"):
         assert (out_dir / name).stat().st_size > 0
-    assert np.asarray(res["confusion_matrix"]).sum() == 9
+    cm = np.asarray(res["confusion_matrix"])
+    assert cm.sum() == 9
+    assert np.trace(cm) / 9 == pytest.approx(res["models"][res["best"]], abs=1e-3)
+    assert res["models"][res["best"]] == max(res["models"].values())
     assert json.loads((out_dir / "results.json").read_text())["models"] == res["models"]
     # existing outputs are replaced only with --force
     again = ["classify", str(small_dataset), "--out", str(out_dir), "--save-model", str(model)]
@@ -52,7 +57,11 @@ def test_classify_json_and_figures(small_dataset, tmp_path, capsys):
     # the saved model classifies the dataset's rolls
     assert main(["predict", "--model", str(model), str(small_dataset), "--json"]) == 0
     pred = json.loads(capsys.readouterr().out)
-    assert len(pred["predictions"]) == 9 and 0 <= pred["accuracy"] <= 1
+    data = load_traces(small_dataset)
+    truth = [str(data["label_names"][int(k)]) for k in data["y"]]
+    assert len(pred["predictions"]) == 9
+    hits = [p == t for p, t in zip(pred["predictions"], truth, strict=True)]
+    assert pred["accuracy"] == pytest.approx(np.mean(hits))
 
 
 def test_single_roll_window_halves_the_features(small_dataset, capsys):
