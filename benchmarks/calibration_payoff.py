@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
             "train_rolls_per_set": 3 * per_class, "test_rolls": len(names),
             "test_rolls_failed": failed,
             "accuracy": acc, "spread_k": args.spread,
-            "target": f"{BEST}: calibrated >= default",
+            "target_calibrated_at_least_default": BEST,
             "target_met": bool(acc["calibrated"][BEST] >= acc["default"][BEST]),
         }
         lines.append(line)
@@ -208,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"figure": "calibration payoff, all plants", "date": time.strftime("%Y-%m-%d"),
                "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
                "plants": len(lines), "plants_met": sum(x["target_met"] for x in lines),
+               "target_plants_met": "all",
                "target_met": all(x["target_met"] for x in lines),
                "seconds": round(time.perf_counter() - t0, 1),
                "command": "python benchmarks/calibration_payoff.py "
