@@ -1,19 +1,16 @@
-"""The project's own checks: ruff over the whole tree."""
+"""The project's own checks: ruff over the whole tree, the ruff of this interpreter's
+environment (the test extra installs it), not whichever one is first on PATH."""
 
 from __future__ import annotations
 
-import shutil
 import subprocess
+import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_ruff_clean():
-    exe = shutil.which("ruff")
-    if exe is None:
-        pytest.skip("ruff not installed (pip install -e '.[test]')")
-    res = subprocess.run([exe, "check", str(ROOT)], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-m", "ruff", "check", str(ROOT)],
+                         capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
