@@ -135,10 +135,33 @@ def test_palm_study_json(capsys):
     assert res["dynamic"]["contact_arc_mm"] > res["fixed"]["contact_arc_mm"]
 
 
-def test_help_for_every_subcommand():
-    for sub in ("roll", "palm-study"):
-        res = run_cli(sub, "--help")
-        assert res.returncode == 0 and "usage" in res.stdout
+def _subcommands(parser=None, prefix=()) -> list[tuple[str, ...]]:
+    """Every command path of the etroll parser (``hw run``, ``dataset info``, ...), from the
+    parser itself: a command added later is covered without editing this list."""
+    import argparse
+
+    from etroll.cli import build_parser
+
+    parser = parser or build_parser()
+    out = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                out.append((*prefix, name))
+                out += _subcommands(sub, (*prefix, name))
+    return out
+
+
+def test_help_for_every_subcommand(capsys):
+    """Every command and subcommand prints its usage and exits 0 (in-process: one parser)."""
+    paths = _subcommands()
+    assert {("roll",), ("hw", "run"), ("twin",), ("calibrate",), ("compare",)} <= set(paths)
+    assert len(paths) >= 15
+    for path in paths:
+        with pytest.raises(SystemExit) as done:
+            main([*path, "--help"])
+        out = capsys.readouterr().out
+        assert done.value.code == 0 and out.startswith("usage: etroll " + " ".join(path)), path
 
 
 def png_size(path) -> tuple[int, int]:
