@@ -106,6 +106,9 @@ PERIOD_WINDOW: int = 64
 MIN_STEPS_FOR_PERIOD: int = 8
 #: Samples kept for the arrival-jitter figure, count (~5.7 s at 45 Hz).
 JITTER_WINDOW: int = 256
+#: How long a stopping reader goes on reading what is already on the line, at most, s: the
+#: samples sent before stop() are received (a 45 Hz stream puts one on the line every 22 ms).
+STOP_DRAIN_S = 0.1
 #: Longest wait of the reader thread in one select call, s (it is woken at once by data or by
 #: stop(); this only bounds how long a missed wake-up could go unnoticed).
 SELECT_TIMEOUT_S: float = 0.5
@@ -373,8 +376,9 @@ class TaxelStreamReader:
         return self
 
     def stop(self) -> None:
-        """Stop the thread and close the port (idempotent). Samples already received stay
-        available to ``latest()`` and ``drain()``."""
+        """Stop the thread and close the port (idempotent). What is already on the line is
+        read first (for up to ``STOP_DRAIN_S``), so a sample sent before the call is received;
+        samples received stay available to ``latest()`` and ``drain()``."""
         self._stop.set()
         if self._wake_w is not None:
             try:
@@ -530,13 +534,22 @@ class TaxelStreamReader:
         discarding = False
         try:
             fd = ser.fileno()
-            while not self._stop.is_set():
+            drain_until = None
+            while True:
+                if drain_until is None and self._stop.is_set():
+                    # stopping: what is already on the line is read first (a sample sent
+                    # before stop() is a sample received), for at most STOP_DRAIN_S
+                    drain_until = time.monotonic() + STOP_DRAIN_S
                 try:
-                    ready, _, _ = select.select([fd, self._wake_r], [], [], SELECT_TIMEOUT_S)
-                    if self._stop.is_set():
-                        return
+                    wait = SELECT_TIMEOUT_S if drain_until is None else 0.0
+                    ready, _, _ = select.select([fd] if drain_until is not None else
+                                                [fd, self._wake_r], [], [], wait)
                     if fd not in ready:
+                        if drain_until is not None:
+                            return
                         continue
+                    if drain_until is not None and time.monotonic() > drain_until:
+                        return
                     chunk = ser.read(READ_CHUNK_BYTES)
                 except _PORT_ERRORS as exc:
                     if not self._stop.is_set():

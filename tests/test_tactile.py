@@ -157,6 +157,30 @@ def test_lines_arrive_in_order_stamped_on_arrival():
         assert reader.drain() == []
 
 
+def test_stop_reads_what_is_already_on_the_line():
+    """Samples that reach the line while the reader is stopping (its stop flag set, the port
+    still open) are received, not dropped: a stopping reader reads what the line holds before
+    it closes. (The flag is set here by hand to place the samples in that window, which a real
+    stop() passes through between setting the flag and the thread's exit.)"""
+    with EmulatedTaxelPort() as dev:
+        reader = TaxelStreamReader(dev.port).start()
+        try:
+            assert dev.write_sample(0, pressures(0))
+            reader.wait_for_first(2.0)
+            wait_for(lambda: reader._thread.is_alive(), what="the reader thread")
+            time.sleep(0.2)  # the thread is back in its select, waiting for the line
+            reader._stop.set()  # stopping: the thread waits in select, not yet woken
+            # 20 samples reach the line at once (one write), as a burst the reader had not
+            # read yet when it was told to stop
+            assert dev.write_line(b"".join(format_sample(k * PERIOD_US, pressures(k))
+                                           for k in range(1, 21)))
+            reader._thread.join(2.0)
+        finally:
+            reader.stop()
+        got = reader.drain()
+        assert [s.device_time_s for s in got] == [k * PERIOD_US / 1e6 for k in range(21)]
+
+
 def test_device_time_wrap_at_2_32_us_unwraps():
     start = DEVICE_TIME_WRAP_US - 4 * PERIOD_US
     with EmulatedTaxelPort() as dev, TaxelStreamReader(dev.port) as reader:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -25,7 +24,7 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     open flushes the input; after, nobody listens): a gate around its writes, opened once the
     port is open and closed when the reader is stopped (after letting it read what was sent).
     The gate's own record of what it let through is what the emulator sent to the twin; the
-    session must hold each of them."""
+    session must hold each of them: the reader's own stop() reads what is still on the line."""
     from twin.controllers import make_palm_controller
     from twin.procedure import PALM_STUDY
     from twinmode.live import run_twin
@@ -41,13 +40,7 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
         return ser
 
     def stopped(self):
-        if gate["open"]:
-            gate["open"] = False
-            # the reader thread takes what is already on the line (a fixed 0.2 s was not
-            # enough on a loaded 2-core machine: one sample was still on the line)
-            deadline = time.monotonic() + 10.0
-            while self.stats()["samples"] < len(sent_us) and time.monotonic() < deadline:
-                time.sleep(0.02)
+        gate["open"] = False  # nothing is sent after this; stop() must read what was
         stop(self)
 
     monkeypatch.setattr(real.tactile, "_open_serial", opened)
