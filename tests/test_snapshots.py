@@ -228,21 +228,23 @@ def test_animation_heatmap_grows_with_the_readings(framed):
     assert counts == sorted(counts) and counts[-1] > counts[0]  # more data drawn each time
 
 
-def test_mp4_when_imageio_ffmpeg_is_there(tmp_path, capsys, monkeypatch):
+def test_mp4_and_its_one_line_without_imageio_ffmpeg(tmp_path, capsys, monkeypatch):
+    """The test extra installs imageio-ffmpeg, so the MP4 is always written and read back;
+    without it (patched away) the command says so in one line and writes nothing."""
+    import imageio_ffmpeg
+
     import twin.snapshots
 
     out = tmp_path / "roll.mp4"
     args = ["snapshot", "--object", "cylinder", "--renderer", "tiny", "--gif", str(out),
             "--fps", "5", "--speed", "8", "--size", "320x160"]
-    if twin.snapshots.mp4_available():
-        import imageio_ffmpeg
-
-        assert main(args) == 0
-        reader = imageio_ffmpeg.read_frames(str(out))
-        meta = next(reader)
-        assert tuple(meta["size"]) == (320, 160)
-        assert sum(1 for _ in reader) > 10
-        out.unlink()
+    assert twin.snapshots.mp4_available()
+    assert main(args) == 0
+    reader = imageio_ffmpeg.read_frames(str(out))
+    meta = next(reader)
+    assert tuple(meta["size"]) == (320, 160)
+    assert sum(1 for _ in reader) > 10
+    out.unlink()
     monkeypatch.setattr(twin.snapshots, "mp4_available", lambda: False)
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
