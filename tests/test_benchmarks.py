@@ -110,3 +110,37 @@ def test_benchmark_runs_and_prints_its_figures_and_target(name):
         read = lines[0]["read"]
         assert {"read_us", "python_loop_us", "target_us"} <= set(read)
         assert isinstance(read["target_met"], bool)
+
+
+def test_the_twin_accuracy_tables_in_the_docs_are_their_files():
+    """docs/twin.md's tables are what benchmarks/twin_accuracy.py renders from the lines it
+    wrote (docs/twin_accuracy.jsonl): a table edited by hand, or a file rerun without the
+    table, fails here."""
+    sys.path.insert(0, str(BENCH))
+    from twin_accuracy import markdown
+
+    root = BENCH.parent
+    lines = [json.loads(x) for x in (root / "docs" / "twin_accuracy.jsonl").read_text()
+             .splitlines() if x]
+    doc = (root / "docs" / "twin.md").read_text()
+    rows = [r for r in markdown(lines).splitlines() if r.startswith("| ")]
+    assert len(rows) >= 2 * (12 + 2)  # both tables, every cell
+    missing = [r for r in rows if r not in doc]
+    assert not missing, missing[:3]
+
+
+def test_the_calibration_payoff_table_in_the_docs_is_its_file():
+    """docs/twin.md's payoff table is what benchmarks/calibration_payoff.py renders from the
+    lines it printed (docs/calibration_payoff.jsonl)."""
+    sys.path.insert(0, str(BENCH))
+    from calibration_payoff import markdown
+
+    root = BENCH.parent
+    lines = [json.loads(x) for x in (root / "docs" / "calibration_payoff.jsonl").read_text()
+             .splitlines() if x]
+    table = markdown(lines[:-1], lines[-1])
+    doc = (root / "docs" / "twin.md").read_text()
+    rows = [r for r in table.splitlines() if r.startswith("| ")]
+    assert len(rows) == 2 + 6 * (len(lines) - 1)
+    missing = [r for r in rows if r not in doc]
+    assert not missing, missing[:3]
