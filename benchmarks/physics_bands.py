@@ -155,10 +155,12 @@ def compare(base: dict, fast: dict) -> dict:
         "slip_no_larger": slip_fast <= slip_base,
         "table_iii_within_cv_noise": all(m["within"] for m in models.values()),
     }
+    cpu_ratio = round(fast["cpu_s_per_roll"] / base["cpu_s_per_roll"], 3)
+    checks["cpu_ratio_at_most_1"] = cpu_ratio <= 1.0  # the change must not cost CPU
     return {"compare": f"{FAST_M} m against {DEFAULT_M} m", **bands,
             "table_i_slip_mm": [slip_base, slip_fast], "table_iii": models,
-            "cpu_ratio": round(fast["cpu_s_per_roll"] / base["cpu_s_per_roll"], 3),
-            "checks": checks, "target_cpu_ratio": 1.0, "target_met": all(checks.values())}
+            "cpu_ratio": cpu_ratio, "checks": checks, "target_cpu_ratio": 1.0,
+            "target_met": all(checks.values())}
 
 
 def main() -> None:
