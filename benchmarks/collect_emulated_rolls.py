@@ -47,14 +47,15 @@ def main(argv: list[str] | None = None) -> int:
     tmp = tempfile.TemporaryDirectory() if args.out_dir is None else None
     out = Path(args.out_dir or tmp.name)
     out.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(args.seed)
     base = load_plant_file(args.plant)[0] if args.plant else PlantParams()
     procedure, name = (PALM_STUDY, "palm-study") if args.quick else (TABLE_I, "table1")
     n = 1 if args.quick else args.per_class
     done, failed, t0 = 0, 0, time.perf_counter()
     for i in range(args.first, args.first + n):
-        for obj in (OBJECTS[:1] if args.quick else OBJECTS):
-            x0, a0 = draw_initial_pose(ALL_OBJECTS[obj], rng)
+        for k, obj in enumerate(OBJECTS[:1] if args.quick else OBJECTS):
+            # each roll's pose from its own stream (seed, index, object): --first extends a
+            # set with new poses, and a roll's pose does not depend on which ran before it
+            x0, a0 = draw_initial_pose(ALL_OBJECTS[obj], np.random.default_rng([args.seed, i, k]))
             path = out / f"{obj}_{i:03d}.h5"
             if path.exists():
                 continue
