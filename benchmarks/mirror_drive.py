@@ -33,8 +33,7 @@ from twinmode.mirror import Mirror, replay
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--quick", action="store_true", help="(the same: one palm study)")
-    ap.parse_args(argv)
+    ap.parse_args(argv)  # no options: one palm study is the whole measurement
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "run.h5"
         with EmulatedETroll(PlantParams(), HardwareConfig()) as emu:

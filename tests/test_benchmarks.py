@@ -41,7 +41,7 @@ SMOKE = {
                     "minimal_stepping_s", "roll_stepping_s", "python_start_s",
                     "import_numpy_pybullet_s", "import_project_s",
                     "import_scipy_at_run_time_s"}),
-    "mirror_drive.py": (["--quick"], {"ticks", "current", "compliant", "chosen"}),
+    "mirror_drive.py": ([], {"ticks", "current", "compliant", "chosen"}),
     "collect_emulated_rolls.py": (["--quick"], {"recorded", "failed", "seconds"}),
     "control_tick.py": (["--quick"],
                         {"ticks", "tick_p50_ms", "tick_p99_ms", "tick_max_ms",
