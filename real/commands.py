@@ -57,13 +57,18 @@ def latency_timer_for(port: str | None, given: int | None) -> int:
 def hardware_config(args: argparse.Namespace):
     from real.hardware import HardwareConfig
 
+    taxel_baud = getattr(args, "taxel_baud", None)
+    if taxel_baud is not None and taxel_baud <= 0:
+        raise CliError(f"--taxel-baud must be a positive number of bit/s, got {taxel_baud}")
     try:
-        return HardwareConfig(port=args.port, baud=args.baud, sensing_id=args.ids[0],
-                              rubber_id=args.ids[1], palm_id=args.ids[2],
-                              latency_timer_ms=latency_timer_for(args.port,
-                                                                 args.latency_timer_ms))
+        config = HardwareConfig(port=args.port, baud=args.baud, sensing_id=args.ids[0],
+                                rubber_id=args.ids[1], palm_id=args.ids[2],
+                                latency_timer_ms=latency_timer_for(args.port,
+                                                                   args.latency_timer_ms))
+        config.bus_config()  # the bus's own checks (baud, IDs, latency timer), before any I/O
     except ValueError as e:
         raise CliError(str(e)) from None
+    return config
 
 
 def _add_hw(sub: argparse._SubParsersAction) -> None:

@@ -230,3 +230,22 @@ def test_config_that_is_a_directory_is_one_line(tmp_path):
     assert res.returncode == 2 and "directory" in res.stderr, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
     assert not (tmp_path / "d.h5").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["hw", "ping", "--port", "/dev/null", "--baud", "12345"], "baud 12345 not supported"),
+    (["hw", "ping", "--port", "/dev/null", "--baud", "-1"], "baud -1 not supported"),
+    (["hw", "ping", "--port", "/dev/null", "--ids", "300", "1", "2"], "ids must be unique"),
+    (["hw", "ping", "--port", "/dev/null", "--latency-timer-ms", "0"], "latency_timer_ms"),
+    (["hw", "run", "--port", "/dev/null", "--taxel-port", "/dev/null", "--object", "cylinder",
+      "--taxel-baud", "-5", "--out", "{tmp}/r.h5"], "--taxel-baud must be a positive"),
+    (["twin", "--port", "/dev/null", "--taxel-port", "/dev/null", "--object", "cylinder",
+      "--taxel-baud", "-5", "--out", "{tmp}/s.h5"], "--taxel-baud must be a positive"),
+])
+def test_bad_bus_settings_are_one_line_before_any_io(args, message, tmp_path, capsys):
+    """A bus setting the servos cannot take is refused in one line, exit 2, nothing written
+    (it was a ValueError traceback)."""
+    assert main([a.format(tmp=tmp_path) for a in args]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and message in err[0], err
+    assert list(tmp_path.iterdir()) == []
