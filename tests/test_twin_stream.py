@@ -119,7 +119,7 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     np.testing.assert_array_equal(again["predicted_raw"], s["predicted_raw"])
 
 
-@pytest.mark.parametrize("rate", ["0", "-45", "abc", "nan", "inf", ""])
+@pytest.mark.parametrize("rate", ["0", "-45", "abc", "nan", "inf", "", "100000"])
 def test_bad_rate_hz_is_one_line(tmp_path, rate):
     out = tmp_path / "s.h5"
     res = subprocess.run(

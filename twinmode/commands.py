@@ -25,6 +25,12 @@ from common.cli import (
 )
 from real.commands import PROCEDURES, hardware_config, on_sigterm, port_args, report_stop
 
+#: The fastest live twin loop, Hz: the twin's compute per tick is up to ~4 ms (p99,
+#: benchmarks/twin_loop.py), and a palm-study tick's bus traffic (a median 118 bytes at 10 bits
+#: a byte, and three status packets each after the XM430's default 0.5 ms return delay) takes
+#: ~2.7 ms even at 1 Mbaud, so 5 ms a tick is the floor.
+MAX_RATE_HZ = 200.0
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     import real.commands
@@ -125,6 +131,10 @@ def _twin(args: argparse.Namespace) -> int:
             args.physics = PhysicsParams(**{k: v for k, (v, _) in contact.items()})
     if args.rate_hz is not None and args.rate_hz <= 0:
         raise CliError("--rate-hz must be > 0")
+    if args.rate_hz is not None and args.rate_hz > MAX_RATE_HZ:
+        raise CliError(f"--rate-hz {args.rate_hz:g} is faster than the twin can tick: at most "
+                       f"{MAX_RATE_HZ:g} Hz (its own compute is up to ~4 ms a tick, p99, and "
+                       "a Sync Read of three servos ~2.7 ms at 1 Mbaud)")
     if args.replay:
         if args.port or args.taxel_port:
             raise CliError("--replay mirrors a recorded run: give it without --port/--taxel-port")
