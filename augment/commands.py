@@ -9,6 +9,7 @@ import sys
 from common.cli import (
     CliError,
     Parser,
+    input_file,
     nonneg_float,
     nonneg_int,
     output_dir,
@@ -163,6 +164,7 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
 def cmd_dataset_info(args: argparse.Namespace) -> int:
     from augment.dataset import DatasetError, info
 
+    input_file(args.file)
     try:
         summary = info(args.file)
     except DatasetError as e:
@@ -174,6 +176,7 @@ def cmd_dataset_info(args: argparse.Namespace) -> int:
 def cmd_dataset_check(args: argparse.Namespace) -> int:
     from augment.dataset import check
 
+    input_file(args.file)
     problems = check(args.file)
     if not problems:
         print(f"{args.file}: ok")

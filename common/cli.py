@@ -115,6 +115,22 @@ def nonneg_float(text: str) -> float:
     return v
 
 
+def input_file(path: str, what: str = "") -> str:
+    """Check an input before opening it: it must exist, be a regular file (a fifo would block
+    the reader forever, a directory or a device is not data) and be readable. Raises
+    :class:`CliError` with the reason in words; ``what`` names the input (e.g. "model")."""
+    name = f"{path}{' (' + what + ')' if what else ''}"
+    if not os.path.exists(path):
+        raise CliError(f"{name}: no such file")
+    if os.path.isdir(path):
+        raise CliError(f"{name}: a directory, not a file")
+    if not os.path.isfile(path):
+        raise CliError(f"{name}: not a regular file (a fifo, socket or device)")
+    if not os.access(path, os.R_OK):
+        raise CliError(f"{name}: permission denied")
+    return path
+
+
 def output_path(path: str | None, *, force: bool = True, suffixes: tuple[str, ...] = ()
                 ) -> str | None:
     """Check an output path before the work (see :func:`common.files.check_output`); with

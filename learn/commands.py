@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 import numpy as np
 
 from common.cli import (
     CliError,
     clean,
+    input_file,
     nonneg_int,
     output_dir,
     output_path,
@@ -142,7 +144,10 @@ def cmd_classify(args: argparse.Namespace) -> int:
     from learn.models import PAPER_PCA_COMPONENTS, PAPER_TABLE_III, check_folds, evaluate
     from learn.store import peak_features_for, stored_traces
 
-    # every output is checked before the work, and nothing is created until it is done
+    # every input and output is checked before the work, nothing is created until it is done
+    for path in args.dataset:
+        if not os.path.isdir(path):  # a directory of roll files is read by load_any
+            input_file(path)
     output_dir(args.out, CLASSIFY_OUTPUTS, force=args.force)
     output_path(args.save_model, force=args.force, suffixes=(".skops",))
     window = "single" if args.single_roll else "full"
@@ -277,6 +282,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from learn.models import ModelFileError, load_model
 
     prog = "etroll predict"
+    input_file(args.model, "model")
+    input_file(args.input)
     try:
         model, names = load_model(args.model)
         try:

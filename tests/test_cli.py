@@ -249,3 +249,18 @@ def test_bad_bus_settings_are_one_line_before_any_io(args, message, tmp_path, ca
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(err) == 1 and message in err[0], err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("args", [
+    ["dataset", "info", "{fifo}"], ["dataset", "check", "{fifo}"], ["classify", "{fifo}"],
+    ["predict", "--model", "{fifo}", "{fifo}"], ["predict", "--model", "{dir}", "{fifo}"],
+])
+def test_an_input_that_is_a_fifo_or_a_directory_is_one_line_not_a_hang(args, tmp_path):
+    """A fifo would block its reader forever (dataset info and classify did); a directory is
+    not a model file that is missing."""
+    fifo = tmp_path / "in.h5"
+    os.mkfifo(fifo)
+    res = run_cli(*[a.format(fifo=fifo, dir=tmp_path) for a in args])
+    err = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(err) == 1, res.stderr
+    assert "not a regular file" in err[0] or "a directory, not a file" in err[0]
