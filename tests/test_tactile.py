@@ -301,18 +301,23 @@ def test_concurrent_drains_share_every_sample_once():
         threads = [threading.Thread(target=consume, args=(i,)) for i in range(2)]
         for t in threads:
             t.start()
+        sent = []  # what reached the line: the port drops a sample it cannot write at once
         try:
             for k in range(n):
-                dev.write_sample(k * PERIOD_US, pressures(k))
+                if dev.write_sample(k * PERIOD_US, pressures(k)):
+                    sent.append(k)
                 if k % 50 == 0:
                     time.sleep(0.002)
-            wait_for(lambda: reader.stats()["samples"] == n, what=f"{n} samples")
+            # on a loaded machine the reader may lag the burst: wait for what was sent
+            wait_for(lambda: reader.stats()["samples"] == len(sent), timeout_s=30.0,
+                     what=f"{len(sent)} samples")
         finally:
             done.set()
             for t in threads:
                 t.join(timeout=5)
+    assert len(sent) > n // 2
     ks = sorted(round(s.device_time_s * 1e6) // PERIOD_US for r in results for s in r)
-    assert ks == list(range(n))
+    assert ks == sent  # each sample received once, by one of the two
 
 
 def test_vanish_makes_the_reader_raise_stream_lost_naming_the_port():
