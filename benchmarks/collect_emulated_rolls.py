@@ -1,5 +1,5 @@
 """Record Table I rolls on the emulated E-TRoll through the hardware path (what `etroll emulate`
-plus `etroll hw run` do), for the calibration payoff (README, twin mode): N rolls per class,
+plus `etroll hw run` do), for twin mode's figures (docs/twin_mode.md): N rolls per class,
 the object placed as the paper did (within 10 mm of the array midpoint, a random angle), the
 same emulated robot (plant seed) throughout.
 

@@ -1,6 +1,6 @@
 """Every benchmark script runs (a tiny smoke run), so none of them rots, and prints the fields
-its README figures come from, its target and whether the target was met. The figures belong in
-the README, not in assertions."""
+its docs figures come from, its target and whether the target was met. The figures belong in
+docs/performance.md, not in assertions."""
 
 from __future__ import annotations
 

@@ -29,8 +29,9 @@ from twinmode.mirror import SensorInputs
 #: the "real" strip, relative to the twin's unit: 10-20 % gain spread, baseline offsets, the
 #: hole 1.0 mm off the package centre
 #: What the fit recovers from synthetic sessions (the twin's own model, the chip's 5 Pa noise),
-#: as README's calibration section claims it: the hole offset within 0.005 mm, the gains within
-#: 0.5 %, the kernel's FWHM within 0.01 mm (several times the fit's sds: 0.001 mm, 0.1 %).
+#: as docs/twin_mode.md's calibration section claims it: the hole offset within 0.005 mm, the
+#: gains within 0.5 %, the kernel's FWHM within 0.01 mm (several times the fit's sds: 0.001 mm,
+#: 0.1 %).
 HOLE_TOL_M = 0.005e-3
 GAIN_TOL = 0.005
 FWHM_TOL_M = 0.01e-3

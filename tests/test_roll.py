@@ -153,7 +153,7 @@ def test_palm_study_explanation_is_computed_from_the_run():
     # the no-slip figure quoted for the paper's set-up: W0 = 68.5 mm, R = 15 mm, 44 deg
     assert no_slip_rotation_deg(0.0685, 0.015, 44.0) == pytest.approx(82.3, abs=0.05)
     res = palm_study()
-    # README: the dynamic palm's rotation within 0.4 deg of the no-slip prediction
+    # docs/physics.md: the dynamic palm's rotation within 0.4 deg of the no-slip prediction
     assert res["dynamic"]["rotation_deg"] == pytest.approx(res["no_slip_rotation_deg"], abs=0.4)
     text = res["explanation"]
     assert f"{res['no_slip_rotation_deg']:.1f} deg" in text

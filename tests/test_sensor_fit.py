@@ -28,7 +28,7 @@ from twin.sensorfit import Recording, fit_recording, read_recording, write_recor
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "probe_recording.csv"
 
-# What the README and docs/sensor_fit.md claim the fit recovers from these strips (centres
+# What docs/strip.md and docs/sensor_fit.md claim the fit recovers from these strips (centres
 # within 0.001 mm, widths within 0.2 %, gains within 0.08 %), with the margin their noise
 # needs (several sds of the fit); the issue (#13) asked only 0.2 mm, 0.3 mm, 5 % and 5 %.
 CENTRE_TOL_MM = 0.005

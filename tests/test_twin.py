@@ -147,8 +147,8 @@ def test_the_mirror_keeps_the_squeeze_through_a_role_swap():
     plant, with the twin's friction and pose, and kept the plant's ground truth). A swap turns
     each finger's torque off for ~15 ms while its mode changes; with the run's drive log the
     mirror holds those joints as the gearbox does and its object stays within 0.7 mm of the
-    plant's (README: 0.63 mm; the replay is deterministic, the margin is the physics engine's
-    floating point across machines).
+    plant's (docs/twin_mode.md: 0.63 mm; the replay is deterministic, the margin is the physics
+    engine's floating point across machines).
     Without the log (the old mirror: the pushing finger's measured current, read just after
     the switch, applied over the whole interval) the squeeze goes and the object slides
     ~10 mm."""

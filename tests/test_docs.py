@@ -1,0 +1,35 @@
+"""The front door and the docs hold together: every relative link resolves, the README stays a
+front door (at most 15 KB: what it is, the two commands, a tour, the headlines), and nothing
+points at the team's notes outside the project."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def test_every_relative_link_resolves():
+    bad = []
+    for page in PAGES:
+        for m in re.finditer(r"\]\(([^)#\s]+)", page.read_text()):
+            target = m.group(1)
+            if not re.match(r"[a-z]+://", target) and not (page.parent / target).exists():
+                bad.append(f"{page.relative_to(ROOT)}: {target}")
+    assert not bad, bad
+
+
+def test_the_readme_is_a_front_door():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.encode()) <= 15_000
+    for command in ("pip install -e . && etroll reproduce --out report",
+                    "pip install -e '.[test]' && python -m pytest"):
+        assert command in text
+    assert (ROOT / ".ci" / "run").read_text().count("pip install -e '.[test]' && python -m pytest")
+
+
+def test_nothing_points_outside_the_project():
+    for page in PAGES:
+        assert "../shared" not in page.read_text(), page
