@@ -35,7 +35,7 @@ class PhysicsParams:
     physics_hz: float = 240.0  # PyBullet's default; docs/sources.md: 1 kHz slips less, costs 4x
     # along -z: fingers point up, the most stable orientation (docs/sources.md)
     gravity_m_s2: float = 9.81
-    # Measured here (benchmarks/solver_iterations.py, README): at PyBullet's default of 50 the
+    # Measured here (benchmarks/solver_iterations.py, docs/physics.md): at PyBullet's default of 50 the
     # pulling finger overran its 5.65 deg/s profile on the square (p99 8.9, max 16 deg/s) and
     # the square slipped 4 mm; at 150 the profile holds (p99 5.7 deg/s cylinder and hexagon,
     # 6.7 square) and slip stays <= 0.5 mm, for about the same cost per roll.
