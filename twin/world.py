@@ -35,10 +35,11 @@ class PhysicsParams:
     physics_hz: float = 240.0  # PyBullet's default; docs/sources.md: 1 kHz slips less, costs 4x
     # along -z: fingers point up, the most stable orientation (docs/sources.md)
     gravity_m_s2: float = 9.81
-    # Measured here (benchmarks/solver_iterations.py, docs/physics.md): at PyBullet's default of 50 the
-    # pulling finger overran its 5.65 deg/s profile on the square (p99 8.9, max 16 deg/s) and
-    # the square slipped 4 mm; at 150 the profile holds (p99 5.7 deg/s cylinder and hexagon,
-    # 6.7 square) and slip stays <= 0.5 mm, for about the same cost per roll.
+    # Measured here (benchmarks/solver_iterations.py, docs/physics.md): at PyBullet's default of
+    # 50 the pulling finger overran its 5.65 deg/s profile on the square (p99 8.9, max 16 deg/s)
+    # and the square slipped 4 mm; at 150 the profile holds (p99 5.7 deg/s cylinder and hexagon,
+    # 6.7 square) and slip stays under 0.6 mm (0.58 mm at most, the square 6 mm below the array
+    # midpoint), for about the same cost per roll.
     solver_iterations: int = 150
     # How far apart a contact point's two surfaces may move before PyBullet drops it from the
     # contact manifold. PyBullet's default, 0.02 m, keeps a rolled prism's lifted-off corners in
