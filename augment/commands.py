@@ -76,6 +76,11 @@ def cmd_augment(args: argparse.Namespace) -> int:
 
     if args.ray_address and args.backend != "ray":
         raise CliError("--ray-address needs --backend ray")
+    from pathlib import Path
+
+    if Path(args.out).suffix.lower() not in (".h5", ".hdf5"):  # resumable: no force check here
+        raise CliError(f"{args.out}: unsupported format {Path(args.out).suffix or '(none)'}; "
+                       "a dataset is HDF5: use .h5 or .hdf5")
     try:
         cfg = build_config(args.config, per_class=args.per_class, seed=args.seed,
                            objects=tuple(args.objects) if args.objects else None,

@@ -52,6 +52,7 @@ def test_bad_input_one_line_exit_2(args, tmp_path):
     (["roll", "--out", "{tmp}/old.h5"], "old.h5 exists; pass --force to replace it"),
     (["snapshot", "--out", "{tmp}/old.png"], "old.png exists; pass --force to replace it"),
     (["snapshot", "--out", "/dev/null"], "/dev/null is not a regular file"),
+    (["augment", "--per-class", "1", "--out", "{tmp}/a.txt"], "unsupported format .txt"),
 ])
 def test_outputs_are_checked_before_the_roll(args, message, tmp_path, monkeypatch, capsys):
     import twin.roll
