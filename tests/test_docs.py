@@ -33,3 +33,22 @@ def test_the_readme_is_a_front_door():
 def test_nothing_points_outside_the_project():
     for page in PAGES:
         assert "../shared" not in page.read_text(), page
+
+
+def test_the_figures_script_redraws_into_the_directory_given(tmp_path):
+    """docs/make_figures.py, on two of its figures (all of them take minutes): each written as
+    a PNG where asked, nothing else."""
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, str(ROOT / "docs" / "make_figures.py"), "--quick",
+                          "--out-dir", str(tmp_path), "--only", "fig10_cylinder.png",
+                          "compare_example.png"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["compare_example.png",
+                                                          "fig10_cylinder.png"]
+    for p in tmp_path.iterdir():
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = subprocess.run([sys.executable, str(ROOT / "docs" / "make_figures.py"), "--out-dir",
+                          str(tmp_path / "nowhere")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "not a directory" in bad.stderr
