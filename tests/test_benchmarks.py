@@ -89,11 +89,24 @@ def test_every_benchmark_has_a_smoke_run():
     assert sorted(p.name for p in BENCH.glob("*.py")) == sorted(SMOKE)
 
 
+@pytest.fixture(scope="module")
+def smoke_runs() -> dict[str, subprocess.CompletedProcess]:
+    """Every smoke run, two at a time (they are separate processes, most of them on one core:
+    the pair takes the machine's two), so the module costs about half their sum."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def run(name: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(BENCH / name), *SMOKE[name][0]],
+                              capture_output=True, text=True, timeout=900)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return dict(zip(sorted(SMOKE), pool.map(run, sorted(SMOKE)), strict=True))
+
+
 @pytest.mark.parametrize("name", sorted(SMOKE))
-def test_benchmark_runs_and_prints_its_figures_and_target(name):
-    args, fields = SMOKE[name]
-    res = subprocess.run([sys.executable, str(BENCH / name), *args], capture_output=True,
-                         text=True, timeout=600)
+def test_benchmark_runs_and_prints_its_figures_and_target(name, smoke_runs):
+    fields = SMOKE[name][1]
+    res = smoke_runs[name]
     assert res.returncode == 0, res.stderr
     lines = [json.loads(ln) for ln in res.stdout.splitlines() if ln.strip()]
     assert lines and all(isinstance(d, dict) for d in lines)
