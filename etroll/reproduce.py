@@ -968,6 +968,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     t_start = time.perf_counter()
     out = Path(args.out)
+    if not out.parent.is_dir():  # as every other command: the report's folder, not its parents
+        raise CliError(f"{out.parent}: no such directory (create it first, or give --out in an "
+                       "existing one)")
     per_class = 3 if args.quick else 30
     try:  # the folds must train every model on the rolls this run will make
         check_folds(np.repeat(np.arange(len(OBJECTS)), per_class), args.cv, args.seed)

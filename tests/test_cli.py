@@ -265,3 +265,21 @@ def test_an_input_that_is_a_fifo_or_a_directory_is_one_line_not_a_hang(args, tmp
     err = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert res.returncode == 2 and len(err) == 1, res.stderr
     assert "not a regular file" in err[0] or "a directory, not a file" in err[0]
+
+
+def test_a_frame_larger_than_the_renderer_takes_is_one_line(tmp_path, capsys):
+    """--width/--height beyond 4096 pixels: refused before the roll (100000 x 100000 aborted
+    with a C++ bad_alloc after 53 s)."""
+    assert main(["snapshot", "--width", "100000", "--height", "100000", "--out",
+                 str(tmp_path / "s.png")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "at most 4096 pixels a side" in err[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_reproduce_does_not_create_missing_parents(tmp_path, capsys):
+    """As every other command: the report's folder may be new, its parents must exist."""
+    assert main(["reproduce", "--out", str(tmp_path / "no" / "such" / "rep"), "--quick"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such directory" in err[0]
+    assert list(tmp_path.iterdir()) == []

@@ -20,6 +20,9 @@ from common.cli import (
     wrote,
 )
 
+#: The largest frame side, pixels, of a strip or an animation: TinyRenderer allocates its
+#: buffers per frame, and 100000 x 100000 aborted with std::bad_alloc after 53 s.
+MAX_FRAME_PX = 4096
 
 def register(sub: argparse._SubParsersAction) -> None:
     _add_roll(sub)
@@ -224,6 +227,9 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
                                "animation's size is --size)")
     width = 480 if args.width is None else args.width
     height = 360 if args.height is None else args.height
+    if width > MAX_FRAME_PX or height > MAX_FRAME_PX:  # TinyRenderer's buffers: bad_alloc
+        raise CliError(f"--width {width} --height {height}: at most {MAX_FRAME_PX} pixels a "
+                       "side")
     fps = 10.0 if args.fps is None else args.fps
     speed = 1.0 if args.speed is None else args.speed
     size = args.size or (720, 300)
@@ -243,8 +249,8 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
             layout = AnimationLayout.of(*size)
         except ValueError as e:
             raise CliError(f"--size {size[0]}x{size[1]}: {e}") from None
-        if size[0] > 4096 or size[1] > 4096:
-            raise CliError(f"--size {size[0]}x{size[1]}: at most 4096 pixels a side")
+        if size[0] > MAX_FRAME_PX or size[1] > MAX_FRAME_PX:
+            raise CliError(f"--size {size[0]}x{size[1]}: at most {MAX_FRAME_PX} pixels a side")
         fmt = Path(args.gif).suffix.lower()
         if fmt == ".mp4":
             if not mp4_available():
