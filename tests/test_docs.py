@@ -1,6 +1,6 @@
 """The front door and the docs hold together: every relative link resolves, the README stays a
-front door (at most 15 KB: what it is, the two commands, a tour, the headlines), and nothing
-points at the team's notes outside the project."""
+front door (at most 15 KB: what it is, the two commands, a tour, the headlines), and no link
+leaves the project."""
 
 from __future__ import annotations
 
@@ -30,9 +30,16 @@ def test_the_readme_is_a_front_door():
     assert (ROOT / ".ci" / "run").read_text().count("pip install -e '.[test]' && python -m pytest")
 
 
-def test_nothing_points_outside_the_project():
+def test_every_relative_link_stays_inside_the_project():
+    outside = []
     for page in PAGES:
-        assert "../shared" not in page.read_text(), page
+        for m in re.finditer(r"\]\(([^)#\s]+)", page.read_text()):
+            target = m.group(1)
+            if re.match(r"[a-z]+://", target):
+                continue
+            if not (page.parent / target).resolve().is_relative_to(ROOT):
+                outside.append(f"{page.relative_to(ROOT)}: {target}")
+    assert not outside, outside
 
 
 def test_the_figures_script_redraws_into_the_directory_given(tmp_path):

@@ -362,11 +362,6 @@ def _add_compare(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_compare)
 
 
-def _median(values: list[float]) -> float:
-    finite = [v for v in values if v is not None and math.isfinite(v)]
-    return float(np.median(finite)) if finite else math.nan
-
-
 def _json_ready(value: object) -> object:
     """NaN and inf (a metric without a value) as null: JSON has no NaN."""
     if isinstance(value, dict):
@@ -388,6 +383,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         compare_traces,
         load_session,
         noise_floor,
+        with_floor,
     )
 
     output_path(args.plot, force=args.force, suffixes=(".png",))
@@ -405,15 +401,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                          max_lag_s=args.max_lag_s)
     res["session"] = session.info()
     if floor is not None:
-        by_channel = {row["channel"]: row for row in floor["per_channel"]}
-        for row in res["per_channel"]:
-            row["floor_r"] = by_channel[row["channel"]]["r"]
-            row["floor_nrmse"] = by_channel[row["channel"]]["nrmse"]
-        # the floor's medians over the taxels this session's figures count
-        counted = [by_channel[c] for c in res["loaded_channels"]]
-        res["floor"] = {"session": floor["session"], "offset_s": floor["offset"]["s"],
-                        "median": {m: _median([row[m] for row in counted])
-                                   for m in ("r", "nrmse")}}
+        with_floor(res, floor)
     if res["offset"]["ambiguous"]:
         warn("etroll compare", f"the alignment of the two streams is ambiguous: "
              f"{res['offset']['ambiguous']}; the figures use {res['offset']['s']:+.3f} s")

@@ -493,6 +493,21 @@ def noise_floor(session: Session, other: Session, max_lag_s: float | None = None
     return out
 
 
+def with_floor(result: dict[str, Any], floor: dict[str, Any]) -> dict[str, Any]:
+    """A :func:`compare_traces` result with its :func:`noise_floor` beside it: each channel's
+    ``floor_r`` and ``floor_nrmse``, and ``floor`` (the other session, its offset, and the
+    floor's medians over the channels the result's own medians count). Returns ``result``."""
+    by_channel = {row["channel"]: row for row in floor["per_channel"]}
+    for row in result["per_channel"]:
+        row["floor_r"] = by_channel[row["channel"]]["r"]
+        row["floor_nrmse"] = by_channel[row["channel"]]["nrmse"]
+    counted = [by_channel[c] for c in result["loaded_channels"]]
+    result["floor"] = {"session": floor["session"], "offset_s": floor["offset"]["s"],
+                       "median": {m: _nanmedian([row[m] for row in counted])
+                                  for m in ("r", "nrmse")}}
+    return result
+
+
 def write_session(path: str | os.PathLike[str], t_s: ArrayLike, real_raw_pa: ArrayLike,
                   predicted_raw_pa: ArrayLike, calibration_slope: ArrayLike,
                   calibration_intercept: ArrayLike, used_channels: Sequence[int] = PAPER_CHANNELS,
