@@ -202,9 +202,7 @@ def cmd_dataset_show(args: argparse.Namespace) -> int:
     output_path(args.frames, force=args.force, suffixes=(".png",))
     if args.frames and os.path.realpath(args.frames) == os.path.realpath(args.out):
         raise CliError("--out and --frames name the same file")
-    if not os.path.isfile(args.file):
-        raise CliError(f"{args.file}: no such file" if not os.path.exists(args.file) else
-                       f"{args.file}: not a regular file")
+    input_file(args.file)
     try:
         row = stored_roll(args.file, args.index)
     except DatasetError as e:

@@ -16,6 +16,7 @@ from common.cli import (
     CliError,
     clean,
     finite_float,
+    input_file,
     nonneg_int,
     output_path,
     plural,
@@ -529,9 +530,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise CliError(f"--holdout {args.holdout} is also a fitting session; hold out another")
     loaded = {}
     for path in paths:  # every input read and checked before the fit
-        if not os.path.isfile(path):
-            raise CliError(f"{path}: no such file" if not os.path.exists(path) else
-                           f"{path}: not a regular file")
+        input_file(path)
         try:
             loaded[path] = load_session(path)
         except ValueError as e:
