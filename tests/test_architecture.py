@@ -25,7 +25,8 @@ ENGINE = {"twin/world.py", "twin/render.py"}
 ENGINE_FREE = {"twin/controllers.py", "twin/procedure.py", "twin/sensor.py", "twin/taxels.py",
                "twin/gripper.py", "twin/geometry.py", "twin/seeds.py", "twin/params.py",
                "twinmode/observer.py",
-               "twinmode/trace_metrics.py"}
+               "twinmode/trace_metrics.py",
+               *(f"twin/sensorfit/{p.name}" for p in (ROOT / "twin" / "sensorfit").glob("*.py"))}
 #: package -> project packages it must never import
 FORBIDDEN = {
     "common": set(PACKAGES) - {"common"},

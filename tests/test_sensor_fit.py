@@ -537,7 +537,7 @@ def test_outputs_are_checked_before_the_fit(tmp_path, capsys, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("the fit ran before the outputs were checked")
 
-    monkeypatch.setattr(sensorfit, "fit_recording", boom)
+    monkeypatch.setattr(sensorfit.commands, "fit_recording", boom)  # where the command looks
     old = tmp_path / "old.toml"
     old.write_text("x")
     for argv, message in [

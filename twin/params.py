@@ -1,7 +1,8 @@
 """The params file: the strip's (and the contact's) parameters as a TOML that every command
 takes with ``--params`` (``etroll roll``, ``augment``, ``twin``), whoever wrote it (``etroll
 calibrate`` from twin sessions, twinmode.calibrate; ``etroll sensor fit`` from a probe
-recording, twin.sensorfit): read and validated here, one way.
+recording, twin.sensorfit): written (:func:`write_params`, tomli_w) and read and validated
+here, one way.
 
 Layout::
 
@@ -27,25 +28,11 @@ from twin.sensor import BarometerArray, BarometerParams, Calibration, calibrate
 GAIN_RANGE = (0.05, 20.0)
 
 
-def toml_str(s: str) -> str:
-    return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def toml_float(v: float) -> str:
-    v = float(v)
-    if math.isnan(v):
-        return "nan"
-    if math.isinf(v):
-        return "inf" if v > 0 else "-inf"
-    return repr(float(f"{v:.8g}"))
-
-
 def params_with(base: BarometerParams, x: np.ndarray) -> BarometerParams:
     """``base`` with the nonlinear parameters ``x`` (hole mm, fwhm mm, r, tau s)."""
     layout = replace(base.layout, hole_offset_m=float(x[0]) * 1e-3)
     return replace(base, layout=layout, fwhm_along_m=float(x[1]) * 1e-3,
                    relaxation_fraction=float(x[2]), relaxation_tau_s=float(x[3]))
-
 
 
 # ------------------------------------------------------------------------------ params file
@@ -147,6 +134,31 @@ def load_params(path: str | os.PathLike[str], base_array: BarometerArray | None 
     params = params_with(bp, np.array([hole, fwhm, frac, tau]))
     return BarometerArray(params, base_array.gains * gains, bases,
                           params.layout.holes_along_strip())
+
+
+def write_params(path: str | os.PathLike[str], document: dict, *, force: bool = True) -> Path:
+    """Write a params file, atomically: ``document``'s tables (``sensor``, optionally
+    ``contact`` and an informative ``fit``; a nested dict is a sub-table) as TOML by tomli_w,
+    the one TOML writer. numpy arrays and scalars are written as TOML arrays and numbers;
+    floats exactly (repr), nan and inf as TOML's ``nan`` and ``inf``."""
+    import tomli_w
+
+    from common.files import write_text_atomically
+
+    return write_text_atomically(path, tomli_w.dumps(_plain(document)), force=force)
+
+
+def _plain(v: object) -> object:
+    """``v`` with numpy arrays as lists and numpy scalars as Python numbers and bools."""
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
 
 
 #: Friction coefficient of a finger surface against the objects' PLA, 1 (PyBullet multiplies the

@@ -71,7 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.params import params_with, toml_float, toml_str
+from twin.params import params_with, write_params
 from twin.sensor import BarometerArray, BarometerParams, relax
 
 #: A taxel counts as loaded when the twin's unit pressure on it reaches this, Pa (forty times
@@ -540,43 +540,27 @@ class CalibrationResult:
         """Write the params TOML (module docstring), atomically; with ``contact`` (a
         :func:`fit_contact` result) its [contact] table too."""
         from common import __version__
-        from common.files import write_text_atomically
         from twin.taxels import UNIT_SEED
 
         d = self.to_dict()
         src = source or f"etroll calibrate (twinmode.calibrate.fit_sensor), etroll {__version__}"
-        out = ["# E-TRoll Twin sensor parameters fitted to a real strip (twinmode.calibrate).",
-               "# Units in the key names; <key>_sd: one standard deviation from the Jacobian at",
-               "# the optimum (sqrt(diag((J^T J)^-1)) * residual sd; nan: not identified).",
-               "# gains are relative to the twin's unit (twin.taxels.unit(seed=unit_seed)).",
-               "[sensor]",
-               f"source = {toml_str(src)}",
-               "fitted_on = [" + ", ".join(toml_str(n) for n in self.fitted_on) + "]",
-               f"unit_seed = {UNIT_SEED}"]
+        sensor = {"source": src, "fitted_on": self.fitted_on, "unit_seed": UNIT_SEED}
         for key in ("hole_offset_mm", "fwhm_along_mm", "relaxation_fraction",
-                    "relaxation_tau_s"):
-            out += [f"{key} = {toml_float(d[key])}", f"{key}_sd = {toml_float(d[key + '_sd'])}"]
-        for key in ("gains", "gains_sd", "baselines_pa", "baselines_pa_sd"):
-            out.append(f"{key} = [" + ", ".join(toml_float(v) for v in d[key]) + "]")
-        out.append("loaded = [" + ", ".join("true" if v else "false" for v in d["loaded"]) + "]")
+                    "relaxation_tau_s", "gains", "baselines_pa"):
+            sensor |= {key: d[key], key + "_sd": d[key + "_sd"]}
+        sensor["loaded"] = d["loaded"]
         comb_b, comb_a = self.before["combined"], self.after["combined"]
-        out += ["", "[fit]  # informative: not read back",
-                f"tau_identified = {'true' if self.tau_identified else 'false'}",
-                "identified = [" + ", ".join(toml_str(n) for n in self.identified()) + "]",
-                "lags_s = [" + ", ".join(toml_float(v) for v in self.lags_s) + "]",
-                f"residual_sd_pa = {toml_float(self.residual_sd_pa)}",
-                f"n_samples = {self.n_samples}",
-                f"n_rejected = {self.n_rejected}",
-                "channels = [" + ", ".join(str(c) for c in self.channels) + "]",
-                f"nrmse_before = {toml_float(comb_b['nrmse'])}",
-                f"nrmse_after = {toml_float(comb_a['nrmse'])}", ""]
-        if contact is not None:
-            out += ["[contact]  # friction coefficients, 1 (twinmode.calibrate.fit_contact)",
-                    f"identified = {'true' if contact.identified else 'false'}"]
+        doc = {"sensor": sensor, "fit": {  # informative, not read back
+            "tau_identified": self.tau_identified, "identified": self.identified(),
+            "lags_s": d["lags_s"], "residual_sd_pa": self.residual_sd_pa,
+            "n_samples": self.n_samples, "n_rejected": self.n_rejected,
+            "channels": self.channels, "nrmse_before": comb_b["nrmse"],
+            "nrmse_after": comb_a["nrmse"]}}
+        if contact is not None:  # friction coefficients, 1 (fit_contact)
+            doc["contact"] = {"identified": contact.identified}
             for key, (v, sd) in contact.values().items():
-                out += [f"{key} = {toml_float(v)}", f"{key}_sd = {toml_float(sd)}"]
-            out.append("")
-        return write_text_atomically(path, "\n".join(out), force=force)
+                doc["contact"] |= {key: v, key + "_sd": sd}
+        return write_params(path, doc, force=force)
 
 
 # ------------------------------------------------------------------------------ metrics
