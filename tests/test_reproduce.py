@@ -207,7 +207,7 @@ def test_a_missing_output_redoes_only_its_part(report, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("case", ["file", "under_a_file", "foreign_report", "report_is_a_dir",
-                                  "bad_cv", "unwritable"])
+                                  "bad_cv", "unwritable", "missing_parents"])
 def test_bad_out_is_one_line_exit_2(case, tmp_path, capsys):
     target = tmp_path / "rep"
     argv_extra: list[str] = []
@@ -226,6 +226,8 @@ def test_bad_out_is_one_line_exit_2(case, tmp_path, capsys):
         argv_extra = ["--cv", "4"]  # 3 rolls per class with --quick
     elif case == "unwritable":
         target = Path("/proc/etroll_reproduce_test")
+    elif case == "missing_parents":  # as every other command: DIR may be new, not its parents
+        target = tmp_path / "no" / "such" / "rep"
     listing = sorted(p.name for p in tmp_path.rglob("*"))
     code, err = run(["reproduce", "--out", str(target), "--quick", *argv_extra], capsys)
     assert code == 2
@@ -234,6 +236,67 @@ def test_bad_out_is_one_line_exit_2(case, tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.rglob("*")) == listing  # nothing written
     if case == "foreign_report":
         assert "--force" in err and (target / "report.html").read_text() == "mine"
+    if case == "missing_parents":
+        assert f"{target.parent}: no such directory" in err and not (tmp_path / "no").exists()
+
+
+def test_an_interrupted_run_names_the_command_that_resumes(report, tmp_path, capsys,
+                                                           monkeypatch):
+    """Ctrl-C in a part: one line saying the command to rerun and how many parts it keeps;
+    rerunning that command redoes the interrupted part and reuses the rest."""
+    import shlex
+
+    import twin.snapshots
+
+    out = copy_of(report, tmp_path)
+    (out / "snapshot.png").unlink()  # the snapshot part (2 of 6) runs again
+
+    def ctrl_c(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(twin.snapshots, "snapshot_roll", ctrl_c)
+    code, err = run(["reproduce", "--out", str(out), "--quick", "--no-progress"], capsys)
+    assert code == 130
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("etroll reproduce: interrupted; rerun `etroll reproduce --out "), err
+    assert lines[0].endswith(" to resume from 5 finished parts of 6"), err
+    command = shlex.split(lines[0].split("`")[1])
+    assert command == ["etroll", "reproduce", "--out", str(out), "--quick", "--no-progress"]
+    assert manifest(out)["parts"]["snapshot"]["status"] == "running"
+    monkeypatch.undo()
+    code, err = run(command[1:], capsys)
+    assert code == 0, err
+    status = {k: p["status"] for k, p in manifest(out)["parts"].items()}
+    assert status == {**dict.fromkeys(PARTS, "reused"), "snapshot": "done"}
+
+
+def test_the_snapshot_strip_reads_at_page_width(report):
+    """Fig. 5's frames at most three a row: five in one row were 2400 px wide, their text a
+    third of its size in the page (max-width 1180 px)."""
+    import matplotlib.image as mpimg
+
+    h, w = mpimg.imread(report["out"] / "snapshot.png").shape[:2]
+    assert w <= 3 * 480 and h > 2 * 360, (w, h)
+
+
+def test_the_twin_section_scores_only_loaded_taxels(report):
+    """The medians are over the loaded taxels (twinmode.trace_metrics.loaded, as etroll
+    compare); the taxels the object never pressed are listed apart, with their r."""
+    o = manifest(report["out"])["parts"]["overlay"]["result"]
+    loaded = [row for row in o["per_channel"] if row["loaded"]]
+    silent = [row for row in o["per_channel"] if not row["loaded"]]
+    assert loaded and [row["channel"] for row in loaded] == o["loaded_channels"]
+    page = parse(report["out"] / "report.html")
+    table = [t for t in page.tables if t and t[0][0].startswith("metric (median over")]
+    assert len(table) == 1
+    assert table[0][0][0] == f"metric (median over the {len(loaded)} loaded taxels)"
+    r = {row[0]: row[1] for row in table[0][1:]}["Pearson r"]
+    assert r == f"{np.median([row['r'] for row in loaded]):.3f}"
+    md = (report["out"] / "report.md").read_text()
+    section = md.split("## 6. ")[1].split("## Redo it")[0]
+    for row in silent:
+        assert re.search(rf"taxel {row['taxel']} \(r {row['r']:.3f}", section), section
 
 
 def _chromium() -> str | None:
