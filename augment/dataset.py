@@ -22,7 +22,8 @@ shards in ``FILE.h5.shards/`` (N rolls, S samples padded, C = 12 taxels)::
     /calibration/{slope,intercept,r_squared}  (C,)  the unit's fit (Pa/N, Pa, 1): the project's
                     unit, or the calibrated strip of a dataset made with params (config)
     attrs: format, version, package_version, digest, config (JSON), n_rolls, samples,
-           rate_hz, shard_size, n_shards, shards, finished_shards, complete, used_channels,
+           rate_hz, shard_size, n_shards, shards, finished_shards, partial_shards, complete,
+           used_channels,
            phase_names, quantum_pa
 
 Format version 4 (raw as integer counts, calibrated computed on read, poses packed to stated
@@ -41,6 +42,11 @@ steps, HDF5 1.10 file format; versions 1 to 3 are refused: regenerate them):
   rewritten as shards finish, every few seconds, and at the end): the master's size grows with
   the finished shards, not with N. Rows of unfinished shards read as the fill values (NaN,
   status -1). ``finished_shards`` counts the mapped shards; ``complete`` is true once all are.
+* An interrupted run keeps the rolls its workers had finished: shard ``k``'s first rolls, as a
+  *part* ``shard-<start>-<stop'>-<digest>.h5`` with ``stop'`` short of the shard's stop (same
+  attributes and layout). The master maps the parts too (``partial_shards`` counts them); a
+  resumed run continues each shard from its part's end and, when the shard is whole, removes
+  the part. The rolls are the same either way (each follows from the seed and its index).
 * Every shard stores ``format`` ("etroll-dataset-shard"), ``digest``, ``start``, ``stop`` and
   ``complete``. :func:`load`, :func:`info` and :func:`check` never read through the virtual
   datasets: they look for the shards in the master's own directory only, verify each shard's
@@ -67,6 +73,7 @@ import json
 import math
 import os
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -258,23 +265,51 @@ def shard_span(k: int, n: int, size: int) -> tuple[int, int]:
     return k * size, min((k + 1) * size, n)
 
 
-def shard_files(sdir: Path, digest: str, n: int, size: int) -> dict[int, Path]:
-    """The shard files of dataset ``digest`` present in ``sdir``, by shard index (by name only:
-    nothing is opened). Cost: one directory listing, whatever ``n`` is."""
-    found: dict[int, Path] = {}
+def _named(sdir: Path, digest: str) -> Iterator[tuple[int, int, Path]]:
+    """``(start, stop, path)`` of every file in ``sdir`` named as a shard of ``digest``."""
     try:
         entries = list(os.scandir(sdir))
     except (FileNotFoundError, NotADirectoryError):
-        return found
+        return
     for entry in entries:
         m = _SHARD_RE.match(entry.name)
-        if not m or m.group(3) != digest:
-            continue
-        start, stop = int(m.group(1)), int(m.group(2))
-        if start % size == 0 and start < n and shard_span(start // size, n, size) == (start,
-                                                                                     stop):
-            found[start // size] = Path(entry.path)
+        if m and m.group(3) == digest:
+            yield int(m.group(1)), int(m.group(2)), Path(entry.path)
+
+
+def shard_files(sdir: Path, digest: str, n: int, size: int) -> dict[int, Path]:
+    """The shard files of dataset ``digest`` present in ``sdir``, by shard index (by name only:
+    nothing is opened). Cost: one directory listing, whatever ``n`` is."""
+    return {start // size: path for start, stop, path in _named(sdir, digest)
+            if start % size == 0 and start < n
+            and shard_span(start // size, n, size) == (start, stop)}
+
+
+def part_files(sdir: Path, digest: str, n: int, size: int) -> dict[int, tuple[int, Path]]:
+    """The parts of dataset ``digest`` in ``sdir`` (the first rolls of a shard an interrupted
+    run left unfinished), by shard index: ``(stop, path)`` of the longest part of each (by name
+    only: nothing is opened)."""
+    found: dict[int, tuple[int, Path]] = {}
+    for start, stop, path in _named(sdir, digest):
+        k = start // size
+        if (start % size == 0 and start < n and start < stop < shard_span(k, n, size)[1]
+                and stop > found.get(k, (0, path))[0]):
+            found[k] = (stop, path)
     return found
+
+
+def kept_spans(sdir: Path, digest: str, n: int, size: int, check: bool = True
+               ) -> tuple[dict[int, Path], dict[int, tuple[int, Path]]]:
+    """The whole shards and the parts of shards without one, in ``sdir``; ``check``: only those
+    whose identity and completeness :func:`verify_shard` confirms."""
+    whole = shard_files(sdir, digest, n, size)
+    parts = {k: v for k, v in part_files(sdir, digest, n, size).items() if k not in whole}
+    if check:
+        whole = {k: p for k, p in whole.items()
+                 if verify_shard(p, digest, *shard_span(k, n, size)) is None}
+        parts = {k: (e, p) for k, (e, p) in parts.items()
+                 if k not in whole and verify_shard(p, digest, k * size, e) is None}
+    return whole, parts
 
 
 def field_shape(f: Field, n: int, samples: int, n_taxels: int | None = None) -> tuple[int, ...]:
@@ -289,9 +324,11 @@ def _path(f: Field) -> str:
 
 
 def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
-                 finished: list[int] | tuple[int, ...] = ()) -> None:
-    """(Re)write the master file atomically: virtual datasets over the ``finished`` shards only
-    (its size grows with them, not with the number of rolls requested)."""
+                 finished: list[int] | tuple[int, ...] = (),
+                 parts: dict[int, int] | None = None) -> None:
+    """(Re)write the master file atomically: virtual datasets over the ``finished`` shards and
+    the ``parts`` (shard index: the part's stop) only (its size grows with them, not with the
+    number of rolls requested)."""
     from common import __version__
     from common.files import write_hdf5_atomically
     from twin.io import OBJECT_POSE_FRAME
@@ -300,7 +337,10 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
     n = cfg.n_rolls
     digest = cfg.digest()
     rel = shard_dir(out).name
-    spans = [shard_span(k, n, shard_size) for k in sorted(finished)]
+    whole = [shard_span(k, n, shard_size) for k in sorted(finished)]
+    part_spans = [(k * shard_size, e) for k, e in sorted((parts or {}).items())
+                  if k not in set(finished)]
+    spans = sorted(whole + part_spans)
     _, cal = cfg.sensor()  # the project's unit, or the calibrated strip (params)
 
     def fill(f: h5py.File) -> None:
@@ -315,7 +355,8 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
         f.attrs["shard_size"] = shard_size
         f.attrs["n_shards"] = n_shards(n, shard_size)
         f.attrs["shards"] = rel
-        f.attrs["finished_shards"] = len(spans)
+        f.attrs["finished_shards"] = len(whole)
+        f.attrs["partial_shards"] = len(part_spans)
         f.attrs["complete"] = complete
         f.attrs["used_channels"] = np.asarray(taxel_params().used_channels)
         f.attrs["quantum_pa"] = taxel_params().quantum_pa
@@ -369,7 +410,7 @@ def _open(path: str | os.PathLike[str]) -> h5py.File:
 class _Shards:
     """What a master file's shard directory holds, verified."""
 
-    good: list[tuple[int, int, Path]]  # (start, stop, path), by start
+    good: list[tuple[int, int, Path]]  # (start, stop, path), by start; parts included
     bad: list[str]  # one line per shard present but foreign, incomplete or unreadable
     missing: list[tuple[int, int]]  # roll ranges [start, stop) with no shard file
     missing_shards: int
@@ -404,24 +445,26 @@ def _scan(f: h5py.File, path: str | os.PathLike[str]) -> _Shards:
     (never relative to the current directory, nor HDF5_VDS_PREFIX), each one's identity checked."""
     n, size, digest = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"]), str(f.attrs["digest"])
     sdir = Path(path).parent / str(f.attrs["shards"])
-    files = shard_files(sdir, digest, n, size)
+    whole, parts = kept_spans(sdir, digest, n, size, check=False)
+    files = {k: (*shard_span(k, n, size), p) for k, p in whole.items()}
+    files.update((k, (k * size, e, p)) for k, (e, p) in parts.items())
     good, bad = [], []
     for k in sorted(files):
-        s, e = shard_span(k, n, size)
-        why = verify_shard(files[k], digest, s, e)
+        s, e, p = files[k]
+        why = verify_shard(p, digest, s, e)
         if why is None:
-            good.append((s, e, files[k]))
+            good.append((s, e, p))
         else:
-            bad.append(f"shard {files[k].name} (rolls {s}-{e - 1}) {why}")
+            bad.append(f"shard {p.name} (rolls {s}-{e - 1}) {why}")
     missing, at = [], 0
     for k in sorted(files):
-        s, e = shard_span(k, n, size)
+        s, e, _p = files[k]
         if s > at:
             missing.append((at, s))
         at = e
     if at < n:
         missing.append((at, n))
-    return _Shards(good, bad, missing, n_shards(n, size) - len(files))
+    return _Shards(good, bad, missing, n_shards(n, size) - len(whole))
 
 
 def _ranges(spans: list[tuple[int, int]], most: int = 6) -> str:
@@ -532,10 +575,15 @@ def check(path: str | os.PathLike[str]) -> list[str]:
             n, size = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"])
             digest = str(f.attrs["digest"])
             first = (k for s0, e0 in sh.missing for k in range(s0 // size, n_shards(e0, size)))
+            have = {s: e for s, e, _p in sh.good}
             for k in itertools.islice(first, 8):  # the first few by name, then the count
                 s, e = shard_span(k, n, size)
-                problems.append(f"shard {shard_name(digest, s, e)} (rolls {s}-{e - 1}) is "
-                                "missing")
+                if s in have and have[s] < e:
+                    problems.append(f"shard {shard_name(digest, s, e)} (rolls {s}-{e - 1}) is "
+                                    f"unfinished: a part holds rolls {s}-{have[s] - 1}")
+                else:
+                    problems.append(f"shard {shard_name(digest, s, e)} (rolls {s}-{e - 1}) is "
+                                    "missing")
             problems.append(_missing_line(sh))
         for start, _stop, shard in sh.good:
             try:

@@ -48,15 +48,15 @@ from augment.dataset import (
     SHARD_FORMAT,
     field_attrs,
     field_shape,
+    kept_spans,
     max_samples,
     n_shards,
     pack,
+    part_files,
     shard_dir,
-    shard_files,
     shard_name,
     shard_span,
     to_counts,
-    verify_shard,
     write_master,
 )
 
@@ -72,15 +72,16 @@ class GeneratorError(RuntimeError):
 
 
 class Interrupted(common.jobs.Interrupted):
-    """The run was stopped by SIGINT (Ctrl-C) or SIGTERM; the finished shards are kept."""
+    """The run was stopped by SIGINT (Ctrl-C) or SIGTERM; every finished roll is kept (whole
+    shards, and the first rolls of unfinished ones as parts)."""
 
     def __init__(self, signum: int, kept: int, total: int, out: Path) -> None:
         super().__init__(signum, kept, total, out)
         self.kept, self.total, self.out = kept, total, out
 
     def __str__(self) -> str:
-        return (f"{self.what_stopped}: {self.kept} of {self.total} rolls kept in finished "
-                f"shards of {self.out}; rerun the same command to resume")
+        return (f"{self.what_stopped}: {self.kept} of {self.total} rolls kept in {self.out} "
+                "(every roll that finished); rerun the same command to resume")
 
 
 _SigTerm = common.jobs.SigTerm
@@ -88,7 +89,8 @@ _raise_sigterm = common.jobs.raise_sigterm
 
 
 class ShardAborted(Exception):
-    """A worker stopped its shard (SIGTERM); the shard's temporary file is removed."""
+    """A worker stopped its shard (SIGTERM); the rolls it had finished are kept as a part, the
+    shard's temporary file is removed."""
 
 
 # ------------------------------------------------------------------ one roll, one shard
@@ -174,10 +176,27 @@ def compute_shard(cfg_dict: dict, start: int, stop: int, samples: int,
     return {k: np.stack([r[k] for r in rolls]) for k in rolls[0]}
 
 
+_PACKED = {fld.name: fld for fld in ROLL_FIELDS if fld.packed}
+
+
+def stored_row(row: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A roll's arrays as a shard stores them (poses packed, :func:`augment.dataset.pack`)."""
+    return {name: pack(_PACKED[name], v) if name in _PACKED else v for name, v in row.items()}
+
+
+def _part_rows(part: Path, count: int) -> Iterator[dict[str, np.ndarray]]:
+    """The ``count`` stored rows of the part (or open shard) ``part``, one by one."""
+    with h5py.File(part, "r") as g:
+        yield from _part_rows_of(g, count)
+
+
 def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
-                  rows: Callable[[], Iterator[dict[str, np.ndarray]]]) -> None:
-    """Write a shard roll by roll (memory: one roll, whatever the shard size) under a
-    temporary name, fsync, rename into place."""
+                  rows: Callable[[], Iterator[dict[str, np.ndarray]]],
+                  on_abort: Callable[[h5py.File, int], None] | None = None) -> None:
+    """Write a shard roll by roll (``rows``: stored rows, :func:`stored_row`; memory: one
+    roll, whatever the shard size) under a temporary name, fsync, rename into place. If the
+    rows stop with an exception (an interrupt, a failed roll), ``on_abort(file, written)`` runs
+    on the open temporary file before it is removed (:func:`keep_part`)."""
     from common.files import write_hdf5_atomically
 
     def fill(f: h5py.File) -> None:
@@ -196,10 +215,16 @@ def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
             dsets[fld.name] = f.create_dataset(fld.name, shape=shape, dtype=fld.dtype,
                                                fillvalue=fld.fill, **kw)
             field_attrs(dsets[fld.name], fld)
-        packed = {fld.name: fld for fld in ROLL_FIELDS if fld.packed}
-        for j, row in enumerate(rows()):
-            for name, ds in dsets.items():
-                ds[j] = pack(packed[name], row[name]) if name in packed else row[name]
+        written = 0
+        try:
+            for row in rows():
+                for name, ds in dsets.items():
+                    ds[written] = row[name]
+                written += 1
+        except BaseException:
+            if on_abort is not None:
+                on_abort(f, written)
+            raise
         f.attrs["complete"] = True
 
     # HDF5 1.10's object headers and chunk indexes: a shard's metadata ~16 KB instead of ~42
@@ -208,11 +233,44 @@ def _shard_writer(path: Path, digest: str, start: int, stop: int, samples: int,
 
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray], digest: str, start: int,
-                stop: int) -> None:
-    """Write a shard computed elsewhere (stacked arrays)."""
+                stop: int, part: tuple[int, Path] | None = None) -> None:
+    """Write a shard computed elsewhere (stacked arrays of its rolls from ``part``'s stop on,
+    after the part's own rows; no part: from ``start``)."""
     samples = arrays["raw_counts"].shape[1]
-    _shard_writer(path, digest, start, stop, samples,
-                  lambda: ({k: v[j] for k, v in arrays.items()} for j in range(stop - start)))
+    have = part[0] - start if part else 0
+
+    def rows() -> Iterator[dict[str, np.ndarray]]:
+        if part:
+            yield from _part_rows(part[1], have)
+        for j in range(stop - start - have):
+            yield stored_row({k: v[j] for k, v in arrays.items()})
+
+    _shard_writer(path, digest, start, stop, samples, rows)
+
+
+def keep_part(path: Path, digest: str, start: int, samples: int, have: int,
+              older: Path | None) -> Callable[[h5py.File, int], None]:
+    """The ``on_abort`` of a shard's writer: the rows it had written, if more than the ``have``
+    of its ``older`` part, are kept as a part (``shard-<start>-<start + rows>-<digest>.h5``,
+    written atomically, then the older part removed). Signals are ignored meanwhile: a second
+    Ctrl-C does not lose the part."""
+
+    def keep(f: h5py.File, written: int) -> None:
+        if written <= have:
+            return
+        _ignore_signals()
+        part = path.with_name(shard_name(digest, start, start + written))
+        _shard_writer(part, digest, start, start + written, samples,
+                      lambda: _part_rows_of(f, written))
+        if older is not None and older != part:
+            older.unlink(missing_ok=True)
+
+    return keep
+
+
+def _part_rows_of(f: h5py.File, count: int) -> Iterator[dict[str, np.ndarray]]:
+    for r in range(count):
+        yield {fld.name: f[fld.name][r] for fld in ROLL_FIELDS}
 
 
 # ------------------------------------------------------------------ snapshots (--snapshots K)
@@ -360,28 +418,32 @@ def _report_to_queue(start: int) -> None:
 
 
 def simulate_shard_to_file(cfg_dict: dict, path: str, digest: str, start: int, stop: int,
-                           samples: int, report: Callable[[int], None] | None = None) -> int:
+                           samples: int, part: tuple[int, str] | None = None,
+                           report: Callable[[int], None] | None = None) -> int:
     """Simulate rolls ``start``..``stop``-1 and write their shard directly (local workers:
     nothing but one message per finished roll travels back to the driver, through ``report``
-    or, in a pool worker, its progress queue). Returns the roll count."""
+    or, in a pool worker, its progress queue). ``part``: ``(stop', path)`` of the part an
+    interrupted run left, whose rows are copied and not simulated again. Stopped (SIGTERM in a
+    worker, Ctrl-C inline, a failed roll), the rolls written so far are kept as a part
+    (:func:`keep_part`). Returns the roll count."""
     report = report or _report_to_queue
     if _WORKER["stop"]:
         raise ShardAborted(f"rolls {start}-{stop - 1} not started")
     cfg = AugmentConfig.from_dict(cfg_dict)
+    have, older = (part[0] - start, Path(part[1])) if part else (0, None)
 
     def rows() -> Iterator[dict[str, np.ndarray]]:
-        for i in range(start, stop):
+        if older is not None:
+            yield from _part_rows(older, have)
+        for i in range(start + have, stop):
             if _WORKER["stop"]:
                 raise ShardAborted(f"rolls {start}-{stop - 1} stopped at roll {i}")
-            yield simulate_roll(cfg, i, samples)
+            yield stored_row(simulate_roll(cfg, i, samples))
             report(start)  # roll i is written
 
-    _shard_writer(Path(path), digest, start, stop, samples, rows)
+    _shard_writer(Path(path), digest, start, stop, samples, rows,
+                  on_abort=keep_part(Path(path), digest, start, samples, have, older))
     return stop - start
-
-
-def shard_is_complete(path: Path, digest: str, start: int, stop: int) -> bool:
-    return verify_shard(path, digest, start, stop) is None
 
 
 # ------------------------------------------------------------------ locking
@@ -402,6 +464,7 @@ class Plan:
     samples: int
     size: int  # rolls per shard
     todo: Iterable[int]  # shard indices, lazily
+    parts: dict[int, tuple[int, Path]] = field(default_factory=dict)  # k: (stop, path)
 
     def span(self, k: int) -> tuple[int, int]:
         return shard_span(k, self.cfg.n_rolls, self.size)
@@ -432,7 +495,9 @@ def _run_local(plan: Plan, workers: int, on_done: Callable[[int], None],
     digest = plan.cfg.digest()
 
     def args(k: int) -> tuple:
-        return (cfg_dict, str(plan.path(k)), digest, *plan.span(k), plan.samples)
+        part = plan.parts.get(k)
+        return (cfg_dict, str(plan.path(k)), digest, *plan.span(k), plan.samples,
+                (part[0], str(part[1])) if part else None)
 
     if workers == 1:
         for k in plan.todo:
@@ -679,14 +744,19 @@ def _run_ray(ray, plan: Plan, workers: int, on_done: Callable[[int], None]) -> N
                                  "command to resume") from None
 
     def write(k: int, arrays: dict) -> None:
-        write_shard(plan.path(k), arrays, digest, *plan.span(k))
+        write_shard(plan.path(k), arrays, digest, *plan.span(k), part=plan.parts.get(k))
         on_done(k)
+
+    def submit(k: int):
+        start, stop = plan.span(k)
+        part = plan.parts.get(k)
+        return task.remote(cfg_dict, part[0] if part else start, stop, plan.samples, code)
 
     if callable(before):
         signal.signal(signal.SIGTERM, note_sigterm)
     try:
         _bounded(plan.todo, in_flight,
-                 lambda k: task.remote(cfg_dict, *plan.span(k), plan.samples, code), result,
+                 submit, result,
                  lambda pending: call(ray.wait, pending, num_returns=1)[0], write)
     finally:
         if callable(before):
@@ -704,12 +774,24 @@ class _Master:
     size: int
     samples: int
     finished: set[int] = field(default_factory=set)
+    parts: dict[int, tuple[int, Path]] = field(default_factory=dict)  # k: (stop, path)
     next_at: float = 0.0
+
+    def kept(self) -> int:
+        n = self.cfg.n_rolls
+        return (sum(e - s for s, e in (shard_span(k, n, self.size) for k in self.finished))
+                + sum(e - k * self.size for k, (e, _p) in self.parts.items()))
+
+    def rescan(self) -> None:
+        """Whole shards and parts as the shard directory holds them, verified."""
+        whole, self.parts = kept_spans(shard_dir(self.out), self.cfg.digest(), self.cfg.n_rolls,
+                                       self.size)
+        self.finished = set(whole)
 
     def write(self, complete: bool = False) -> None:
         t0 = time.monotonic()
         write_master(self.out, self.cfg, self.size, self.samples, complete,
-                     sorted(self.finished))
+                     sorted(self.finished), {k: e for k, (e, _p) in self.parts.items()})
         cost = time.monotonic() - t0
         self.next_at = time.monotonic() + max(MASTER_INTERVAL_S, 20 * cost)
 
@@ -767,14 +849,15 @@ def _generate_locked(cfg, out, workers, backend, ray, progress, shard_size, samp
     for stale in sdir.glob(".*.tmp"):
         stale.unlink(missing_ok=True)
     master = _Master(out, cfg, size, samples)
-    for k, path in shard_files(sdir, digest, n, size).items():
-        if shard_is_complete(path, digest, *shard_span(k, n, size)):
-            master.finished.add(k)
+    master.rescan()
+    for k, (_e, stale) in part_files(sdir, digest, n, size).items():
+        if k in master.finished:  # its shard was finished after it: the part is superseded
+            stale.unlink(missing_ok=True)
     master.write()
     finished = master.finished
     todo = (k for k in range(n_shards(n, size)) if k not in finished)
-    plan = Plan(cfg, out, samples, size, todo)
-    done_before = sum(e - s for s, e in (shard_span(k, n, size) for k in finished))
+    plan = Plan(cfg, out, samples, size, todo, dict(master.parts))
+    done_before = master.kept()
     bar = _progress(n, done_before, progress)
     reported: dict[int, int] = {}
     t0 = time.perf_counter()
@@ -787,8 +870,12 @@ def _generate_locked(cfg, out, workers, backend, ray, progress, shard_size, samp
 
     def on_done(k: int) -> None:
         s, e = shard_span(k, n, size)
-        bar.update(e - s - reported.pop(k, 0))
+        part = plan.parts.pop(k, None)
+        bar.update(e - s - reported.pop(k, 0) - (part[0] - s if part else 0))
         finished.add(k)
+        master.parts.pop(k, None)
+        if part is not None:  # the whole shard holds its rows now
+            part[1].unlink(missing_ok=True)
         master.maybe_write()
 
     try:
@@ -799,15 +886,13 @@ def _generate_locked(cfg, out, workers, backend, ray, progress, shard_size, samp
     except BaseException as e:
         _ignore_signals()
         bar.close()
-        # shards finished while the pool stopped are on disk but were never reported
-        for k, path in shard_files(sdir, digest, n, size).items():
-            if k not in finished and shard_is_complete(path, digest, *shard_span(k, n, size)):
-                finished.add(k)
+        # shards finished while the pool stopped, and the parts the stopped workers kept, are
+        # on disk but were never reported
+        master.rescan()
         master.write(complete=False)
         if isinstance(e, KeyboardInterrupt):
             signum = Interrupted.signal_of(e)
-            kept = sum(b - a for a, b in (shard_span(k, n, size) for k in finished))
-            raise Interrupted(signum, kept, n, out) from None
+            raise Interrupted(signum, master.kept(), n, out) from None
         raise
     bar.close()
     elapsed = time.perf_counter() - t0

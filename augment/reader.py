@@ -100,7 +100,8 @@ class _Meta:
     used_channels: np.ndarray
     complete: bool
     missing_rolls: int
-    shard_paths: dict[int, Path]  # verified shard files, by shard index
+    shard_paths: dict[int, Path]  # verified shard files (whole or parts), by shard index
+    shard_rows: dict[int, int]  # rows each holds (a part: fewer than the shard size)
     max_open: int
     small: dict[str, np.ndarray] = field(default_factory=dict)
     handles: OrderedDict = field(default_factory=OrderedDict)  # shard index -> h5py.File
@@ -140,8 +141,9 @@ class _Meta:
         return h
 
     def read(self, k: int, local: np.ndarray, name: str, n_samples: int) -> np.ndarray | None:
-        """Stored field ``name`` of shard ``k``'s rows ``local`` (increasing, unique; the first
-        ``n_samples`` samples of a per-sample field), as stored (None: no shard file)."""
+        """Stored field ``name`` of shard ``k``'s rows ``local`` (increasing, unique, all below
+        ``shard_rows[k]``; the first ``n_samples`` samples of a per-sample field), as stored
+        (None: no shard file)."""
         g = self.shard(k)
         if g is None:
             return None
@@ -164,7 +166,7 @@ class _Meta:
         out = np.full(self.n_rolls, fld.fill, dtype=fld.dtype)
         for k in sorted(self.shard_paths):
             s = k * self.shard_size
-            v = self.read(k, np.arange(min(self.shard_size, self.n_rolls - s)), name, 0)
+            v = self.read(k, np.arange(self.shard_rows[k]), name, 0)
             out[s:s + v.shape[0]] = v
         if name in _SMALL:
             self.small[name] = out
@@ -470,13 +472,15 @@ class Selection:
         shard_of = rows // m.shard_size
         for k in np.unique(shard_of):
             at = np.flatnonzero(shard_of == k)  # where this shard's rolls go in the batch
-            srt = np.argsort(rows[at], kind="stable")
-            local = rows[at][srt] - k * m.shard_size
+            order = at[np.argsort(rows[at], kind="stable")]
+            local = rows[order] - k * m.shard_size
+            held = local < m.shard_rows.get(int(k), 0)  # a part holds its first rows only
+            order, local = order[held], local[held]
+            if not local.size:
+                continue  # no shard file (or past its part): the rows keep their fill values
             for name in stored:
                 v = m.read(int(k), local, name, n_samples)
-                if v is None:
-                    break  # no shard file: the rows keep their fill values
-                out[name][at[srt]] = unpack(_BY_NAME[name], v) if _BY_NAME[name].packed else v
+                out[name][order] = unpack(_BY_NAME[name], v) if _BY_NAME[name].packed else v
         if derived:
             out.update(derive(out, derived, m.quantum_pa, m.slope, m.intercept))
             if "raw_counts" not in fields:
@@ -518,7 +522,8 @@ def open_dataset(path: str | os.PathLike[str], max_open_shards: int = 8) -> Data
             used_channels=np.asarray(f.attrs["used_channels"]),
             complete=bool(f.attrs["complete"]) and not sh.missing,
             missing_rolls=sh.missing_rolls,
-            shard_paths={s // size: p for s, _e, p in sh.good}, max_open=max_open_shards)
+            shard_paths={s // size: p for s, _e, p in sh.good},
+            shard_rows={s // size: e - s for s, e, _p in sh.good}, max_open=max_open_shards)
     return Dataset(meta, np.arange(meta.n_rolls, dtype=np.int64))
 
 

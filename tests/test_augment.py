@@ -184,7 +184,8 @@ def test_resume_after_sigkill_or_sigterm_equals_uninterrupted(one_worker, tmp_pa
         time.sleep(0.05)
     proc.send_signal(sig)
     err = proc.communicate(timeout=60)[1]
-    finished = list(sdir.glob("shard-*.h5"))
+    finished = [p for p in sdir.glob("shard-*.h5")
+                if int(p.name.split("-")[2]) - int(p.name.split("-")[1]) == 2]
     assert 1 <= len(finished) < 3, "kill should land mid-run"
     if sig == signal.SIGTERM:  # like Ctrl-C: one line, a clean pool, nothing half-written
         assert proc.returncode == 143, err
@@ -194,7 +195,68 @@ def test_resume_after_sigkill_or_sigterm_equals_uninterrupted(one_worker, tmp_pa
     assert check(out) != []  # the interrupted dataset says it is incomplete
     res = subprocess.run(cmd + ["--json"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    assert '"resumed": 2' in res.stdout or '"resumed": 4' in res.stdout
+    resumed = json.loads(res.stdout)["resumed"]
+    assert 2 * len(finished) <= resumed < 6, res.stdout  # whole shards, and parts
+    assert check(out) == []
+    assert_same(arrays(one_worker), arrays(out))
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_an_interrupt_keeps_every_finished_roll_and_resume_continues_them(one_worker, tmp_path,
+                                                                          workers):
+    """Ctrl-C before any shard is whole used to keep 0 rolls: the finished ones are kept as
+    parts, read back as they were computed, and the resumed dataset equals an uninterrupted
+    one."""
+    import threading
+
+    from augment.reader import open_dataset
+
+    out = tmp_path / "d.h5"
+    cmd = [sys.executable, "-m", "etroll", "augment", "--per-class", "2", "--seed", "11",
+           "--workers", workers, "--shard-size", "3", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen: list[str] = []
+    first = threading.Event()
+
+    def watch() -> None:  # the progress bar: a roll finished
+        for ch in iter(lambda: proc.stderr.read(1), ""):
+            seen.append(ch)
+            if re.search(r"\| [1-9]/6", "".join(seen[-40:])):
+                first.set()
+
+    reader = threading.Thread(target=watch, daemon=True)
+    reader.start()
+    assert first.wait(120), "no roll finished"
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    reader.join(10)
+    last = "".join(seen).replace("\r", "\n").strip().splitlines()[-1]
+    assert proc.returncode == 130, last
+    kept = int(re.search(r"interrupted: (\d+) of 6 rolls kept", last).group(1))
+    names = [p.name for p in shard_dir(out).glob("shard-*.h5")]
+    spans = [tuple(int(x) for x in n.split("-")[1:3]) for n in names]
+    whole = sum(e - s for s, e in spans if e - s == 3)
+    assert 1 <= kept < 6 and kept == sum(e - s for s, e in spans), (last, names)
+    assert kept > whole, f"no part kept: {names}"
+    assert not list(shard_dir(out).glob(".*"))
+    summary = info(out)
+    assert summary["done"] == kept and not summary["complete"]
+    names = tuple(k.removeprefix("params/") for k in FIELDS)
+    ref, got = load(one_worker, fields=names), load(out, fields=names)
+    kept_rows = got["status"] >= 0
+    assert kept_rows.sum() == kept
+    for k in names:  # the kept rolls read back as computed; the others as missing
+        np.testing.assert_array_equal(got[k][kept_rows], ref[k][kept_rows], err_msg=k)
+    with open_dataset(out) as ds:  # the streaming reader sees the same rows
+        batch = next(ds.batches(6, fields=("status", "raw_counts")))
+        np.testing.assert_array_equal(batch["status"], got["status"])
+        np.testing.assert_array_equal(batch["raw_counts"], got["raw_counts"])
+    res = subprocess.run(cmd + ["--json", "--no-progress"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["resumed"] == kept
+    assert sorted(p.name.split("-")[1] for p in shard_dir(out).glob("shard-*.h5")) == [
+        "000000000", "000000003"]  # whole shards only: the parts are gone
     assert check(out) == []
     assert_same(arrays(one_worker), arrays(out))
 
