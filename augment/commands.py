@@ -88,7 +88,7 @@ def cmd_augment(args: argparse.Namespace) -> int:
     except ConfigError as e:
         raise CliError(str(e)) from None
     if args.snapshots is not None:  # checked before the work, like every output
-        from augment.generate import snapshot_dir, snapshot_name
+        from augment.snapshots import snapshot_dir, snapshot_name
 
         if args.snapshots > cfg.n_rolls:
             raise CliError(f"--snapshots {args.snapshots}: the dataset has "
@@ -101,7 +101,7 @@ def cmd_augment(args: argparse.Namespace) -> int:
                            shard_size=args.shard_size)
         if args.snapshots is not None:
             from augment.dataset import DatasetError
-            from augment.generate import write_snapshots
+            from augment.snapshots import write_snapshots
 
             try:
                 snaps = write_snapshots(args.out, args.snapshots)
@@ -195,8 +195,9 @@ def cmd_dataset_check(args: argparse.Namespace) -> int:
 def cmd_dataset_show(args: argparse.Namespace) -> int:
     import os
 
-    from augment.dataset import DatasetError
-    from augment.generate import STATUS_FAILED, snapshot_stored_roll, stored_roll
+    from augment.dataset import DatasetError, stored_roll
+    from augment.simulate import STATUS_FAILED
+    from augment.snapshots import snapshot_stored_roll
 
     output_path(args.out, force=args.force, suffixes=(".png",))
     output_path(args.frames, force=args.force, suffixes=(".png",))

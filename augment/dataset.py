@@ -73,7 +73,7 @@ import json
 import math
 import os
 import re
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -384,7 +384,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
 
 
 # ------------------------------------------------------------------ reading
-def _open(path: str | os.PathLike[str]) -> h5py.File:
+def open_master(path: str | os.PathLike[str]) -> h5py.File:
     p = Path(path)
     if not p.exists():
         raise DatasetError(f"{p}: no such file")
@@ -407,7 +407,7 @@ def _open(path: str | os.PathLike[str]) -> h5py.File:
 
 
 @dataclass
-class _Shards:
+class Shards:
     """What a master file's shard directory holds, verified."""
 
     good: list[tuple[int, int, Path]]  # (start, stop, path), by start; parts included
@@ -440,7 +440,7 @@ def verify_shard(path: Path, digest: str, start: int, stop: int) -> str | None:
     return None
 
 
-def _scan(f: h5py.File, path: str | os.PathLike[str]) -> _Shards:
+def scan_shards(f: h5py.File, path: str | os.PathLike[str]) -> Shards:
     """The shards of the master ``f`` at ``path``, looked for in the master's own directory only
     (never relative to the current directory, nor HDF5_VDS_PREFIX), each one's identity checked."""
     n, size, digest = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"]), str(f.attrs["digest"])
@@ -464,7 +464,7 @@ def _scan(f: h5py.File, path: str | os.PathLike[str]) -> _Shards:
         at = e
     if at < n:
         missing.append((at, n))
-    return _Shards(good, bad, missing, n_shards(n, size) - len(whole))
+    return Shards(good, bad, missing, n_shards(n, size) - len(whole))
 
 
 def _ranges(spans: list[tuple[int, int]], most: int = 6) -> str:
@@ -474,12 +474,12 @@ def _ranges(spans: list[tuple[int, int]], most: int = 6) -> str:
     return text
 
 
-def _missing_line(sh: _Shards) -> str:
+def _missing_line(sh: Shards) -> str:
     return (f"{sh.missing_rolls} rolls missing in {sh.missing_shards} shards "
             f"(rolls {_ranges(sh.missing)})")
 
 
-def _refuse_bad(path: str | os.PathLike[str], sh: _Shards) -> None:
+def refuse_bad(path: str | os.PathLike[str], sh: Shards) -> None:
     if sh.bad:
         more = f"; and {len(sh.bad) - 1} more (etroll dataset check)" if len(sh.bad) > 1 else ""
         raise DatasetError(f"{path}: {sh.bad[0]}{more}")
@@ -498,10 +498,10 @@ def info(path: str | os.PathLike[str]) -> dict:
     """A summary of a dataset: size, classes, completeness (which rolls are missing), lengths,
     parameters. Raises :class:`DatasetError` (one line, naming the shard) for a foreign,
     incomplete or unreadable shard."""
-    with _open(path) as f:
+    with open_master(path) as f:
         cfg = json.loads(f.attrs["config"])
-        sh = _scan(f, path)
-        _refuse_bad(path, sh)
+        sh = scan_shards(f, path)
+        refuse_bad(path, sh)
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["label_names"][:]]
         rate = float(f.attrs["rate_hz"])
         scalars = [fld.name for fld in ROLL_FIELDS if fld.group == "params" and fld.shape == ()]
@@ -565,11 +565,11 @@ def check(path: str | os.PathLike[str]) -> list[str]:
         pass  # _open says what is wrong
     problems: list[str] = []
     try:
-        f = _open(path)
+        f = open_master(path)
     except DatasetError as e:
         return [str(e)]
     with f:
-        sh = _scan(f, path)
+        sh = scan_shards(f, path)
         problems += sh.bad
         if sh.missing:
             n, size = int(f.attrs["n_rolls"]), int(f.attrs["shard_size"])
@@ -614,9 +614,9 @@ def load(path: str | os.PathLike[str], fields: tuple[str, ...] = ("calibrated", 
     raises :class:`DatasetError` for a foreign, incomplete or unreadable shard."""
     by_name = {fl.name: fl for fl in ROLL_FIELDS}
     stored, derived = split_fields(fields)
-    with _open(path) as f:
-        sh = _scan(f, path)
-        _refuse_bad(path, sh)
+    with open_master(path) as f:
+        sh = scan_shards(f, path)
+        refuse_bad(path, sh)
         out: dict[str, Any] = {}
         for name in stored:
             fld = by_name[name]
@@ -636,4 +636,45 @@ def load(path: str | os.PathLike[str], fields: tuple[str, ...] = ("calibrated", 
         out["used_channels"] = np.asarray(f.attrs["used_channels"])
         out["missing_rolls"] = sh.missing_rolls
         out["complete"] = bool(f.attrs["complete"]) and not sh.missing
+    return out
+
+
+def stored_roll(path: str | os.PathLike[str], index: int,
+                fields: Iterable[str] | None = None) -> dict:
+    """Roll ``index`` as the dataset at ``path`` stores it (the fields of
+    augment.dataset.ROLL_FIELDS, default all), read from its verified shard, with the
+    dataset's ``config``, ``rate_hz``, ``used_channels``, ``phase_names`` and
+    ``label_names``. Raises augment.dataset.DatasetError (one line)."""
+    names = [*(f.name for f in ROLL_FIELDS), *DERIVED] if fields is None else list(fields)
+    stored, derived = split_fields(names)
+    with open_master(path) as f:
+        n = int(f.attrs["n_rolls"])
+        if not 0 <= index < n:
+            raise DatasetError(f"{path}: no roll {index}; the dataset has rolls 0-{n - 1}")
+        sh = scan_shards(f, path)
+        refuse_bad(path, sh)
+        shard = next(((s, p) for s, e, p in sh.good if s <= index < e), None)
+        if shard is None:
+            raise DatasetError(f"{path}: roll {index} is in a shard that is not finished; "
+                               "rerun the same etroll augment command to resume")
+        try:
+            with h5py.File(shard[1], "r") as g:
+                out = {name: g[name][index - shard[0]] for name in stored}
+            for fld in ROLL_FIELDS:
+                if fld.packed and fld.name in out:
+                    out[fld.name] = unpack(fld, out[fld.name])
+        except (OSError, KeyError) as err:
+            raise DatasetError(f"{path}: shard {shard[1].name} is unreadable "
+                               f"({type(err).__name__}: {err})") from None
+        if derived:
+            out.update(derive(out, derived, float(f.attrs["quantum_pa"]),
+                              f["calibration/slope"][()], f["calibration/intercept"][()]))
+            if "raw_counts" not in names:
+                del out["raw_counts"]
+        out.update(config=json.loads(f.attrs["config"]), rate_hz=float(f.attrs["rate_hz"]),
+                   used_channels=tuple(int(c) for c in f.attrs["used_channels"]),
+                   phase_names=tuple(json.loads(f.attrs["phase_names"])),
+                   label_names=[x.decode() if isinstance(x, bytes) else str(x)
+                                for x in f["label_names"][:]],
+                   samples=int(f.attrs["samples"]))
     return out

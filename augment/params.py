@@ -2,7 +2,7 @@
 
 :class:`CalibratedParams` is the content of a params TOML (twinmode.calibrate's format: the strip's
 hole offset, kernel fwhm, relaxation, per-taxel gains and baselines, their one-sd
-uncertainties, the optional ``[contact]`` frictions), read and validated by twinmode.calibrate
+uncertainties, the optional ``[contact]`` frictions), read and validated by twin.params
 (:func:`~twin.params.load_params`, :func:`~twin.params.load_params_sd`,
 :func:`~twin.params.load_contact`). A dataset's config stores it whole
 (:meth:`CalibratedParams.to_dict`), so the dataset is reproducible without the file and its

@@ -50,11 +50,11 @@ from augment.dataset import (
     ROLL_FIELDS,
     DatasetError,
     Field,
-    _open,
-    _refuse_bad,
-    _scan,
     derive,
     field_shape,
+    open_master,
+    refuse_bad,
+    scan_shards,
     split_fields,
     unpack,
 )
@@ -506,9 +506,9 @@ def open_dataset(path: str | os.PathLike[str], max_open_shards: int = 8) -> Data
     rows missing (status -1, fill values). ``max_open_shards``: shard files kept open at
     once. Reads the master's attributes only; the data are read on demand."""
     max_open_shards = _whole("max_open_shards", max_open_shards, 1)
-    with _open(path) as f:
-        sh = _scan(f, path)
-        _refuse_bad(path, sh)
+    with open_master(path) as f:
+        sh = scan_shards(f, path)
+        refuse_bad(path, sh)
         size = int(f.attrs["shard_size"])
         slope = np.asarray(f["calibration/slope"][()])
         meta = _Meta(

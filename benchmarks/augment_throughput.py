@@ -23,7 +23,8 @@ from pathlib import Path
 
 from augment.config import build_config
 from augment.dataset import max_samples
-from augment.generate import generate, simulate_roll
+from augment.generate import generate
+from augment.simulate import simulate_roll
 
 #: Targets: Table I rolls per hour on this 2-core machine (issue "datasets at scale"), and the
 #: scaling efficiency rolls/hour(2 workers) / (2 x rolls/hour(1 worker)), dimensionless.
@@ -34,7 +35,7 @@ _PLAIN = """
 import sys, time
 from augment.config import build_config
 from augment.dataset import max_samples
-from augment.generate import simulate_roll
+from augment.simulate import simulate_roll
 cfg = build_config(per_class=int(sys.argv[1]), seed=123)
 s = max_samples()
 simulate_roll(cfg, 0, s)

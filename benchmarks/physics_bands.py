@@ -2,7 +2,7 @@
 (PyBullet's default 0.02 m, and the world's 0.002 m), in one run: the palm study (Fig. 2:
 rotation and contact arc, fixed and dynamic palm), the Table I roll of each object (duration,
 samples, rotation, slip), a Table I dataset (``--per-class`` rolls per object, the generator's
-own rolls: augment.generate.simulate_roll) classified like Table III (3-fold CV repeated over
+own rolls: augment.simulate.simulate_roll) classified like Table III (3-fold CV repeated over
 ``--cv-seeds`` fold seeds: mean and sd of each model's accuracy), and the CPU seconds its rolls
 cost.
 
@@ -68,7 +68,7 @@ def _table_i(obj: str) -> dict:
 
 def _dataset_roll(args: tuple) -> tuple:
     from augment.config import AugmentConfig
-    from augment.generate import simulate_roll
+    from augment.simulate import simulate_roll
 
     cfg_dict, index, samples = args
     t0 = time.process_time()

@@ -18,7 +18,7 @@ Measured (each can be given instead, from an earlier run):
   the bytes it writes and receives per roll.
 
 The model: every node has ``--cores-per-node`` cores each running one task at a time at
-rate x scaling; the generator's shard size for 10^6 rolls (``_auto_shard``: 256 rolls) makes
+rate x scaling; the generator's shard size for 10^6 rolls (``auto_shard_size``: 256 rolls) makes
 the work come in waves of one task per core; the one driver gets and writes every shard in
 turn, on one core of the head node (taken from the workers); the driver's network link
 (``--link-gbps``) carries every shard's arrays uncompressed. The wall time is the slowest of
@@ -50,7 +50,7 @@ _PLAIN = """
 import sys, time
 from augment.config import build_config
 from augment.dataset import max_samples
-from augment.generate import simulate_roll
+from augment.simulate import simulate_roll
 cfg = build_config(per_class=int(sys.argv[3]) + 1, seed=5)
 s = max_samples()
 simulate_roll(cfg, 0, s)
@@ -65,7 +65,7 @@ def roll_rate(k: int) -> tuple[float, list[dict[str, np.ndarray]]]:
     """Rolls per second of simulate_roll on one core (after a warm-up roll), and the rolls."""
     from augment.config import build_config
     from augment.dataset import max_samples
-    from augment.generate import simulate_roll
+    from augment.simulate import simulate_roll
 
     cfg = build_config(per_class=k + 1, seed=5)
     samples = max_samples()
@@ -92,7 +92,7 @@ def synthetic_roll() -> dict[str, np.ndarray]:
     """A roll's arrays with plausible content (a random walk of counts about an atmosphere, slow
     angles and poses), for the write test when no roll is simulated (``--rate``)."""
     from augment.dataset import max_samples
-    from augment.generate import empty_roll
+    from augment.simulate import empty_roll
 
     rng = np.random.default_rng(0)
     s = max_samples()
@@ -116,7 +116,7 @@ def shard_of(rolls: list[dict[str, np.ndarray]], n: int) -> dict[str, np.ndarray
 
 def write_rate(arrays: dict[str, np.ndarray], n: int, repeat: int = 3) -> tuple[float, float]:
     """Rolls per second the driver writes as shards (best of ``repeat``), KB on disk a roll."""
-    from augment.generate import write_shard
+    from augment.simulate import write_shard
 
     best, size = math.inf, 0
     with tempfile.TemporaryDirectory() as d:
@@ -141,10 +141,10 @@ def ray_costs(tasks: int, arrays: dict[str, np.ndarray], n: int) -> dict:
     """On a local 2-CPU Ray instance on loopback (the generator's own session): the start, a
     trivial task's round trip, the driver's time per task in a batch, and the time to get a
     shard's arrays (a task's result) into the driver."""
-    from augment.generate import _ray_session
+    from augment.ray_backend import ray_session
 
     t0 = time.perf_counter()
-    with _ray_session(None, 2) as ray:
+    with ray_session(None, 2) as ray:
         start_s = time.perf_counter() - t0
         noop = ray.remote(num_cpus=1)(_noop)
         copy = ray.remote(num_cpus=1)(_copy)
@@ -211,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--link-gbps", type=float, default=1.0,
                     help="the driver's network link, Gbit/s (assumed, not measured)")
     args = ap.parse_args(argv)
-    from augment.generate import _auto_shard
+    from augment.generate import auto_shard_size
 
     if args.rate is None:
         rate, rolls = roll_rate(args.rolls)
@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     bytes_per_roll = sum(v.nbytes for v in arrays.values()) / n
     writes, kb_written = write_rate(arrays, n)
     ray = ray_costs(args.tasks, arrays, n)
-    shard = _auto_shard(ROLLS)
+    shard = auto_shard_size(ROLLS)
     # per shard, the driver: hands out the task, gets the arrays, writes the shard
     driver_s_per_shard = (ray["task_driver_ms_in_batch"] * 1e-3
                           + shard * ray["shard_get_ms_per_roll_same_node"] * 1e-3

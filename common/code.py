@@ -29,3 +29,14 @@ def code_digest(packages: tuple[str, ...]) -> str:
     for pkg in packages:
         h.update(pkg.encode() + b"\0" + package_digest(pkg).encode() + b"\0")
     return h.hexdigest()[:16]
+
+
+def modules_digest(modules: tuple[str, ...], extra: str = "") -> str:
+    """One short digest of the sources of several modules (their files, by module name), and
+    ``extra`` (library versions, say): for a result that depends on a few modules only."""
+    h = hashlib.sha256()
+    for name in modules:
+        path = Path(importlib.import_module(name).__file__)
+        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    h.update(extra.encode())
+    return h.hexdigest()[:16]

@@ -22,6 +22,14 @@ def raise_sigterm(signum, frame) -> None:
     raise SigTerm()
 
 
+def ignore_signals() -> None:
+    """While stopping: a second Ctrl-C or SIGTERM must not interrupt the clean-up (in the main
+    thread; elsewhere signals are not delivered anyway)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 class Interrupted(KeyboardInterrupt):
     """SIGINT (Ctrl-C) or SIGTERM stopped the run; what was finished is kept. Subclasses say
     what in ``__str__``, after :attr:`what_stopped`."""

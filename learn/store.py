@@ -20,6 +20,7 @@ Layout and use: docs/dataset.md, "Features (``etroll features``)".
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -28,8 +29,6 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,30 +83,23 @@ def peak_features_for(rate_hz: float, used_channels: tuple[int, ...], method: st
                         method=method, n_peaks=1 if window == "single" else 2)
 
 
-_CODE: dict[str, str] = {}
+#: The modules a stored feature row follows from (besides numpy's and scipy's versions: the
+#: filter and the peak search are theirs): the calibration on read (augment.dataset.derive),
+#: the filter and window (learn.data), the moving average (twin.sensor), the features
+#: (learn.features) and this module's per-roll function.
+FEATURE_MODULES = ("augment.dataset", "learn.data", "learn.features", "learn.store",
+                   "twin.sensor")
 
 
+@functools.cache
 def code_digest() -> str:
-    """The digest of the code that turns a dataset's stored counts into feature rows: the
-    calibration on read (augment.dataset.derive), the filter and window (learn.data), the
-    moving average (twin.sensor), all of learn/features.py, this module's per-roll function,
-    and the numpy and scipy versions (the filter and the peak search are theirs)."""
-    if not _CODE:
-        import inspect
+    """The digest of the code that turns a dataset's stored counts into feature rows
+    (:data:`FEATURE_MODULES`, :func:`common.code.modules_digest`)."""
+    import scipy
 
-        import scipy
+    from common.code import modules_digest
 
-        from augment.dataset import derive
-        from learn import data, features
-        from twin.sensor import moving_average
-
-        h = hashlib.sha256()
-        h.update(Path(features.__file__).read_bytes())
-        for fn in (derive, data._filtered, data.filtered_traces, moving_average, roll_features):
-            h.update(inspect.getsource(fn).encode())
-        h.update(f"numpy {np.__version__} scipy {scipy.__version__}".encode())
-        _CODE["digest"] = h.hexdigest()[:16]
-    return _CODE["digest"]
+    return modules_digest(FEATURE_MODULES, f"numpy {np.__version__} scipy {scipy.__version__}")
 
 
 def feature_options(feats: PeakFeatures, window: str) -> dict[str, Any]:
@@ -344,44 +336,17 @@ def _worker_init(driver_pid: int) -> None:
     common.jobs.watch_driver(driver_pid)
 
 
-def _context():
-    import multiprocessing as mp
-
-    # forkserver: workers fork from a clean server that imported this module once, and inherit
-    # no open HDF5 file or thread of the driver; spawn where there is no forkserver
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["learn.store", "learn.data", "augment.dataset",
-                                    "common.files"])
-        return ctx
-    return mp.get_context("spawn")
-
-
 def _run_pool(tasks: list[_Task], workers: int, on_done: Callable[[_Task], None]) -> None:
-    """At most two files per worker in flight (the driver holds nothing but their names)."""
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=_context(),
-                               initializer=_worker_init, initargs=(os.getpid(),))
-    it = iter(tasks)
-    pending: dict = {}
-    try:
-        while True:
-            while len(pending) < 2 * workers and (task := next(it, None)) is not None:
-                pending[pool.submit(compute_shard_file, task)] = task
-            if not pending:
-                return
-            for fut in wait(list(pending), timeout=0.25, return_when=FIRST_COMPLETED)[0]:
-                task = pending.pop(fut)
-                try:
-                    fut.result()
-                except BrokenProcessPool:
-                    raise FeaturesError("a worker process died; the finished files are kept: "
-                                        "rerun the same command to resume") from None
-                on_done(task)
-    except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)  # running files finish, whole
-        raise
-    finally:
-        pool.shutdown(wait=True)
+    """At most two files per worker in flight (the driver holds nothing but their names); a
+    stopped pool lets its running files finish, whole (:func:`common.pool.run_pool`)."""
+    from common.pool import process_context, run_pool
+
+    ctx = process_context(["learn.store", "learn.data", "augment.dataset", "common.files"])
+    run_pool(compute_shard_file, tasks, lambda task: (task,), workers, ctx,
+             lambda task, _result: on_done(task), initializer=_worker_init,
+             initargs=(os.getpid(),),
+             broken=lambda: FeaturesError("a worker process died; the finished files are kept: "
+                                          "rerun the same command to resume"))
 
 
 def _bar(total: int, initial: int, enabled: bool):
@@ -503,7 +468,7 @@ def stored_traces(dataset: str | os.PathLike[str], rolls: list[int],
                   window: str = "full") -> np.ndarray:
     """The filtered traces of only the rolls ``rolls`` of a dataset, as :func:`learn.data.
     load_traces` gives them: (len(rolls), S, C) float64 (read roll by roll from their shards)."""
-    from augment.generate import stored_roll
+    from augment.dataset import stored_roll
     from learn.data import filtered_traces
 
     out = []

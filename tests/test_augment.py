@@ -18,7 +18,8 @@ import pytest
 
 from augment.config import ConfigError, Range, build_config, sample_roll
 from augment.dataset import DatasetError, check, info, load, shard_dir
-from augment.generate import GeneratorError, exclusive, generate, simulate_roll
+from augment.generate import GeneratorError, exclusive, generate
+from augment.simulate import simulate_roll
 
 FIELDS = ("raw_counts", "length", "label", "status", "theta", "palm_width",
           "object_pos", "params/x0_m", "params/angle0_rad", "params/taxel_gain")
@@ -87,7 +88,8 @@ def test_same_arrays_whatever_the_worker_count(one_worker, tmp_path, capsys):
 def test_a_worker_with_other_code_refuses_its_shard():
     """A cluster task carries the driver's code digest; a worker whose own sources differ
     refuses (its rolls would differ under the same dataset digest), in one line."""
-    from augment.generate import SIM_PACKAGES, CodeMismatchError, compute_shard
+    from augment.errors import CodeMismatchError
+    from augment.simulate import SIM_PACKAGES, compute_shard
     from common.code import code_digest
 
     cfg = build_config(**SMALL).to_dict()

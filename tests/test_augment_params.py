@@ -13,8 +13,9 @@ import pytest
 
 from augment.config import AugmentConfig, ConfigError, Range, build_config, roll_sensor, sample_roll
 from augment.dataset import load, max_samples
-from augment.generate import generate, simulate_roll
+from augment.generate import generate
 from augment.params import CalibratedParams
+from augment.simulate import simulate_roll
 from etroll.cli import main
 from twin.params import apply_params_to_unit, load_params
 from twin.taxels import unit
