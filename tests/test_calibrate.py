@@ -246,10 +246,11 @@ def test_residuals_correlated_in_time_widen_the_sd():
 
 def test_the_default_prediction_is_the_twins(sessions, fitted):
     """"Before" recomputed from the inputs is what the twin predicted (to the chip's quantum)."""
-    from twinmode.calibrate import _default_prediction, _prepare
+    from twinmode.calibrate.model import default_prediction
+    from twinmode.calibrate.sessions import prepare
 
     s = sessions["fit"]
-    pred = _default_prediction(_prepare(s, unit()[0], 0), unit()[0])
+    pred = default_prediction(prepare(s, unit()[0], 0), unit()[0])
     assert np.max(np.abs(pred - s["predicted_raw"])) < 0.1
 
 

@@ -33,8 +33,10 @@ def paper_angles(state: GripperState, pulling: Finger) -> tuple[float, float]:
     angle to the palm measured from the palm direction that points from the pulling finger's
     base towards the pushing finger's. Perpendicular is pi/2 either way; a pulling finger that
     has rotated away from the pushing finger has theta_pull > pi/2, and the pushing finger's
-    contact then lies beyond l_mid, at l = l_mid - (w/2) cos(theta_pull) (eq. 4; the simulation
-    confirms it to the millimetre, tests/test_controllers.py)."""
+    contact then lies beyond l_mid, at l = l_mid - (w/2) cos(theta_pull) (eq. 4,
+    :func:`object_position_estimate`; the simulation confirms it within 2 mm at the end of the
+    dynamic palm study, tests/test_roll.py::test_estimator_matches_simulated_contact: 0.3 mm
+    off when measured)."""
     th = state.theta_rad
     pull, push = float(th[pulling]), float(th[other(pulling)])
     if pulling == Finger.RUBBER:  # right finger pulls: measure from -x
@@ -84,7 +86,10 @@ class ParallelPalmController:
         dw/dtheta = (w/2) cot(theta_pull) - l_mid csc(theta_pull),
 
     with the angle error dtheta = theta_target - theta_push = theta_pull - theta_push (eq. 1).
-    The commanded width is the measured width plus ``gain`` times the width error."""
+    Eq. (5) is computed here in closed form, not through :func:`object_position_estimate`
+    (eq. 4 on its own); that it equals eq. (2) with eq. (4)'s l is checked in
+    tests/test_controllers.py. The commanded width is the measured width plus ``gain`` times
+    the width error."""
 
     l_mid_m: float = L_MID_M
     keeps_parallel: ClassVar[bool] = True
@@ -101,7 +106,8 @@ class ParallelPalmController:
 
 
 #: |dw/dtheta| of eq. (5) where the palm study ends (theta_pull = 134 deg in the paper's
-#: convention, w = 97.9 mm measured in the simulation), m/rad.
+#: convention, w = 97.9 mm as the simulation once measured it), m/rad: 0.165. The palm study
+#: now ends at w = 95.5 mm (0.164 m/rad); docs/results.md's gain sweep used 0.165.
 _END_OF_ROLL_GAIN = 0.0979 / 2 * math.cos(math.radians(46)) / math.sin(math.radians(46)) \
     + L_MID_M / math.sin(math.radians(46))
 
@@ -110,9 +116,13 @@ _END_OF_ROLL_GAIN = 0.0979 / 2 * math.cos(math.radians(46)) / math.sin(math.radi
 class ProportionalPalmController:
     """The plain controller the paper started from: a width correction proportional to the
     angle error, dw = -k d_theta, with one constant gain. Default gain: eq. (5)'s ratio where the
-    first roll ends (44 deg), so it is right there; near perpendicular the true ratio is l_mid,
-    about half of it, so the loop over-corrects by ~2x, the oscillation the paper reports
-    (assumption: the paper gives no value for its gain)."""
+    palm study (Table I's first roll) ends, the pulling finger 44 deg past perpendicular, so it
+    is right there; near perpendicular the true ratio is l_mid, about half of it, so the loop
+    over-corrects there by ~2x: measured, twice eq. (5)'s palm-width jitter near perpendicular
+    (93 against 40 um, docs/results.md, examples/palm_gain_sweep.py) but no oscillation. The
+    oscillation the paper reports comes at a higher constant gain (0.4 m/rad:
+    tests/test_roll.py::test_high_constant_gain_oscillates_where_eq5_does_not). Assumption: the
+    paper gives no value for its gain."""
 
     gain_m_per_rad: float = _END_OF_ROLL_GAIN
     keeps_parallel: ClassVar[bool] = True

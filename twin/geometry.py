@@ -29,8 +29,3 @@ def surface_frames(theta_rad: np.ndarray, palm_width_m: np.ndarray, finger: Fing
     joint[:, 0] = sign * w / 2
     joint[:, 2] = spec.palm_height_m
     return joint + rot @ local, rot
-
-
-def to_surface_frame(points_world: np.ndarray, origin: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    """Points (..., 3) in the base frame to a surface frame (origin (3,), rot (3, 3))."""
-    return (points_world - origin) @ rot

@@ -35,11 +35,14 @@ class PhysicsParams:
     physics_hz: float = 240.0  # PyBullet's default; docs/sources.md: 1 kHz slips less, costs 4x
     # along -z: fingers point up, the most stable orientation (docs/sources.md)
     gravity_m_s2: float = 9.81
-    # Measured here (benchmarks/solver_iterations.py, docs/physics.md): at PyBullet's default of
-    # 50 the pulling finger overran its 5.65 deg/s profile on the square (p99 8.9, max 16 deg/s)
-    # and the square slipped 4 mm; at 150 the profile holds (p99 5.7 deg/s cylinder and hexagon,
-    # 6.7 square) and slip stays under 0.6 mm (0.58 mm at most, the square 6 mm below the array
-    # midpoint), for about the same cost per roll.
+    # Measured (benchmarks/solver_iterations.py: three objects from two start positions each,
+    # with the 2 mm contact-breaking threshold below; docs/physics.md): at PyBullet's default of
+    # 50 the pulling finger overran its 5.65 deg/s profile on the square (p99 8.8-9.7, max
+    # 16-19 deg/s) and the square slipped 3-4 mm; at 150 the profile holds (p99 5.7-5.8 deg/s
+    # cylinder and hexagon, 6.5-6.6 square) and the largest slip is 0.58 mm (the square 6 mm
+    # below the array midpoint; 0.36 mm at it), over the benchmark's 0.5 mm target; 200
+    # iterations meet it (0.42 mm) for 10-14 % more CPU, which the world does not pay. 150 costs
+    # ~1.3x the CPU of 50 (5.0 against 4.0 s over the six rolls, on the shared 2-core machine).
     solver_iterations: int = 150
     # How far apart a contact point's two surfaces may move before PyBullet drops it from the
     # contact manifold. PyBullet's default, 0.02 m, keeps a rolled prism's lifted-off corners in
@@ -343,10 +346,6 @@ class SimWorld:
         link_pos, _ = pb.multiplyTransforms(com_pos, com_orn, *self._inertial_inv)
         r = np.subtract(link_pos, com_pos)  # v(link origin) = v(com) + w x r
         return tuple(np.add(lin, np.cross(ang, r)).tolist()), ang
-
-    def object_velocity(self) -> tuple[np.ndarray, np.ndarray]:
-        lin, ang = self.object_velocity_raw()
-        return np.asarray(lin), np.asarray(ang)
 
     def surface_contacts(self, finger: Finger) -> ContactSet:
         """Contacts between the object and a finger's surface (taxel strip or rubber pad), in
