@@ -243,8 +243,6 @@ BY_NAME: dict[str, Field] = {f.name: f for f in FIELDS}
 BY_ADDRESS: dict[int, Field] = {f.address: f for f in FIELDS}
 #: Size of the modelled table, bytes (one past Present Temperature). Reads beyond it are refused.
 TABLE_SIZE = FIELDS[-1].end
-#: First RAM address (datasheet: addresses 0-63 are EEPROM).
-RAM_START = 64
 
 #: The contiguous block read every control cycle: Present Current (126, 2), Present Velocity
 #: (128, 4), Present Position (132, 4).

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from real import control_table as ct
-from real.bus import Goal, JointCalibration, ServoBus, ServoBusConfig
+from real.bus import Goal, JointCalibration, ServoBus, ServoBusConfig, ServoState
 from twin.gripper import DriveEvent, Finger, GripperState
 from urdf.spec import DEFAULT_GRIPPER, GripperSpec
 
@@ -101,6 +102,23 @@ class HardwareConfig:
                 g.palm_width_min_m - 1e-9 <= width_m <= g.palm_width_max_m + 1e-9):
             raise ValueError(f"palm width {width_m * 1e3:.1f} mm outside the paper's "
                              f"{g.palm_width_min_m * 1e3:.0f}-{g.palm_width_max_m * 1e3:.0f} mm")
+
+
+def gripper_state(config: HardwareConfig, servos: Mapping[int, ServoState],
+                  time_s: float) -> GripperState:
+    """The hand's state from its servos' states (:meth:`real.bus.ServoBus.read_states` of
+    ``config.ids``), by ``config``'s joint conventions; ``time_s``: the run's clock, s. The one
+    reading of the joints, whether the hand is driven (:class:`HardwareGripper`) or only
+    listened to (twin mode's passive gripper)."""
+    fs, fr, palm = servos[config.sensing_id], servos[config.rubber_id], servos[config.palm_id]
+    return GripperState(
+        time_s=time_s,
+        theta_rad=np.array((HALF_PI + fs.position_rad, HALF_PI + fr.position_rad)),
+        theta_dot_rad_s=np.array((fs.velocity_rad_s, fr.velocity_rad_s)),
+        torque_nm=np.array((fs.torque_nm, fr.torque_nm)),
+        palm_width_m=config.width_from_pinion(palm.position_rad),
+        palm_width_rate_m_s=2.0 * config.pinion_radius_m * palm.velocity_rad_s,
+    )
 
 
 @dataclass
@@ -181,19 +199,11 @@ class HardwareGripper:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def state(self) -> GripperState:
-        c = self.config
+        """The joints now: one Sync Read (its time is added to the tick's bus time)."""
         t = time.monotonic()
-        s = self.bus.read_states(c.ids)
+        servos = self.bus.read_states(self.config.ids)
         self._last_read_s = time.monotonic() - t
-        fs, fr, palm = s[c.sensing_id], s[c.rubber_id], s[c.palm_id]
-        return GripperState(
-            time_s=self.time_s,
-            theta_rad=np.array((HALF_PI + fs.position_rad, HALF_PI + fr.position_rad)),
-            theta_dot_rad_s=np.array((fs.velocity_rad_s, fr.velocity_rad_s)),
-            torque_nm=np.array((fs.torque_nm, fr.torque_nm)),
-            palm_width_m=c.width_from_pinion(palm.position_rad),
-            palm_width_rate_m_s=2.0 * c.pinion_radius_m * palm.velocity_rad_s,
-        )
+        return gripper_state(self.config, servos, self.time_s)
 
     def command_finger_position(self, finger: Finger, theta_rad: float,
                                 profile_velocity_rad_s: float) -> None:

@@ -51,15 +51,15 @@ import math
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from real import control_table as ct
+from real.emulator import EmulatedBus, EmulatedServo, EmulatedTaxelPort, FaultSpec
 from real.hardware import HALF_PI, HardwareConfig
-from real.servo_emulator import EmulatedBus, EmulatedServo, FaultSpec
 from twin.gripper import Finger
 from urdf.spec import ALL_OBJECTS
 
@@ -317,7 +317,7 @@ class TaxelFaults:
 
 
 def parse_faults(text: str | None) -> tuple[FaultSpec, TaxelFaults]:
-    """The ``--faults`` grammar: real.servo_emulator.FaultSpec's items for the servo bus, plus
+    """The ``--faults`` grammar: real.emulator.FaultSpec's items for the servo bus, plus
     ``taxel_garbage=P`` for the taxel stream; ``vanish@T`` takes both ports away at T s."""
     if not text:
         return FaultSpec(), TaxelFaults()
@@ -366,7 +366,7 @@ class EmulatedETroll:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.bus: EmulatedBus | None = None
-        self.taxels = None
+        self.taxels: EmulatedTaxelPort | None = None
         self.world = None
         self._taxel_rate = taxel_rate_hz
         self._grasp_began: float | None = None
@@ -377,7 +377,6 @@ class EmulatedETroll:
 
     # --- lifetime -------------------------------------------------------------------------------
     def start(self) -> tuple[str, str]:
-        from real.tactile import EmulatedTaxelPort
         from twin.taxels import StreamingSensor
 
         p, hw = self.params, self.hardware
@@ -662,7 +661,3 @@ def lockstep_run(params: PlantParams, procedure=None, *, seed: int = 0, index: i
         "truth": {"t": roll.t_s, "object_pos": roll.object_pos_m,
                   "object_quat": roll.object_quat_xyzw},
     }
-
-
-def plant_fields() -> list[str]:
-    return [f.name for f in fields(PlantParams)]

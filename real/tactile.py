@@ -40,9 +40,10 @@ Parts
   <TaxelStreamReader.stats>`). A lost port (unplugged: the read fails, or EOF/EIO on a pty)
   stops the thread and makes the next ``latest``/``drain``/``wait_for_first`` raise
   :class:`TaxelStreamLost` naming the port.
-* :class:`EmulatedTaxelPort`: a device on a pseudo-terminal for tests and the emulated E-TRoll.
-* :class:`StreamRecorder` and :func:`replay_stream`: a recorded stream is the same format with
-  the arrival time first (``arrival_s,device_us,p_0,...``).
+
+Elsewhere: the writer on a pseudo-terminal, for tests and the emulated E-TRoll, is
+:class:`real.emulator.EmulatedTaxelPort`; a recording (the same format with the arrival time
+first, ``arrival_s,device_us,p_0,...``) is :mod:`real.stream_record`.
 """
 
 from __future__ import annotations
@@ -55,16 +56,13 @@ import re
 import select
 import threading
 import time
-import tty
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 import serial
 
-from common.files import check_output
 from urdf.spec import DEFAULT_GRIPPER
 
 try:
@@ -118,11 +116,10 @@ READ_CHUNK_BYTES: int = 65536
 JOIN_TIMEOUT_S: float = 5.0
 
 _TIME_RE = re.compile(rb"[0-9]{1,10}")
-_NUMBER_RE = re.compile(rb"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+#: A decimal number field (``103325.12``, ``103325``, ``1.0e5``; no NaN, no inf), as bytes.
+NUMBER_RE = re.compile(rb"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 _NONFINITE = {b"nan", b"+nan", b"-nan", b"inf", b"+inf", b"-inf", b"infinity", b"+infinity",
               b"-infinity"}
-#: Recording header (first line of a file written by StreamRecorder).
-RECORDING_MAGIC = "# etroll taxel stream recording v1"
 
 
 # --- errors --------------------------------------------------------------------------------------
@@ -201,12 +198,12 @@ def _stamped(s: TaxelSample, device_time_s: float, arrival_time_s: float) -> Tax
 # --- the line format -----------------------------------------------------------------------------
 
 
-def _parse_pressures(fields: list[bytes], first: int = 0) -> np.ndarray:
+def parse_pressures(fields: list[bytes], first: int = 0) -> np.ndarray:
     """Pressures (n,) Pa from decimal fields; ``first`` is the 0-based field number of
     ``fields[0]`` in the line, for the message. Raises :class:`MalformedLine`."""
     out = np.empty(len(fields))
     for i, f in enumerate(fields):
-        if not _NUMBER_RE.fullmatch(f):
+        if not NUMBER_RE.fullmatch(f):
             kind = "nonfinite" if f.lower() in _NONFINITE else "number"
             raise MalformedLine(kind, f"field {first + i}: {f[:20]!r} is not a finite decimal "
                                       "number")
@@ -219,7 +216,9 @@ def _parse_pressures(fields: list[bytes], first: int = 0) -> np.ndarray:
     return out
 
 
-def _split(line: bytes, n_fields: int, what: str) -> list[bytes]:
+def split_fields(line: bytes, n_fields: int, what: str) -> list[bytes]:
+    """``line``'s comma-separated fields, ``n_fields`` of them (``what`` they are, for the
+    message). Raises :class:`MalformedLine` (``encoding``, ``fields``)."""
     if not line.isascii():
         raise MalformedLine("encoding", "line is not ASCII")
     fields = line.split(b",")
@@ -237,12 +236,12 @@ def parse_line(line: bytes, n_taxels: int = DEFAULT_N_TAXELS) -> TaxelSample | N
         line = line[:-1]
     if not line or line.startswith(b"#"):
         return None
-    fields = _split(line, n_taxels + 1, f"device time and {n_taxels} pressures")
+    fields = split_fields(line, n_taxels + 1, f"device time and {n_taxels} pressures")
     t = fields[0]
     if not _TIME_RE.fullmatch(t) or int(t) >= DEVICE_TIME_WRAP_US:
         raise MalformedLine("time", f"device time {t[:20]!r} is not an integer in "
                                     f"[0, 2**32) us")
-    return TaxelSample(int(t) / 1_000_000, math.nan, _parse_pressures(fields[1:], 1))
+    return TaxelSample(int(t) / 1_000_000, math.nan, parse_pressures(fields[1:], 1))
 
 
 def format_sample(device_time_us: int, pressures_pa: Iterable[float] | np.ndarray) -> bytes:
@@ -678,243 +677,3 @@ class TaxelStreamReader:
         if d < 0:
             return dev, None, True
         return dev, d, False
-
-
-# --- the emulated device -------------------------------------------------------------------------
-
-
-class EmulatedTaxelPort:
-    """A taxel device on a pseudo-terminal: give :attr:`port` (``/dev/pts/N``) to a reader.
-
-    The emulator keeps its own slave descriptor open, so writing to the master never fails with
-    EIO while no client has the port open (lines then wait in the pty buffer, ~18 KiB on Linux,
-    and are flushed by the client's open). Writes never block: a line that does not fit is
-    dropped (``dropped``); a line cut short by a full buffer is counted (``truncated``) and the
-    next line starts with a newline so that the client resyncs. Thread-safe. Context manager.
-    """
-
-    def __init__(self) -> None:
-        master, slave = os.openpty()
-        try:
-            tty.setraw(slave)
-            os.set_blocking(master, False)
-            self.port: str = os.ttyname(slave)
-        except BaseException:
-            os.close(master)
-            os.close(slave)
-            raise
-        self._master: int | None = master
-        self._slave: int | None = slave
-        self._lock = threading.Lock()
-        self._cut = False
-        self.vanished = False
-        self.written = 0
-        self.dropped = 0
-        self.truncated = 0
-        self.garbage_bytes = 0
-
-    @property
-    def counts(self) -> dict[str, int]:
-        with self._lock:
-            return {"written": self.written, "dropped": self.dropped,
-                    "truncated": self.truncated, "garbage_bytes": self.garbage_bytes}
-
-    def write_sample(self, device_time_us: int, pressures_pa: Iterable[float] | np.ndarray
-                     ) -> bool:
-        """Write one sample line (:func:`format_sample`; the time wraps at 2**32 us). False if it
-        was dropped (buffer full, or the port vanished). Raises ValueError for a bad sample."""
-        return self.write_line(format_sample(device_time_us, pressures_pa))
-
-    def write_line(self, line: bytes | str) -> bool:
-        """Write one line as given, a ``\\n`` added if it lacks one (fault injection: malformed
-        lines). False if dropped."""
-        data = line.encode("ascii") if isinstance(line, str) else bytes(line)
-        if not data.endswith(b"\n"):
-            data += b"\n"
-        with self._lock:
-            if self._cut:
-                data = b"\n" + data
-            n = self._write(data)
-            if n == len(data):
-                self._cut = False
-                self.written += 1
-                return True
-            if n == 0:
-                self.dropped += 1
-            else:
-                self.truncated += 1
-                self._cut = True
-            return False
-
-    def write_raw(self, data: bytes) -> int:
-        """Write bytes as they are (no newline added); the number written (a full buffer cuts)."""
-        with self._lock:
-            return self._write(bytes(data))
-
-    def write_garbage(self, rng: np.random.Generator, n_bytes: int = 64,
-                      n_taxels: int = DEFAULT_N_TAXELS) -> bytes:
-        """Fault injection: ``n_bytes`` random bytes from ``rng`` (any value, newlines included),
-        then a valid line cut after its first comma and before its end, without a newline.
-        The device's next line completes that truncated one into a malformed line (too many
-        fields), so a reader loses that one line and resyncs at its newline. Returns the bytes
-        as written (a full buffer may cut them)."""
-        if n_bytes < 0:
-            raise ValueError(f"n_bytes must be >= 0, got {n_bytes}")
-        noise = rng.integers(0, 256, int(n_bytes), dtype=np.uint8).tobytes()
-        line = format_sample(int(rng.integers(0, DEVICE_TIME_WRAP_US)),
-                             rng.uniform(9.0e4, 1.1e5, n_taxels))
-        comma = line.index(b",")
-        cut = int(rng.integers(comma + 1, len(line) - 1))
-        data = noise + line[:cut]
-        with self._lock:
-            n = self._write(data)
-            self.garbage_bytes += n
-            return data[:n]
-
-    def vanish(self) -> None:
-        """The device goes away: close the master (and the emulator's slave descriptor); a
-        client's next read sees the end of the port."""
-        with self._lock:
-            self.vanished = True
-            self._close_fds()
-
-    def close(self) -> None:
-        """Close the pty (idempotent)."""
-        with self._lock:
-            self._close_fds()
-
-    def __enter__(self) -> EmulatedTaxelPort:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def _close_fds(self) -> None:
-        for name in ("_master", "_slave"):
-            fd = getattr(self, name)
-            if fd is not None:
-                setattr(self, name, None)
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-
-    def _write(self, data: bytes) -> int:
-        """Under the lock: write what fits now, never wait; bytes written."""
-        if self._master is None:
-            return 0
-        view = memoryview(data)
-        done = 0
-        while done < len(data):
-            try:
-                n = os.write(self._master, view[done:])
-            except BlockingIOError:
-                break
-            except OSError:  # the pty is gone
-                break
-            if n <= 0:
-                break
-            done += n
-        return done
-
-
-# --- record and replay ---------------------------------------------------------------------------
-
-
-class StreamRecorder:
-    """Writes samples to a recording as they are drained: ``rec.write(reader.drain())``.
-
-    A recording is a text file: a header comment, then one line per sample,
-    ``arrival_s,device_us,p_0,...,p_{n-1}``: the arrival time (``time.monotonic()``, s, shortest
-    round-trip repr), the *unwrapped* device time in integer us (may exceed 2**32), the
-    pressures in Pa (shortest round-trip repr: exact). Written incrementally and flushed at each
-    ``write`` (not atomically: a crash keeps what was recorded). The path is checked first
-    (common.files: a regular file or new, never a device). Context manager."""
-
-    def __init__(self, path: str | os.PathLike[str], n_taxels: int | None = None) -> None:
-        self.path = check_output(path)
-        self.n_taxels = n_taxels
-        self.count = 0
-        self._lock = threading.Lock()
-        self._f: IO[str] | None = open(self.path, "w", encoding="ascii", newline="\n")
-        self._header = False
-
-    def write(self, samples: Iterable[TaxelSample]) -> int:
-        """Append ``samples``; the number written. ValueError for a sample of another size than
-        the recording's first."""
-        lines = []
-        with self._lock:
-            if self._f is None:
-                raise ValueError(f"recording {self.path} is closed")
-            for s in samples:
-                if self.n_taxels is None:
-                    self.n_taxels = s.n_taxels
-                if s.n_taxels != self.n_taxels:
-                    raise ValueError(f"sample of {s.n_taxels} taxels in a recording of "
-                                     f"{self.n_taxels}")
-                body = ",".join(repr(v) for v in s.pressures_pa.tolist())
-                lines.append(f"{s.arrival_time_s!r},{round(s.device_time_s * 1e6)},{body}\n")
-            if not self._header:
-                n = "?" if self.n_taxels is None else self.n_taxels
-                self._f.write(f"{RECORDING_MAGIC}: arrival_s,device_us,p_0..p_(n-1) Pa; "
-                              f"n_taxels={n}\n")
-                self._header = True
-            self._f.writelines(lines)
-            self._f.flush()
-            self.count += len(lines)
-        return len(lines)
-
-    def close(self) -> None:
-        with self._lock:
-            if self._f is not None:
-                if not self._header:
-                    self._f.write(f"{RECORDING_MAGIC}: arrival_s,device_us,p_0..p_(n-1) Pa\n")
-                self._f.close()
-                self._f = None
-
-    def __enter__(self) -> StreamRecorder:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def replay_stream(path: str | os.PathLike[str], realtime: bool = False) -> Iterator[TaxelSample]:
-    """The samples of a recording (:class:`StreamRecorder`), in order, with their recorded
-    arrival and device times. ``realtime``: sleep so that samples are yielded with the recorded
-    arrival spacing. Raises ValueError (``path:line: reason``) for a malformed line."""
-    p = Path(path)
-    n: int | None = None
-    t0_host: float | None = None
-    t0_rec = 0.0
-    with open(p, "rb") as f:
-        for lineno, raw in enumerate(f, 1):
-            line = raw.rstrip(b"\n").rstrip(b"\r")
-            if not line or line.startswith(b"#"):
-                continue
-            try:
-                if n is None:
-                    n = line.count(b",") - 1
-                    if n < 1:
-                        raise MalformedLine("fields", "expected arrival_s,device_us,p_0,...")
-                fields = _split(line, n + 2, f"arrival time, device time and {n} pressures")
-                if not _NUMBER_RE.fullmatch(fields[0]):
-                    raise MalformedLine("time", f"arrival time {fields[0][:20]!r} is not a "
-                                                "number")
-                arrival = float(fields[0])
-                if not re.fullmatch(rb"[0-9]+", fields[1]):
-                    raise MalformedLine("time", f"device time {fields[1][:20]!r} is not a "
-                                                "non-negative integer (us)")
-                sample = TaxelSample(int(fields[1]) / 1_000_000, arrival,
-                                     _parse_pressures(fields[2:], 2))
-            except MalformedLine as exc:
-                raise ValueError(f"{p}:{lineno}: {exc}") from None
-            if realtime:
-                now = time.monotonic()
-                if t0_host is None:
-                    t0_host, t0_rec = now, arrival
-                else:
-                    wait = t0_host + (arrival - t0_rec) - now
-                    if wait > 0:
-                        time.sleep(wait)
-            yield sample

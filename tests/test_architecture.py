@@ -26,6 +26,9 @@ ENGINE_FREE = {"twin/controllers.py", "twin/procedure.py", "twin/sensor.py", "tw
                "twin/gripper.py", "twin/geometry.py", "twin/seeds.py", "twin/params.py",
                "twinmode/observer.py",
                "twinmode/trace_metrics.py",
+               # the calibration's sensor fit; its contact.py mirrors the sessions again
+               *(f"twinmode/calibrate/{name}.py" for name in ("sessions", "model", "fit",
+                                                              "result")),
                *(f"twin/sensorfit/{p.name}" for p in (ROOT / "twin" / "sensorfit").glob("*.py"))}
 #: package -> project packages it must never import
 FORBIDDEN = {

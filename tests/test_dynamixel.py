@@ -25,6 +25,7 @@ import serial
 from real import control_table as ct
 from real import protocol as p
 from real.bus import Goal, JointCalibration, ServoBus, ServoBusConfig, ServoInfo
+from real.emulator import EmulatedBus, EmulatedServo, FaultSpec, HardwareErrorAt
 from real.errors import (
     CrcError,
     DynamixelError,
@@ -35,7 +36,6 @@ from real.errors import (
     StatusError,
     WrongModelError,
 )
-from real.servo_emulator import EmulatedBus, EmulatedServo, FaultSpec, HardwareErrorAt
 from urdf.spec import ServoSpec
 
 PH = sdk.PacketHandler(2.0)

@@ -1,6 +1,6 @@
-"""The taxel stream (real/tactile.py) through a real pseudo-terminal: an EmulatedTaxelPort writes,
-a TaxelStreamReader reads with pyserial in its thread. No mocks. Every emulator and reader is
-closed by its own context manager."""
+"""The taxel stream (real/tactile.py, real/stream_record.py) through a real pseudo-terminal: an
+EmulatedTaxelPort (real/emulator/taxels.py) writes, a TaxelStreamReader reads with pyserial in
+its thread. No mocks. Every emulator and reader is closed by its own context manager."""
 
 from __future__ import annotations
 
@@ -11,21 +11,20 @@ import time
 import numpy as np
 import pytest
 
+from real.emulator import EmulatedTaxelPort
+from real.stream_record import StreamRecorder, replay_stream
 from real.tactile import (
     DEFAULT_N_TAXELS,
     DEVICE_TIME_WRAP_US,
     MAX_LINE_BYTES,
     PRESSURE_DECIMALS,
-    EmulatedTaxelPort,
     MalformedLine,
-    StreamRecorder,
     TaxelSample,
     TaxelStreamError,
     TaxelStreamLost,
     TaxelStreamReader,
     format_sample,
     parse_line,
-    replay_stream,
 )
 
 PERIOD_US = 22222  # 45 Hz device clock, us (paper III-C rate)

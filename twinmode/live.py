@@ -22,12 +22,14 @@ import numpy as np
 
 from real import control_table as ct
 from real.bus import ServoBus
-from real.hardware import HALF_PI, HardwareConfig, HardwareGripper
+from real.hardware import HardwareConfig, HardwareGripper, gripper_state
 from twin.gripper import Finger, GripperState
 
 
 class PassiveGripper:
-    """The hand's state from the bus, read only (no write instruction, ever)."""
+    """The hand's state from the bus, read only (no write instruction, ever): the joints are
+    read as :class:`real.hardware.HardwareGripper` reads them (:func:`real.hardware.gripper_state`),
+    the torque is never enabled, no goal is written, and closing leaves the torque as it is."""
 
     def __init__(self, config: HardwareConfig) -> None:
         self.config = config
@@ -41,7 +43,7 @@ class PassiveGripper:
         self._t0 = time.monotonic()
         return self
 
-    def close(self) -> dict:
+    def close(self) -> dict[int, str]:
         return self.bus.close(torque_off=False)
 
     @property
@@ -49,16 +51,8 @@ class PassiveGripper:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def state(self) -> GripperState:
-        c = self.config
-        s = self.bus.read_states(c.ids)
-        fs, fr, palm = s[c.sensing_id], s[c.rubber_id], s[c.palm_id]
-        return GripperState(
-            time_s=self.time_s,
-            theta_rad=np.array((HALF_PI + fs.position_rad, HALF_PI + fr.position_rad)),
-            theta_dot_rad_s=np.array((fs.velocity_rad_s, fr.velocity_rad_s)),
-            torque_nm=np.array((fs.torque_nm, fr.torque_nm)),
-            palm_width_m=c.width_from_pinion(palm.position_rad),
-            palm_width_rate_m_s=2.0 * c.pinion_radius_m * palm.velocity_rad_s)
+        """The joints now: one Sync Read (reads only)."""
+        return gripper_state(self.config, self.bus.read_states(self.config.ids), self.time_s)
 
     def pulling(self) -> Finger:
         """The finger in a position mode pulls (the other pushes in current mode); read from

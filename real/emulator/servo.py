@@ -1,0 +1,351 @@
+"""One emulated Dynamixel XM430-W350-R: its control table and the rules the servo applies to it
+(EEPROM locked while the torque is on, the operating-mode change resets, ranges and limits,
+read-only items, the Hardware Error Status alert, reboot, factory reset, clear).
+
+It does not simulate physics: a plant reads :meth:`EmulatedServo.goals` and writes
+:meth:`EmulatedServo.set_present` (control-table units, thread-safe);
+:meth:`EmulatedServo.step_default_plant` is a trivial plant so that a bus is usable alone. The
+protocol operations (:meth:`~EmulatedServo.read`, :meth:`~EmulatedServo.write`, ...) return the
+status packet's error field; :class:`real.emulator.servo_bus.EmulatedBus` puts them on the wire.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+from real import control_table as ct
+from real import protocol as p
+
+
+@dataclass(frozen=True)
+class ServoGoals:
+    """What the host asked of a servo, in control-table units (see :mod:`real.control_table`)."""
+
+    mode: int
+    torque_enabled: bool
+    goal_position: int
+    goal_velocity: int
+    goal_current: int
+    goal_pwm: int
+    profile_velocity: int
+    profile_acceleration: int
+
+
+#: Bytes of the Factory Reset options that keep the ID (0x01) or the ID and the baud rate (0x02)
+#: (e-manual); 0xFF resets everything.
+_FACTORY_KEEP = {0xFF: (), 0x01: ("id",), 0x02: ("id", "baud_rate")}
+#: Parameters of the Clear instruction that clear the multi-turn position (e-manual).
+_CLEAR_MULTI_TURN = bytes([0x01, 0x44, 0x58, 0x4C, 0x22])
+
+
+class EmulatedServo:
+    """One XM430-W350-R's memory and semantics.
+
+    ``dxl_id``: the ID register (``None``: set by the bus from its mapping, else 1).
+    ``model_number`` / ``firmware_version``: what Ping and the table report (another model number
+    lets a test check the host's model check). ``overrides``: initial raw values by item name,
+    e.g. ``present_position=1000``; EEPROM items are taken as the factory state.
+    """
+
+    def __init__(self, dxl_id: int | None = None, *, model_number: int = ct.MODEL_NUMBER,
+                 firmware_version: int = 48, **overrides: int) -> None:
+        self._lock = threading.RLock()
+        self._mem = bytearray(ct.TABLE_SIZE)
+        self._model_number = int(model_number)
+        self._firmware = int(firmware_version)
+        if not 0 <= self._model_number <= 0xFFFF:
+            raise ValueError(f"model number must be 0-65535, got {model_number}")
+        if not 0 <= self._firmware <= 0xFF:
+            raise ValueError(f"firmware version must be 0-255, got {firmware_version}")
+        self._overrides = dict(overrides)
+        for name in overrides:
+            ct.field(name)  # ValueError on an unknown name
+        self._factory(keep=())
+        if dxl_id is not None:
+            self.set_raw("id", dxl_id)
+        self._registered: tuple[int, bytes] | None = None
+        self._position_f = float(self.get("present_position"))
+        self._t0 = time.monotonic()
+
+    # raw access (no protocol rules: for plants, tests and the bus) -------------------------------
+
+    def get(self, name: str) -> int:
+        """Raw value of item ``name``."""
+        f = ct.field(name)
+        with self._lock:
+            return f.decode(self._mem[f.address:f.end])
+
+    def set_raw(self, name: str, raw: int) -> None:
+        """Set item ``name`` to ``raw``, bypassing the protocol's rules (``ValueError`` if it does
+        not fit the item's bytes)."""
+        f = ct.field(name)
+        data = f.encode(raw)
+        with self._lock:
+            self._mem[f.address:f.end] = data
+            if name == "present_position":
+                self._position_f = float(raw)
+
+    @property
+    def dxl_id(self) -> int:
+        return self.get("id")
+
+    @property
+    def model_number(self) -> int:
+        return self._model_number
+
+    @property
+    def firmware_version(self) -> int:
+        return self._firmware
+
+    def memory(self) -> bytes:
+        """A copy of the whole table."""
+        with self._lock:
+            return bytes(self._mem)
+
+    # the plant hook ------------------------------------------------------------------------------
+
+    def goals(self) -> ServoGoals:
+        """The host's commands, control-table units (thread-safe snapshot)."""
+        with self._lock:
+            return ServoGoals(
+                mode=self.get("operating_mode"),
+                torque_enabled=bool(self.get("torque_enable")),
+                goal_position=self.get("goal_position"),
+                goal_velocity=self.get("goal_velocity"),
+                goal_current=self.get("goal_current"),
+                goal_pwm=self.get("goal_pwm"),
+                profile_velocity=self.get("profile_velocity"),
+                profile_acceleration=self.get("profile_acceleration"),
+            )
+
+    def set_present(self, position: int, velocity: int, current: int) -> None:
+        """Set Present Position, Velocity and Current (control-table units), and Moving from the
+        velocity against the Moving Threshold. ``ValueError`` if a value does not fit."""
+        with self._lock:
+            self.set_raw("present_position", int(position))
+            self.set_raw("present_velocity", int(velocity))
+            self.set_raw("present_current", int(current))
+            self.set_raw("position_trajectory", int(position))
+            self.set_raw("velocity_trajectory", int(velocity))
+            moving = abs(int(velocity)) > self.get("moving_threshold")
+            self.set_raw("moving", int(moving))
+
+    def step_default_plant(self, dt_s: float) -> None:
+        """A trivial plant: torque off holds still; the position modes move towards Goal Position
+        at the Profile Velocity (0 = the Velocity Limit); velocity mode turns at Goal Velocity;
+        current mode holds its position and reports Goal Current; PWM mode holds still."""
+        if dt_s < 0:
+            raise ValueError(f"dt must be >= 0, got {dt_s}")
+        with self._lock:
+            g = self.goals()
+            self.set_raw("realtime_tick", int((time.monotonic() - self._t0) * 1e3) % 32768)
+            pos = self._position_f
+            vel_units, cur = 0, 0
+            if g.torque_enabled and g.mode in (ct.POSITION_MODE, ct.EXTENDED_POSITION_MODE,
+                                               ct.CURRENT_BASED_POSITION_MODE):
+                speed = g.profile_velocity or self.get("velocity_limit")
+                max_step = speed * ct.SPEC.velocity_unit_rad_s * dt_s / ct.SPEC.position_unit_rad
+                err = g.goal_position - pos
+                step = max(-max_step, min(max_step, err))
+                pos += step
+                vel_units = round(math.copysign(speed, err)) if abs(err) > max_step else 0
+                if g.mode == ct.CURRENT_BASED_POSITION_MODE:
+                    cur = 0
+            elif g.torque_enabled and g.mode == ct.VELOCITY_MODE:
+                vel_units = g.goal_velocity
+                pos += vel_units * ct.SPEC.velocity_unit_rad_s * dt_s / ct.SPEC.position_unit_rad
+            elif g.torque_enabled and g.mode == ct.CURRENT_MODE:
+                cur = g.goal_current
+            lo, hi = ct.EXTENDED_POSITION_RANGE
+            pos = min(max(pos, lo), hi)
+            self.set_present(round(pos), vel_units, cur)
+            self._position_f = pos
+            self.set_raw("present_pwm", g.goal_pwm if g.torque_enabled
+                         and g.mode == ct.PWM_MODE else 0)
+
+    # faults --------------------------------------------------------------------------------------
+
+    def inject_hardware_error(self, bit: int) -> None:
+        """Set bit ``bit`` of Hardware Error Status (0 input voltage, 2 overheating, 3 encoder,
+        4 electrical shock, 5 overload); a bit selected in Shutdown (63) turns the torque off."""
+        if not 0 <= bit <= 7:
+            raise ValueError(f"hardware error bit must be 0-7, got {bit}")
+        with self._lock:
+            self.set_raw("hardware_error_status", self.get("hardware_error_status") | 1 << bit)
+            if self.get("shutdown") >> bit & 1:
+                self.set_raw("torque_enable", 0)
+
+    @property
+    def alert(self) -> bool:
+        """Whether status packets carry the Alert bit (a Hardware Error Status bit is set)."""
+        return self.get("hardware_error_status") != 0
+
+    def status_error(self, code: int = 0) -> int:
+        """A status packet's error field: error number ``code`` (0: none), with the Alert bit
+        while a Hardware Error Status bit is set."""
+        return code | (p.ERR_ALERT if self.alert else 0)
+
+    @property
+    def has_registered(self) -> bool:
+        """Whether a Reg Write waits for an Action."""
+        with self._lock:
+            return self._registered is not None
+
+    # protocol operations (return the status packet's error field) -------------------------------
+
+    def read(self, address: int, length: int) -> tuple[int, bytes]:
+        """(error field, data) of a Read. Gaps between items read as 0; beyond the modelled
+        table (148 bytes) is an Access error; a zero length is a Data Length error."""
+        with self._lock:
+            if length <= 0:
+                return self.status_error(p.ERR_DATA_LENGTH), b""
+            if address < 0 or address + length > ct.TABLE_SIZE:
+                return self.status_error(p.ERR_ACCESS), b""
+            return self.status_error(), bytes(self._mem[address:address + length])
+
+    def check_write(self, address: int, data: bytes) -> int:
+        """The error number a Write of ``data`` at ``address`` would get (0 if accepted), no
+        side effect. Order: coverage (Access / Data Length), EEPROM lock (Access), each item's
+        range (Data Range), goals against their limits (Data Limit)."""
+        with self._lock:
+            n = len(data)
+            if n == 0:
+                return p.ERR_DATA_LENGTH
+            if address < 0 or address + n > ct.TABLE_SIZE:
+                return p.ERR_ACCESS
+            items = ct.fields_in(address, n)
+            if not items:
+                return p.ERR_ACCESS
+            for f in items:
+                if f.address < address or f.end > address + n:
+                    return p.ERR_DATA_LENGTH
+                if not f.writable:
+                    return p.ERR_ACCESS
+            if self.get("torque_enable") and any(f.area == "EEPROM" for f in items):
+                return p.ERR_ACCESS
+            values = {f.name: f.decode(data[f.address - address:f.end - address]) for f in items}
+            for f in items:
+                if not f.in_range(values[f.name]):
+                    return p.ERR_DATA_RANGE
+            table = {name: values.get(name, self.get(name)) for name in
+                     ("min_position_limit", "max_position_limit", "current_limit",
+                      "velocity_limit", "pwm_limit")}
+            mode = values.get("operating_mode", self.get("operating_mode"))
+            for f in items:
+                rng = ct.limit_range(f, table, mode)
+                if rng is not None and not rng[0] <= values[f.name] <= rng[1]:
+                    return p.ERR_DATA_LIMIT
+            return 0
+
+    def write(self, address: int, data: bytes) -> int:
+        """Apply a Write (all or nothing) and return the status error field."""
+        data = bytes(data)
+        with self._lock:
+            code = self.check_write(address, data)
+            if code:
+                return self.status_error(code)
+            old_mode = self.get("operating_mode")
+            items = ct.fields_in(address, len(data))
+            for f in items:
+                value = f.decode(data[f.address - address:f.end - address])
+                if f.name == "torque_enable" and value and self._shutdown_latched():
+                    continue  # assumption: torque stays off until a reboot clears the error
+                self._mem[f.address:f.end] = f.encode(value)
+            if self.get("operating_mode") != old_mode:
+                self._mode_changed()
+            return self.status_error()
+
+    def _shutdown_latched(self) -> bool:
+        return bool(self.get("hardware_error_status") & self.get("shutdown"))
+
+    def _mode_changed(self) -> None:
+        # brief/e-manual: a new Operating Mode resets the profile and the goal PWM/current.
+        self.set_raw("profile_velocity", 0)
+        self.set_raw("profile_acceleration", 0)
+        self.set_raw("goal_pwm", self.get("pwm_limit"))
+        self.set_raw("goal_current", self.get("current_limit"))
+        self.set_raw("goal_velocity", 0)
+
+    def reg_write(self, address: int, data: bytes) -> int:
+        """Register a Write for a later Action (checked now; Registered Instruction = 1)."""
+        data = bytes(data)
+        with self._lock:
+            code = self.check_write(address, data)
+            if not code:
+                self._registered = (address, data)
+                self.set_raw("registered_instruction", 1)
+            return self.status_error(code)
+
+    def action(self) -> int:
+        """Run the registered Write, if any (Result Fail when none is registered)."""
+        with self._lock:
+            if self._registered is None:
+                return self.status_error(p.ERR_RESULT_FAIL)
+            address, data = self._registered
+            self._registered = None
+            self.set_raw("registered_instruction", 0)
+            return self.write(address, data)
+
+    def reboot(self) -> None:
+        """Reboot: RAM back to its defaults (torque off, hardware errors cleared), EEPROM and the
+        present position kept, Goal Position = Present Position."""
+        with self._lock:
+            keep = self.get("present_position")
+            for f in ct.FIELDS:
+                if f.area == "RAM" and f.writable or f.name in ("hardware_error_status",
+                                                                "registered_instruction",
+                                                                "moving", "moving_status"):
+                    self.set_raw(f.name, self._initial(f))
+            self.set_raw("goal_pwm", self.get("pwm_limit"))
+            self.set_raw("goal_current", self.get("current_limit"))
+            self.set_present(keep, 0, 0)
+            self.set_raw("goal_position", keep)
+            self._registered = None
+
+    def factory_reset(self, option: int) -> int:
+        """Factory Reset with option 0xFF (all), 0x01 (keep ID) or 0x02 (keep ID and baud);
+        refused (Access) with the torque on, Data Range for another option."""
+        with self._lock:
+            if option not in _FACTORY_KEEP:
+                return self.status_error(p.ERR_DATA_RANGE)
+            if self.get("torque_enable"):
+                return self.status_error(p.ERR_ACCESS)
+            self._factory(keep=_FACTORY_KEEP[option])
+            return self.status_error()
+
+    def clear(self, params: bytes) -> int:
+        """Clear: with the multi-turn key, Present Position back within one turn (torque off
+        only: Result Fail otherwise); other parameters are a Data Range error."""
+        with self._lock:
+            if bytes(params) != _CLEAR_MULTI_TURN:
+                return self.status_error(p.ERR_DATA_RANGE)
+            if self.get("torque_enable"):
+                return self.status_error(p.ERR_RESULT_FAIL)
+            pos = self.get("present_position") % 4096
+            self.set_present(pos, 0, 0)
+            self.set_raw("goal_position", pos)
+            return self.status_error()
+
+    def _initial(self, f: ct.Field) -> int:
+        if f.name == "model_number":
+            return self._model_number
+        if f.name == "firmware_version":
+            return self._firmware
+        return int(self._overrides.get(f.name, f.default))
+
+    def _factory(self, keep: tuple[str, ...]) -> None:
+        with self._lock:
+            kept = {name: self.get(name) for name in keep}
+            present = self.get("present_position") if any(self._mem) else None
+            for f in ct.FIELDS:
+                self.set_raw(f.name, self._initial(f))
+            for name, value in kept.items():
+                self.set_raw(name, value)
+            if present is not None:
+                self.set_raw("present_position", present)
+            self.set_raw("position_trajectory", self.get("present_position"))
+            self.set_raw("goal_position", self.get("present_position"))
+
