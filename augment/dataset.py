@@ -81,6 +81,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from common.files import open_hdf5
+
 DATASET_FORMAT = "etroll-dataset"
 SHARD_FORMAT = "etroll-dataset-shard"
 DATASET_VERSION = 4
@@ -386,14 +388,7 @@ def write_master(out: Path, cfg, shard_size: int, samples: int, complete: bool,
 # ------------------------------------------------------------------ reading
 def open_master(path: str | os.PathLike[str]) -> h5py.File:
     p = Path(path)
-    if not p.exists():
-        raise DatasetError(f"{p}: no such file")
-    if p.is_dir():
-        raise DatasetError(f"{p} is a directory, not a dataset file")
-    try:
-        f = h5py.File(p, "r")
-    except OSError:
-        raise DatasetError(f"{p}: not an HDF5 file (truncated or foreign)") from None
+    f = open_hdf5(p, DatasetError)
     if f.attrs.get("format") != DATASET_FORMAT:
         f.close()
         raise DatasetError(f"{p}: an HDF5 file but not an E-TRoll dataset (no format attribute "

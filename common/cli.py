@@ -119,22 +119,43 @@ def input_file(path: str, what: str = "") -> str:
     """Check an input before opening it: it must exist, be a regular file (a fifo would block
     the reader forever, a directory or a device is not data) and be readable. Raises
     :class:`CliError` with the reason in words; ``what`` names the input (e.g. "model")."""
-    name = f"{path}{' (' + what + ')' if what else ''}"
-    if not os.path.exists(path):
-        raise CliError(f"{name}: no such file")
-    if os.path.isdir(path):
-        raise CliError(f"{name}: a directory, not a file")
-    if not os.path.isfile(path):
-        raise CliError(f"{name}: not a regular file (a fifo, socket or device)")
-    if not os.access(path, os.R_OK):
-        raise CliError(f"{name}: permission denied")
+    from common.files import input_problem
+
+    why = input_problem(path)
+    if why is not None:
+        raise CliError(f"{path}{' (' + what + ')' if what else ''}: {why}")
     return path
+
+
+#: The outputs the running command was asked for, as checked (:func:`output_path`,
+#: :func:`output_dir`): an interrupted command says which of them it wrote.
+ASKED: list[str] = []
+
+
+def interrupted_outputs() -> str:
+    """What an interrupted command wrote of the outputs it was asked for: "" if it was asked
+    for none, else "; written: A; not written: B" (a directory counts as written when a file
+    in it was)."""
+    from pathlib import Path
+
+    from common.files import WRITTEN
+
+    if not ASKED:
+        return ""
+    done, missing = [], []
+    for name in dict.fromkeys(ASKED):
+        p = Path(name).resolve()
+        (done if any(w == p or p in w.parents for w in WRITTEN) else missing).append(name)
+    parts = [f"written: {', '.join(done)}"] if done else []
+    parts += [f"not written: {', '.join(missing)}"] if missing else []
+    return "; " + "; ".join(parts)
 
 
 def output_path(path: str | None, *, force: bool = True, suffixes: tuple[str, ...] = ()
                 ) -> str | None:
     """Check an output path before the work (see :func:`common.files.check_output`); with
-    ``suffixes``, refuse any other file extension. Raises :class:`CliError`."""
+    ``suffixes``, refuse any other file extension. Raises :class:`CliError`. The path is
+    noted in :data:`ASKED`."""
     if path is None:
         return None
     from pathlib import Path
@@ -153,6 +174,7 @@ def output_path(path: str | None, *, force: bool = True, suffixes: tuple[str, ..
         check_output(path, force=force)
     except OutputError as e:
         raise CliError(str(e)) from None
+    ASKED.append(path)
     return path
 
 
@@ -167,6 +189,7 @@ def output_dir(path: str | None, names: tuple[str, ...], *, force: bool = True) 
         check_output_dir(path, names, force=force)
     except OutputError as e:
         raise CliError(str(e)) from None
+    ASKED.append(path)
     return path
 
 

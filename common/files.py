@@ -99,6 +99,11 @@ def _umask() -> int:
     return mask
 
 
+#: Every file this process has written through :func:`write_atomically`, resolved, in order
+#: (what an interrupted command reports as written: :func:`common.cli.interrupted_outputs`).
+WRITTEN: list[Path] = []
+
+
 def write_atomically(path: str | os.PathLike[str], fill: Callable[[str], Any], *,
                      force: bool = True) -> Path:
     """Create or replace the regular file at ``path`` through ``fill(tmp_path)``, which writes the
@@ -124,6 +129,7 @@ def write_atomically(path: str | os.PathLike[str], fill: Callable[[str], Any], *
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    WRITTEN.append(p.resolve())
     return p
 
 
@@ -142,3 +148,37 @@ def write_hdf5_atomically(path: str | os.PathLike[str], fill: Callable[[Any], No
 
 def write_text_atomically(path: str | os.PathLike[str], text: str, *, force: bool = True) -> Path:
     return write_atomically(path, lambda tmp: Path(tmp).write_text(text), force=force)
+
+
+def input_problem(path: str | os.PathLike[str]) -> str | None:
+    """Why ``path`` cannot be read as an input file, in words (None: it can be opened): it
+    must exist, be a regular file (a fifo would block its reader for ever, a directory or a
+    device is not data) and be readable."""
+    p = os.fspath(path)
+    if not os.path.exists(p):
+        return "no such file"
+    if os.path.isdir(p):
+        return "a directory, not a file"
+    if not os.path.isfile(p):
+        return "not a regular file (a fifo, socket or device)"
+    if not os.access(p, os.R_OK):
+        return "permission denied"
+    return None
+
+
+def open_hdf5(path: str | os.PathLike[str], error: type[Exception] = ValueError) -> Any:
+    """Open an HDF5 file for reading (an ``h5py.File``), or raise ``error`` in one line saying
+    why not: :func:`input_problem`, or "not an HDF5 file (truncated or foreign)". The one
+    open-and-check of every reader of the project's HDF5 files."""
+    import errno
+
+    import h5py
+
+    why = input_problem(path)
+    if why is None:
+        try:
+            return h5py.File(path, "r")
+        except OSError as e:
+            why = ("permission denied" if isinstance(e, PermissionError)
+                   or e.errno == errno.EACCES else "not an HDF5 file (truncated or foreign)")
+    raise error(f"{os.fspath(path)}: {why}")

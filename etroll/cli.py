@@ -33,15 +33,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    from common import cli, files
+
+    cli.ASKED.clear()
+    files.WRITTEN.clear()
+    args = None
     try:
+        args = build_parser().parse_args(argv)  # Ctrl-C while the commands load: one line too
         return int(args.func(args) or 0)
     except CliError as e:
         sys.stderr.write(f"etroll {args.command}: error: {e}\n")
         return EXIT_USAGE
     except KeyboardInterrupt:
-        sys.stderr.write("etroll: interrupted\n")
+        prog = f"etroll {args.command}" if args is not None else "etroll"
+        sys.stderr.write(f"{prog}: interrupted{cli.interrupted_outputs()}\n")
         return 130
     except BrokenPipeError:  # e.g. `etroll dataset info F | head`: stop quietly
         devnull = os.open(os.devnull, os.O_WRONLY)

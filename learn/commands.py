@@ -22,6 +22,7 @@ from common.cli import (
     whole_number,
     wrote,
 )
+from common.files import open_hdf5
 
 #: What ``classify --out DIR`` writes into DIR.
 CLASSIFY_OUTPUTS = ("confusion.png", "peaks.png", "results.json")
@@ -275,7 +276,6 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    import h5py
 
     from augment.dataset import DATASET_FORMAT, DatasetError
     from learn.data import load_roll_trace, load_traces
@@ -286,11 +286,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     input_file(args.input)
     try:
         model, names = load_model(args.model)
-        try:
-            with h5py.File(args.input, "r") as f:
-                kind = f.attrs.get("format")
-        except OSError:
-            raise CliError(f"{args.input}: not an HDF5 file") from None
+        with open_hdf5(args.input, CliError) as f:
+            kind = f.attrs.get("format")
         if kind == DATASET_FORMAT:
             data = load_traces(args.input)
             X = data["X"]

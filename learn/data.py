@@ -9,6 +9,7 @@ import os
 import h5py
 import numpy as np
 
+from common.files import open_hdf5
 from twin.sensor import moving_average
 
 #: Analysis windows: the whole Table I procedure, or one rolling motion (the paper's open
@@ -139,16 +140,12 @@ def load_roll_files(paths, window: str = "full", calibration=None) -> dict:
 
 def load_any(paths, window: str = "full") -> dict:
     """One dataset (``etroll augment``) or any number of roll files."""
-    import h5py
 
     paths = [str(p) for p in paths]
     kinds = []
     for path in paths:
-        try:
-            with h5py.File(path, "r") as f:
-                kinds.append(f.attrs.get("format"))
-        except OSError:
-            raise ValueError(f"{path}: not an HDF5 file") from None
+        with open_hdf5(path) as f:
+            kinds.append(f.attrs.get("format"))
     if all(k == "etroll-roll" for k in kinds):
         return load_roll_files(paths, window)
     if len(paths) == 1:

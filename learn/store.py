@@ -37,6 +37,7 @@ import h5py
 import numpy as np
 
 import common.jobs
+from common.files import open_hdf5
 from learn.features import PeakFeatures
 
 FEATURES_FORMAT = "etroll-features-shard"
@@ -247,29 +248,21 @@ def _dataset(path: str | os.PathLike[str]) -> _Dataset:
     from augment.dataset import DATASET_FORMAT, DATASET_VERSION
 
     p = Path(path)
-    if not p.exists():
-        raise FeaturesError(f"{p}: no such file")
-    if not p.is_file():
-        raise FeaturesError(f"{p} is not a regular file (a dataset is the master file of "
-                            "etroll augment)")
-    try:
-        with h5py.File(p, "r") as f:
-            kind = f.attrs.get("format")
-            if kind != DATASET_FORMAT:
-                what = "a roll file" if kind == "etroll-roll" else "not an E-TRoll dataset"
-                raise FeaturesError(f"{p}: {what}; features are stored for etroll augment "
-                                    "datasets")
-            if int(f.attrs.get("version", -1)) != DATASET_VERSION:
-                raise FeaturesError(f"{p}: dataset format version {f.attrs.get('version')}, "
-                                    f"this etroll reads version {DATASET_VERSION}; regenerate "
-                                    "it with etroll augment")
-            return _Dataset(p, str(f.attrs["digest"]), int(f.attrs["n_rolls"]),
-                            int(f.attrs["shard_size"]), float(f.attrs["rate_hz"]),
-                            tuple(int(c) for c in f.attrs["used_channels"]),
-                            [x.decode() if isinstance(x, bytes) else str(x)
-                             for x in f["label_names"][:]])
-    except OSError:
-        raise FeaturesError(f"{p}: not an HDF5 file (truncated or foreign)") from None
+    with open_hdf5(p, FeaturesError) as f:
+        kind = f.attrs.get("format")
+        if kind != DATASET_FORMAT:
+            what = "a roll file" if kind == "etroll-roll" else "not an E-TRoll dataset"
+            raise FeaturesError(f"{p}: {what}; features are stored for etroll augment "
+                                "datasets")
+        if int(f.attrs.get("version", -1)) != DATASET_VERSION:
+            raise FeaturesError(f"{p}: dataset format version {f.attrs.get('version')}, "
+                                f"this etroll reads version {DATASET_VERSION}; regenerate "
+                                "it with etroll augment")
+        return _Dataset(p, str(f.attrs["digest"]), int(f.attrs["n_rolls"]),
+                        int(f.attrs["shard_size"]), float(f.attrs["rate_hz"]),
+                        tuple(int(c) for c in f.attrs["used_channels"]),
+                        [x.decode() if isinstance(x, bytes) else str(x)
+                         for x in f["label_names"][:]])
 
 
 def _options(ds: _Dataset, method: str, window: str) -> tuple[PeakFeatures, dict, str]:

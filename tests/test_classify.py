@@ -217,3 +217,21 @@ def test_a_recording_recalibrated_with_its_own_calibration_is_the_stored_trace()
     doubled = replace(cal, slope_pa_per_n=cal.slope_pa_per_n * 2)
     np.testing.assert_allclose(load_roll_trace(path, doubled), again / 2, rtol=1e-6,
                                atol=1e-6)
+
+
+def test_an_interrupted_classify_says_which_outputs_it_wrote(small_dataset, tmp_path,
+                                                             monkeypatch, capsys):
+    """`classify --out res --save-model m.skops` interrupted while saving the model left res/
+    and no model without saying so."""
+    import learn.models
+
+    def interrupted(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(learn.models, "save_model", interrupted)
+    out_dir, model = tmp_path / "res", tmp_path / "m.skops"
+    assert main(["classify", str(small_dataset), "--out", str(out_dir), "--save-model",
+                 str(model)]) == 130
+    err = capsys.readouterr().err
+    assert err == f"etroll classify: interrupted; written: {out_dir}; not written: {model}\n"
+    assert (out_dir / "results.json").is_file() and not model.exists()

@@ -283,3 +283,82 @@ def test_reproduce_does_not_create_missing_parents(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no such directory" in err[0]
     assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_while_the_commands_load_is_one_line(monkeypatch, capsys):
+    """Ctrl-C in the first ~0.3 s (while every package's commands are imported) printed a
+    50-line KeyboardInterrupt traceback."""
+    import etroll.cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(etroll.cli, "build_parser", interrupted)
+    assert main(["palm-study"]) == 130
+    err = capsys.readouterr().err
+    assert err == "etroll: interrupted\n"
+
+
+@pytest.mark.parametrize("case", ["missing", "directory", "fifo", "foreign", "unreadable"])
+def test_every_hdf5_reader_says_why_it_cannot_open_a_file_in_the_same_words(case, tmp_path,
+                                                                             monkeypatch):
+    """Permission denied read as "not an HDF5 file (truncated or foreign)", a missing file
+    as "not an HDF5 file" in classify and predict: every reader now opens through
+    common.files.open_hdf5."""
+    from augment.dataset import DatasetError, info
+    from learn.data import load_traces
+    from learn.store import FeaturesError, load_stored
+    from twin.io import check_roll_file, read_roll_file
+    from twinmode.compare import SessionError, load_session
+    from twinmode.session import read_session
+
+    path = tmp_path / "f.h5"
+    if case == "directory":
+        path.mkdir()
+    elif case == "fifo":
+        os.mkfifo(path)
+    elif case in ("foreign", "unreadable"):
+        path.write_text("not hdf5")
+    if case == "unreadable":  # as root every file is readable: the check is what is tested
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode, **kw: os.fspath(p) != str(path)
+                            and real_access(p, mode, **kw))
+    why = {"missing": "no such file", "directory": "a directory, not a file",
+           "fifo": "not a regular file (a fifo, socket or device)",
+           "foreign": "not an HDF5 file (truncated or foreign)",
+           "unreadable": "permission denied"}[case]
+    expected = f"{path}: {why}"
+    readers = [(info, DatasetError), (read_roll_file, ValueError), (read_session, ValueError),
+               (load_traces, ValueError), (load_stored, FeaturesError),
+               (load_session, SessionError)]
+    for read, error in readers:
+        with pytest.raises(error) as e:
+            read(str(path))
+        assert str(e.value) == expected, read.__name__
+    assert check_roll_file(path) == [expected]
+    if case == "unreadable":
+        return  # the monkeypatch does not reach a subprocess
+    for cmd in (["classify", str(path)], ["dataset", "info", str(path)],
+                ["features", str(path)], ["compare", str(path)]):
+        res = subprocess.run([sys.executable, "-m", "etroll", *cmd], capture_output=True,
+                             text=True, timeout=120)
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(lines) == 1 and lines[0].endswith(expected), \
+            (cmd, res.stderr)
+
+
+def test_an_interrupted_roll_says_which_outputs_it_wrote(tmp_path, monkeypatch, capsys):
+    """`roll --out r.h5 --plot r.png` interrupted after the roll file left r.h5 and no PNG
+    without saying so."""
+    import twin.plots
+
+    def interrupted(*args, **kw):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(twin.plots, "fig10", interrupted)
+    out, plot = tmp_path / "r.h5", tmp_path / "r.png"
+    assert main(["roll", "--out", str(out), "--plot", str(plot)]) == 130
+    err = capsys.readouterr().err
+    assert err == f"etroll roll: interrupted; written: {out}; not written: {plot}\n"
+    assert out.is_file() and not plot.exists()
+    assert not list(tmp_path.glob(".*"))  # no temporary file left

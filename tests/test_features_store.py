@@ -313,7 +313,7 @@ def test_bad_input_one_line_exit_2_nothing_written(case, dataset, tmp_path):
     ds = copy_dataset(dataset, tmp_path / "a")
     args = ["features", str(ds)]
     message = {"missing": "no such file", "not_hdf5": "not an HDF5 file",
-               "roll_file": "a roll file", "directory": "not a regular file",
+               "roll_file": "a roll file", "directory": "a directory, not a file",
                "incomplete": "incomplete dataset", "foreign_shard": "belongs to another dataset",
                "workers_0": "argument --workers: must be >= 1",
                "bad_method": "argument --method: invalid choice"}[case]

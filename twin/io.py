@@ -25,7 +25,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from common.files import write_hdf5_atomically
+from common.files import open_hdf5, write_hdf5_atomically
 
 ROLL_FORMAT = "etroll-roll"
 ROLL_FORMAT_VERSION = 2  # 2: object poses in the link (mesh) frame, roll index in the config
@@ -81,11 +81,7 @@ def save_roll(roll, path: str | os.PathLike[str], taxels=None, force: bool = Tru
 def read_roll_file(path: str | os.PathLike[str]) -> dict:
     """Read a roll file into a dict of arrays plus ``config``/``summary``; raises ``ValueError``
     for a file that is not an E-TRoll roll."""
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path}: not an HDF5 file ({e})") from None
-    with f:
+    with open_hdf5(path) as f:
         if f.attrs.get("format") != ROLL_FORMAT:
             raise ValueError(f"{path}: not an E-TRoll roll file")
         out: dict = {k: f[k][()] for k in f if isinstance(f[k], h5py.Dataset)}
@@ -139,9 +135,9 @@ def check_roll_file(path: str | os.PathLike[str]) -> list[str]:
     import numpy as np
 
     try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        return [f"{path}: not an HDF5 file ({e})"]
+        f = open_hdf5(path)
+    except ValueError as e:
+        return [str(e)]
     problems: list[str] = []
     with f:
         if f.attrs.get("format") != ROLL_FORMAT:

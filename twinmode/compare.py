@@ -50,6 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.signal import argrelmax, correlate, correlation_lags
 
+from common.files import open_hdf5
 from learn.features import PAPER_CHANNELS, PAPER_RATE_HZ, check_rate, peak_features
 from twinmode.trace_metrics import loaded, nrmse, rezero, taxel_name
 
@@ -385,14 +386,7 @@ def load_session(path: str | os.PathLike[str], channels: Sequence[int] | None = 
     from twin.sensor import moving_average
 
     p = str(path)
-    if not os.path.isfile(p):
-        raise SessionError(f"{p}: no such file" if not os.path.exists(p) else
-                           f"{p}: not a regular file")
-    try:
-        f = h5py.File(p, "r")
-    except OSError:
-        raise SessionError(f"{p}: not an HDF5 file") from None
-    with f:
+    with open_hdf5(p, SessionError) as f:
         kind = f.attrs.get("format")
         kind = kind.decode() if isinstance(kind, bytes) else kind
         if kind != SESSION_FORMAT:

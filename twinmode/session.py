@@ -49,6 +49,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from common.files import open_hdf5
 from twin.gripper import GripperState
 from twinmode.observer import OBSERVER_FIELDS
 
@@ -212,11 +213,7 @@ class SessionWriter:
 
 def read_session(path: str | os.PathLike[str]) -> dict:
     """A session as a dict of arrays and attributes (``ValueError``: not a session)."""
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path}: not an HDF5 file ({e})") from None
-    with f:
+    with open_hdf5(path) as f:
         if f.attrs.get("format") != SESSION_FORMAT:
             raise ValueError(f"{path}: not an E-TRoll twin session")
         out: dict = {k: f[k][()] for k in _SERIES if k in f}
