@@ -95,16 +95,23 @@ def test_urdf_check_says_so_on_success():
 
 
 def test_unwritable_out_leaves_no_file(tmp_path):
+    """A directory the user cannot write into: by its mode, or, for root (whom modes do not
+    stop), by the immutable attribute, which stops root too."""
     locked = tmp_path / "locked"
     locked.mkdir()
     os.chmod(locked, 0o500)
+    immutable = os.geteuid() == 0
+    if immutable:
+        subprocess.run(["chattr", "+i", str(locked)], check=True)
     try:
-        if os.access(locked, os.W_OK):  # root ignores permissions
-            pytest.skip("running as a user that can write anywhere")
         res = run_cli("roll", "--out", str(locked / "r.h5"))
-        assert res.returncode == 2
+        lines = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(lines) == 1, res.stderr
+        assert "not writable" in lines[0] or "cannot create files" in lines[0], lines
         assert list(locked.iterdir()) == []
     finally:
+        if immutable:
+            subprocess.run(["chattr", "-i", str(locked)], check=True)
         os.chmod(locked, 0o700)
 
 
@@ -212,9 +219,15 @@ def test_fig10_says_its_time_window(roll_of, monkeypatch):
     assert "18-32 s" in figs[0]._suptitle.get_text()
 
 
-def test_snapshot_bad_times(tmp_path):
-    res = run_cli("snapshot", "--times", "-1", "--out", str(tmp_path / "f.png"))
-    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+@pytest.mark.parametrize("times", [["-1"], ["5", "999"]])
+def test_snapshot_bad_times(tmp_path, times):
+    """A time past the roll's end (Table I lasts ~33 s) was clamped to the last frame
+    without a word."""
+    res = run_cli("snapshot", "--times", *times, "--out", str(tmp_path / "f.png"))
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    if "999" in times:
+        assert "past the end of the roll" in lines[0], lines
     assert not (tmp_path / "f.png").exists()
 
 

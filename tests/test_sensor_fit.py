@@ -588,3 +588,18 @@ def test_register_adds_fit_and_show():
     assert args.func is sensorfit.cmd_sensor_fit and args.plot is None
     args = parser.parse_args(["sensor", "show", "s.toml"])
     assert args.func is sensorfit.cmd_sensor_show
+
+
+def test_an_unreadable_recording_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
+    """An unreadable CSV raised PermissionError (a traceback). As root every file is
+    readable, so the refusal is driven through the access check itself."""
+    import os
+
+    src = Path(_csv(tmp_path, "rec.csv", "t_s,x_m,force_n,p0_pa,p1_pa\n"
+                    + "\n".join(_good_rows())))
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **kw: os.fspath(p) != str(src)
+                        and real_access(p, mode, **kw))
+    code, _, err = run(["sensor", "fit", str(src), "--out", str(tmp_path / "s.toml")], capsys)
+    assert code == 2 and err.strip() == f"etroll sensor: error: {src}: permission denied", err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec.csv"]

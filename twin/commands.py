@@ -214,6 +214,11 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
 
     if args.times is not None and any(t < 0 for t in args.times):
         raise CliError("--times must be >= 0")
+    from twin.procedure import TABLE_I
+
+    if args.times is not None and max(args.times) > TABLE_I.nominal_duration_s():
+        raise CliError(f"--times {max(args.times):g}: past the end of the roll (Table I "
+                       f"lasts about {TABLE_I.nominal_duration_s():.1f} s)")
     if not args.out and not args.gif:
         raise CliError("nothing to write: give --out FRAMES.png, --gif ANIMATION.gif, or both")
     if not args.gif:

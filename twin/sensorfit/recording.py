@@ -171,11 +171,9 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray, list[int], dict]:
 def _read_hdf5(path: Path) -> tuple[list[str], np.ndarray, list[int], dict]:
     import h5py
 
-    try:
-        f = h5py.File(path, "r")
-    except OSError as e:
-        raise ValueError(f"{path}: not a readable HDF5 file ({e})") from None
-    with f:
+    from common.files import open_hdf5
+
+    with open_hdf5(path) as f:
         names = [k for k in f.keys() if isinstance(f[k], h5py.Dataset)]
         if not names:
             raise ValueError(f"{path}: no datasets at the root (expected {COLUMNS_DOC})")
@@ -202,13 +200,17 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
     """A probe recording (CSV or HDF5, ``docs/sensor_fit.md``), validated; ValueError with one
     line naming the file and the problem (missing or unknown columns, non-numbers, NaN,
     non-increasing time, one taxel, a probe that never touches or never moves)."""
+    from common.files import input_problem
+
     p = Path(path)
-    if not p.exists():
-        raise ValueError(f"{path}: no such file")
-    if not p.is_file():
-        raise ValueError(f"{path}: not a regular file")
-    with open(p, "rb") as fh:
-        magic = fh.read(8)
+    why = input_problem(p)
+    if why is not None:
+        raise ValueError(f"{path}: {why}")
+    try:
+        with open(p, "rb") as fh:
+            magic = fh.read(8)
+    except OSError as e:
+        raise ValueError(f"{path}: {e.strerror.lower() if e.strerror else e}") from None
     is_h5 = magic.startswith(b"\x89HDF") or p.suffix.lower() in (".h5", ".hdf5")
     names, data, lines, meta = _read_hdf5(p) if is_h5 else _read_csv(p)
     where = "row" if is_h5 else "line"
