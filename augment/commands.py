@@ -168,11 +168,16 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
 
 def cmd_dataset_info(args: argparse.Namespace) -> int:
     from augment.dataset import DatasetError, info
+    from common.files import open_hdf5
+    from twin.io import ROLL_FORMAT, roll_file_info
 
     input_file(args.file)
     try:
-        summary = info(args.file)
-    except DatasetError as e:
+        with open_hdf5(args.file, DatasetError) as f:
+            kind = f.attrs.get("format")
+        # a roll file (etroll roll --out, etroll hw run), which dataset check accepts too
+        summary = roll_file_info(args.file) if kind == ROLL_FORMAT else info(args.file)
+    except (DatasetError, ValueError) as e:
         raise CliError(str(e)) from None
     print_summary(summary, args.json)
     return 0

@@ -293,6 +293,12 @@ def cmd_predict(args: argparse.Namespace) -> int:
             X = data["X"]
             truth = [data["label_names"][int(k)] for k in data["y"]]
         else:
+            from twin.io import roll_file_info
+
+            procedure = roll_file_info(args.input)["procedure"]
+            if procedure != "table1":  # the models learn Table I rolls only
+                warn(prog, f"{args.input} is a {procedure} run, not a Table I roll: the model "
+                     "was trained on Table I rolls, so its label is no classification")
             X, truth = load_roll_trace(args.input), None
         pred = model.predict(X)
     except (ModelFileError, DatasetError, ValueError, OSError) as e:

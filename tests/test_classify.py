@@ -80,8 +80,17 @@ def test_predict_a_single_roll_file(small_dataset, tmp_path, capsys):
     assert main(["roll", "--object", "hexagon", "--seed", "3", "--out", str(roll)]) == 0
     capsys.readouterr()
     assert main(["predict", "--model", str(model), str(roll), "--json"]) == 0
-    pred = json.loads(capsys.readouterr().out)["predictions"]
+    out = capsys.readouterr()
+    pred = json.loads(out.out)["predictions"]
     assert len(pred) == 1 and pred[0] in ("cylinder", "hexagon", "square")
+    assert out.err == ""  # a Table I roll: nothing to warn about
+    # a recorded run of another procedure (the twin-mode swap run) is labelled, with a warning
+    # that it is not a Table I roll (it used to be labelled without a word)
+    swap = Path(__file__).parent / "data" / "swap_run.h5"
+    assert main(["predict", "--model", str(model), str(swap), "--json"]) == 0
+    out = capsys.readouterr()
+    assert len(json.loads(out.out)["predictions"]) == 1
+    assert out.err.count("\n") == 1 and "is a swap run, not a Table I roll" in out.err, out.err
 
 
 @pytest.mark.parametrize("args, message", [

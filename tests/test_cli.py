@@ -375,3 +375,24 @@ def test_an_interrupted_roll_says_which_outputs_it_wrote(tmp_path, monkeypatch, 
     assert err == f"etroll roll: interrupted; written: {out}; not written: {plot}\n"
     assert out.is_file() and not plot.exists()
     assert not list(tmp_path.glob(".*"))  # no temporary file left
+
+
+def test_dataset_info_reads_a_roll_file_as_dataset_check_does(tmp_path, capsys):
+    """`dataset info run.h5` refused a hardware run that `dataset check` accepts."""
+    from twin.io import read_roll_file
+
+    run = os.path.join(os.path.dirname(__file__), "data", "swap_run.h5")
+    roll = tmp_path / "r.h5"
+    assert main(["roll", "--object", "square", "--seed", "2", "--out", str(roll)]) == 0
+    capsys.readouterr()
+    for path, source, procedure, obj in ((run, "hardware", "swap", "cylinder"),
+                                         (str(roll), "simulation", "table1", "square")):
+        assert main(["dataset", "check", path]) == 0
+        capsys.readouterr()
+        assert main(["dataset", "info", path, "--json"]) == 0
+        got = json.loads(capsys.readouterr().out)
+        t = read_roll_file(path)["t"]
+        assert (got["kind"], got["source"], got["procedure"], got["object"]) == (
+            "roll file", source, procedure, obj)
+        assert got["samples"] == t.size and got["duration_s"] == pytest.approx(t[-1] - t[0],
+                                                                              abs=1e-3)

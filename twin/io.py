@@ -129,6 +129,37 @@ def read_drive_events(group: h5py.Group) -> list:
 _ROLL_SERIES = ("t", "phase", "theta", "theta_dot", "torque", "palm_width")
 
 
+def roll_file_info(path: str | os.PathLike[str]) -> dict:
+    """A summary of a roll file (``etroll roll --out``, ``etroll hw run``): where it came from,
+    the object and procedure, its length and how it ended, and its own summary's figures;
+    ``ValueError`` (one line) for a file that is not a roll file."""
+    import json
+
+    with open_hdf5(path) as f:
+        if f.attrs.get("format") != ROLL_FORMAT:
+            raise ValueError(f"{path}: not an E-TRoll roll file")
+        try:
+            summary = json.loads(f.attrs.get("summary", "{}"))
+            config = json.loads(f.attrs.get("config", "{}"))
+            phases = json.loads(f.attrs.get("phase_names", "[]"))
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: a roll file whose attributes are not JSON "
+                             "(etroll dataset check says more)") from None
+        t = f["t"][()] if "t" in f else None
+        out = {"file": str(path), "kind": "roll file",
+               "source": str(f.attrs.get("source", "simulation")),
+               "object": summary.get("object", config.get("object_name")),
+               "procedure": summary.get("procedure", "table1"),  # etroll roll: Table I
+               "phases": phases, "ended": str(f.attrs.get("ended", "complete")),
+               "samples": int(t.size) if t is not None else None,
+               "duration_s": round(float(t[-1] - t[0]), 3) if t is not None and t.size else None,
+               "rate_hz": float(f.attrs["rate_hz"]) if "rate_hz" in f.attrs else None,
+               "taxels": "taxels" in f,
+               "package_version": str(f.attrs.get("package_version", "?"))}
+    out["summary"] = {k: v for k, v in summary.items() if k not in out}
+    return out
+
+
 def check_roll_file(path: str | os.PathLike[str]) -> list[str]:
     """Everything wrong with a roll file (simulated or recorded), one line each; empty: it is
     intact and learn/ can use it."""
