@@ -359,3 +359,32 @@ def test_augment_snapshots_more_than_the_rolls_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--snapshots 4: the dataset has 3 rolls" in err[0]
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("fmt", ["gif", "mp4"])
+def test_a_frame_factory_writes_the_same_animation_as_a_list(fmt, tmp_path):
+    """A GIF render held every frame three times over (900 MB for a Table I roll); made
+    from a factory, no RGB frame is kept, and the file is the same."""
+    from twin.snapshots import write_animation
+
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    frames = [np.roll(base, 3 * i, axis=1) for i in range(13)]
+    made = []
+
+    def factory():
+        made.append(1)
+        return iter([f.copy() for f in frames])
+
+    a, b = tmp_path / f"list.{fmt}", tmp_path / f"factory.{fmt}"
+    assert write_animation(frames, a, 10.0) == 13
+    assert write_animation(factory, b, 10.0, count=13) == 13
+    assert len(made) == (2 if fmt == "gif" else 1)  # GIF: palette pass, then the frames
+    if fmt == "gif":
+        assert a.read_bytes() == b.read_bytes()
+    else:
+        import imageio_ffmpeg
+
+        assert imageio_ffmpeg.count_frames_and_secs(str(b))[0] == 13
+    with pytest.raises(ValueError, match="frame count"):
+        write_animation(factory, tmp_path / "x.gif", 10.0)

@@ -294,9 +294,11 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
                    f"{len(rec.animation)} frames, one every {play['roll_s_per_frame']:.3g} s "
                    f"of roll time shown for {play['shown_s_per_frame']:.3g} s: "
                    f"{play['speed_up']:g}x real time")
-        n = write_animation(animation_images(rec.animation, traces.calibrated_n, roll.t_s,
-                                             roll.phase, layout, roll.phase_names),
-                            args.gif, fps, force=args.force, comment=comment)
+        n = write_animation(lambda: animation_images(rec.animation, traces.calibrated_n,
+                                                     roll.t_s, roll.phase, layout,
+                                                     roll.phase_names),
+                            args.gif, fps, force=args.force, comment=comment,
+                            count=len(rec.animation))
         print(f"animation: {n} frames of {size[0]}x{size[1]}, {play['speed_up']:g}x real time "
               f"({roll.duration_s:.1f} s of roll in {n * play['shown_s_per_frame']:.1f} s), "
               f"rendered by {rec.renderer}")

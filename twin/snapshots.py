@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -544,57 +544,72 @@ MP4_MISSING = ("writing MP4 needs imageio-ffmpeg: pip install 'etroll-twin[anim]
                "(or write a .gif)")
 
 
-def write_animation(images: Iterator[np.ndarray] | Sequence[np.ndarray],
+def write_animation(images: Callable[[], Iterator[np.ndarray]] | Sequence[np.ndarray],
                     path: str | os.PathLike[str], fps: float, force: bool = True,
-                    comment: str = "") -> int:
+                    comment: str = "", count: int | None = None) -> int:
     """Write animation frames (H, W, 3) uint8 to ``path``: GIF through Pillow (one palette for
-    the whole animation, no dithering: identical input, identical bytes) or MP4 (H.264,
-    through imageio-ffmpeg). Atomic; returns the frame count."""
+    the whole animation, from a spread of frames; no dithering: identical input, identical
+    bytes) or MP4 (H.264, through imageio-ffmpeg). Atomic; returns the frame count.
+
+    ``images``: the frames, or a function that makes them afresh (an iterator each call) with
+    their ``count``: then no frame is kept as RGB (a GIF: a first pass for the palette's
+    frames, a second that quantises each frame as it is made; an MP4: one pass), so memory
+    holds one RGB frame, not the whole animation's."""
     from pathlib import Path
 
     from common.files import write_atomically
 
     fmt = Path(path).suffix.lower().lstrip(".")
-    frames = list(images)
-    if not frames:
+    if callable(images):
+        make, n = images, count
+        if n is None:
+            raise ValueError("a frame factory needs the frame count")
+    else:
+        kept = list(images)
+        make, n = (lambda: iter(kept)), len(kept)
+    if not n:
         raise ValueError("no animation frames")
     if fmt == "gif":
         from PIL import Image
 
-        pil = [Image.fromarray(f) for f in frames]
-        step = max(1, len(pil) // 6)  # the palette from a spread of frames, side by side
-        sample = pil[::step]
+        step = max(1, n // 6)  # the palette from a spread of frames, side by side
+        sample = [Image.fromarray(f) for i, f in enumerate(make()) if i % step == 0]
         mosaic = Image.new("RGB", (sample[0].width * len(sample), sample[0].height))
         for i, im in enumerate(sample):
             mosaic.paste(im, (i * im.width, 0))
         palette = mosaic.quantize(colors=255, method=Image.Quantize.MEDIANCUT)
-        quant = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in pil]
+        del sample, mosaic
 
         def fill(tmp: str) -> None:
-            quant[0].save(tmp, format="GIF", save_all=True, append_images=quant[1:],
-                          duration=gif_delay_cs(fps) * 10, loop=0, optimize=False,
-                          comment=comment.encode()[:255] if comment else b"")
+            quant = (Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE)
+                     for f in make())
+            next(quant).save(tmp, format="GIF", save_all=True, append_images=quant,
+                             duration=gif_delay_cs(fps) * 10, loop=0, optimize=False,
+                             comment=comment.encode()[:255] if comment else b"")
     elif fmt == "mp4":
         try:
             import imageio_ffmpeg
         except ImportError:
             raise RuntimeError(MP4_MISSING) from None
-        h, w = frames[0].shape[:2]
 
         def fill(tmp: str) -> None:
+            frames = make()
+            first = next(frames)
+            h, w = first.shape[:2]
             params = ["-f", "mp4"] + (["-metadata", f"comment={comment}"] if comment else [])
             writer = imageio_ffmpeg.write_frames(tmp, (w, h), fps=fps, codec="libx264",
                                                  pix_fmt_out="yuv420p", macro_block_size=1,
                                                  quality=7, output_params=params,
                                                  ffmpeg_log_level="error")
             writer.send(None)
+            writer.send(np.ascontiguousarray(first))
             for f in frames:
                 writer.send(np.ascontiguousarray(f))
             writer.close()
     else:
         raise ValueError(f"{path}: unsupported animation format; use .gif or .mp4")
     write_atomically(path, fill, force=force)
-    return len(frames)
+    return n
 
 
 # ---------------------------------------------------------------------------- one call
