@@ -42,7 +42,7 @@ def test_etroll_roll_equals_the_same_index_of_etroll_augment(tmp_path, capsys):
 
 
 def test_frames_do_not_change_the_roll():
-    from twin.render import roll_frames
+    from twin.snapshots import snapshot_roll
 
     x0, a0 = initial_pose("square", 3)
     cfg = RollConfig("square", x0_m=x0, angle0_rad=a0, seed=3, palm="fixed", fixed_width_m=0.07)
@@ -63,8 +63,10 @@ def test_frames_do_not_change_the_roll():
     np.testing.assert_array_equal(sense_roll(plain).raw_pa, sense_roll(framed).raw_pa)
     # the snapshot's roll keeps the configuration's fixed palm
     np.testing.assert_allclose(plain.palm_width_m, 0.07, atol=2e-4)
-    frames = roll_frames(cfg, [0.0, 100.0], width=64, height=48)
-    assert [round(t) for t, _ in frames][0] == 0 and frames[1][0] > 20
+    shot = snapshot_roll(cfg, [0.0, 100.0], width=64, height=48)  # the one render path
+    frames = shot.recorder.frames
+    assert round(frames[0].time_s) == 0 and frames[1].time_s > 20 and frames[1].final
+    np.testing.assert_array_equal(shot.roll.theta_rad, plain.theta_rad)
 
 
 def test_dataset_layout_follows_the_sensor_not_a_constant():

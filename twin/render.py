@@ -328,21 +328,3 @@ def snapshot(world: SimWorld, width: int = 480, height: int = 360,
         image = label_fingers(image, finger_pixels(world, list(cam.view), list(cam.proj),
                                                    width, height))
     return image
-
-
-def roll_frames(config, times_s: list[float], width: int = 320, height: int = 240,
-                procedure=None, renderer: str = "auto") -> list[tuple[float, np.ndarray]]:
-    """Run the roll of ``config`` through :func:`twin.roll.run_roll` (the same code path and
-    settings as ``etroll roll``; rendering does not change the roll) and render the hand at the
-    requested times, fingers named; times past the end show the final pose. The annotated
-    frames (taxels, contacts, text) are :func:`twin.snapshots.snapshot_roll`'s."""
-    from twin.procedure import TABLE_I
-    from twin.roll import run_roll
-    from twin.snapshots import FrameRecorder
-
-    procedure = procedure or TABLE_I
-    rec = FrameRecorder(times_s=times_s, width=width, height=height, procedure=procedure,
-                        renderer=renderer)
-    with rec:
-        run_roll(config, procedure, on_tick=rec.on_tick, on_finish=rec.on_finish)
-    return [(f.time_s, label_fingers(f.image, f.finger_px)) for f in rec.frames]
