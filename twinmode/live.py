@@ -85,7 +85,8 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
     ``diverged: ...`` (twinmode.observer.session_problems), not ``complete``. Returns (the
     closed session's path, the exception that
     stopped the run or None); the torque is off (active) or untouched (passive) by then."""
-    from real.tactile import TaxelStreamError, TaxelStreamLost, TaxelStreamReader
+    from real.tactile import TaxelStreamReader
+    from real.taxel_format import TaxelStreamError, TaxelStreamLost
     from twin.procedure import run_procedure
     from twin.taxels import StreamingSensor, unit
     from twinmode.mirror import Mirror, estimate_initial_x0, pulling_by_phase
@@ -173,8 +174,9 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
             every = max(1, round(0.2 * rate))  # the servos' modes re-read every 0.2 s
             t0 = time.monotonic()
             k = 0
+            pull = Finger.RUBBER
             while duration_s is None or k * dt < duration_s:
-                pull = gripper.pulling() if k % every == 0 else gripper._pulling
+                pull = gripper.pulling() if k % every == 0 else pull
                 tick(k, gripper.state(), 0, pull)
                 k += 1
                 remaining = t0 + k * dt - time.monotonic()
