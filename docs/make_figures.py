@@ -12,7 +12,11 @@ older than the code that draws it:
   default-plant Table I run stepped in lockstep, mirrored with the observer; docs/twin_mode.md);
 - confusion_90.png, peaks_90.png: ``etroll augment --out paper90.h5 && etroll classify paper90.h5
   --out DIR`` (the paper's 90 rolls; docs/learning.md);
-- confusion_150_five_classes.png: the same with five classes (docs/learning.md).
+- confusion_150_five_classes.png: the same with five classes (docs/learning.md);
+- performance (performance.md): the table between its markers, rendered from the benchmarks'
+  records (docs/benchmarks/NAME.json, written by ``python benchmarks/record.py NAME.py ARGS``)
+  by docs/performance_table.py; it runs nothing (``--only performance``: a second). With
+  another ``--out-dir``, docs/performance.md is copied there with the table rewritten.
 
 ``--quick`` makes the datasets 3 rolls a class (a smoke run; the figures are then not the
 docs'). About 4 minutes on 2 cores without it.
@@ -34,6 +38,10 @@ sys.path.insert(0, str(ROOT))
 FIGURES = ("fig10_hexagon.png", "fig10_cylinder.png", "snapshot_strip.png", "roll.gif",
            "animation_frame.png", "compare_example.png", "confusion_90.png", "peaks_90.png",
            "confusion_150_five_classes.png")
+#: what --only chooses from: the images, and docs/performance.md's table
+TARGETS = (*FIGURES, "performance")
+#: the file each target writes in --out-dir
+OUTPUTS = {**{name: name for name in FIGURES}, "performance": "performance.md"}
 
 
 def etroll(*argv: str) -> None:
@@ -75,23 +83,40 @@ def classified(objects: list[str], per_class: int, work: Path, name: str) -> Pat
     return results
 
 
+def performance_table(out: Path) -> None:
+    """docs/performance.md with its table rendered from docs/benchmarks/*.json, written to
+    ``out`` (atomically)."""
+    sys.path.insert(0, str(ROOT / "docs"))
+    import performance_table as pt
+
+    from common.files import write_text_atomically
+
+    page = pt.splice(pt.PAGE.read_text(), pt.render(pt.load_records()))
+    write_text_atomically(out, page)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out-dir", default=str(ROOT / "docs"))
     ap.add_argument("--quick", action="store_true", help="3 rolls a class (smoke run)")
-    ap.add_argument("--only", nargs="+", choices=FIGURES, default=None)
+    ap.add_argument("--only", nargs="+", choices=TARGETS, default=None)
     args = ap.parse_args(argv)
     out = Path(args.out_dir)
     if not out.is_dir():
         ap.error(f"--out-dir {out}: not a directory")
-    want = set(args.only or FIGURES)
+    want = set(args.only or TARGETS)
     from common.files import OutputError, check_output
 
     for name in want:  # every destination checked before the work: regular files only
         try:
-            check_output(out / name)
+            check_output(out / OUTPUTS[name])
         except OutputError as e:
             ap.error(str(e))
+    if "performance" in want:  # first: it takes no time, and a bad record stops the rest
+        try:
+            performance_table(out / "performance.md")
+        except ValueError as e:
+            raise SystemExit(f"make_figures.py: performance: {e}") from None
     per_class = 3 if args.quick else 30
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
@@ -119,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                              per_class, work, "five")
             shutil.copyfile(res / "confusion.png", out / "confusion_150_five_classes.png")
     for name in sorted(want):
-        print(f"written to {out / name}")
+        print(f"written to {out / OUTPUTS[name]}")
     return 0
 
 

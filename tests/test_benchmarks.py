@@ -86,7 +86,71 @@ TWIN_LOOP_FIGURES = {
 
 
 def test_every_benchmark_has_a_smoke_run():
-    assert sorted(p.name for p in BENCH.glob("*.py")) == sorted(SMOKE)
+    # record.py runs the others (test_record_writes_what_the_benchmark_printed)
+    assert sorted(p.name for p in BENCH.glob("*.py")) == sorted({*SMOKE, "record.py"})
+
+
+def test_record_writes_what_the_benchmark_printed(tmp_path):
+    """benchmarks/record.py keeps a benchmark's JSON lines with the command as run, its date,
+    duration, machine and load, in DIR/NAME.json; the lines have the fields a direct run prints
+    (the values are timings: they differ from run to run)."""
+    import datetime
+    import os
+
+    res = subprocess.run([sys.executable, str(BENCH / "record.py"), "world_choices.py",
+                          "--out-dir", str(tmp_path)], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["world_choices.json"]
+    rec = json.loads((tmp_path / "world_choices.json").read_text())
+    assert set(rec) == {"benchmark", "command", "date", "seconds", "machine", "load_average",
+                        "lines"}
+    assert rec["benchmark"] == "world_choices.py"
+    assert rec["command"] == "python benchmarks/world_choices.py"
+    start = datetime.datetime.fromisoformat(rec["date"])
+    assert start.utcoffset() == datetime.timedelta(0)
+    assert abs(datetime.datetime.now(datetime.UTC) - start).total_seconds() < 600
+    assert 0 < rec["seconds"] < 600
+    assert f"{os.cpu_count()} logical cores" in rec["machine"] and "GiB" in rec["machine"]
+    assert [len(x) for x in rec["load_average"]] == [3, 3]
+    direct = subprocess.run([sys.executable, str(BENCH / "world_choices.py")],
+                            capture_output=True, text=True, timeout=600, check=True)
+    lines = [json.loads(ln) for ln in direct.stdout.splitlines() if ln.strip()]
+
+    def keys(x):
+        return {k: keys(v) for k, v in x.items()} if isinstance(x, dict) else None
+
+    assert [keys(x) for x in rec["lines"]] == [keys(x) for x in lines]
+    assert all(isinstance(x["target_met"], bool) for x in rec["lines"])
+
+
+def test_record_keeps_nothing_of_a_failed_run(tmp_path):
+    """A benchmark that fails, or prints what is not a JSON object, is not recorded; a
+    destination that is not a regular file is refused before the run."""
+    sys.path.insert(0, str(BENCH))
+    import record
+
+    assert record.parse_lines('{"a": 1}\n\n{"b": 2}\n') == [{"a": 1}, {"b": 2}]
+    for bad in ('{"a": 1}\nrolls done\n', "[1, 2]\n", ""):
+        with pytest.raises(ValueError):
+            record.parse_lines(bad)
+    name, args, out = record.parse_args(["--out-dir", "D", "collect_emulated_rolls.py",
+                                         "--out-dir", "rolls"])
+    assert (name, args, str(out)) == ("collect_emulated_rolls.py", ["--out-dir", "rolls"], "D")
+    assert record.parse_args(["dataset_bytes.py", "--per-class", "3", "--out-dir", "D"])[1:] \
+        == (["--per-class", "3"], Path("D"))
+    (tmp_path / "world_choices.json").mkdir()  # not a regular file: refused, nothing run
+    res = subprocess.run([sys.executable, str(BENCH / "record.py"), "world_choices.py",
+                          "--out-dir", str(tmp_path)], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 1 and "nothing recorded" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    failing = subprocess.run([sys.executable, str(BENCH / "record.py"), "mirror_drive.py",
+                              "--no-such-option", "--out-dir", str(tmp_path / "new")],
+                             capture_output=True, text=True, timeout=300)
+    assert failing.returncode == 1
+    assert failing.stderr.strip().splitlines()[-1].startswith("record.py: nothing recorded")
+    assert not (tmp_path / "new").exists()
 
 
 @pytest.fixture(scope="module")

@@ -59,3 +59,48 @@ def test_the_figures_script_redraws_into_the_directory_given(tmp_path):
     bad = subprocess.run([sys.executable, str(ROOT / "docs" / "make_figures.py"), "--out-dir",
                           str(tmp_path / "nowhere")], capture_output=True, text=True)
     assert bad.returncode == 2 and "not a directory" in bad.stderr
+
+
+def test_the_performance_table_is_its_records():
+    """docs/performance.md's table is what docs/performance_table.py renders from the records in
+    docs/benchmarks/ (``python docs/make_figures.py --only performance``): a table edited by
+    hand, or a record written without its table, fails here. Every benchmark has its row, and
+    every row's command runs a benchmark that exists."""
+    import json
+    import shlex
+    import sys
+
+    sys.path.insert(0, str(ROOT / "docs"))
+    import performance_table as pt
+
+    benchmarks = {p.name for p in (ROOT / "benchmarks").glob("*.py")} - {"record.py"}
+    assert set(pt.ROWS) == benchmarks
+    records = [json.loads(p.read_text()) for p in sorted((ROOT / "docs" / "benchmarks")
+                                                         .glob("*.json"))]
+    table = pt.render(records)
+    assert pt.block((ROOT / "docs" / "performance.md").read_text()) == table
+    rows = [r for r in table.splitlines()[2:] if r.startswith("| ")]  # below the header
+    assert len(rows) == len(benchmarks)
+    for row in rows:
+        command = shlex.split(row.rsplit("`", 2)[1])
+        assert command[0] == "python" and command[1].startswith("benchmarks/"), row
+        assert (ROOT / command[1]).is_file() and command[1] != "benchmarks/record.py", row
+
+
+def test_the_figures_script_writes_the_performance_table(tmp_path):
+    """``make_figures.py --only performance`` runs nothing: the page, its table rendered from
+    the records, where asked (here a copy in another directory), and nothing else."""
+    import subprocess
+    import sys
+
+    sys.path.insert(0, str(ROOT / "docs"))
+    import performance_table as pt
+
+    res = subprocess.run([sys.executable, str(ROOT / "docs" / "make_figures.py"), "--out-dir",
+                          str(tmp_path), "--only", "performance"], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["performance.md"]
+    page = (tmp_path / "performance.md").read_text()
+    assert pt.block(page) == pt.render(pt.load_records())
+    assert page == (ROOT / "docs" / "performance.md").read_text()
