@@ -4,6 +4,12 @@ the file docs/performance.md's table is rendered from (``python docs/make_figure
 performance``).
 
     python benchmarks/record.py NAME.py [ARGS...] [--out-dir DIR]
+    python benchmarks/record.py --from-lines FILE --date DATE NAME.py [ARGS...]
+
+The second form records an earlier run whose lines the benchmark itself kept (its
+``--json-out FILE``: an hour-long run is not run again to be recorded): ``ARGS`` are the
+arguments that run had, ``DATE`` when it ran (UTC, ``YYYY-MM-DDTHH:MM:SSZ``); the record says
+``"from_lines": FILE`` and has no duration or load.
 
 ``ARGS`` go to the benchmark. ``--out-dir DIR`` is this script's own when it comes before
 ``NAME.py`` or as the last two arguments; a benchmark that takes an ``--out-dir`` of its own
@@ -61,10 +67,15 @@ def load_average() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+#: ``--from-lines FILE --date DATE`` (an earlier run's kept lines), set by :func:`parse_args`
+EARLIER: dict[str, str] = {}
+
+
 def parse_args(argv: list[str]) -> tuple[str, list[str], Path]:
     """(benchmark file name, its arguments, the output directory); SystemExit(2) on a misuse."""
     out_dir: str | None = None
     rest = list(argv)
+    EARLIER.clear()
     while rest and rest[0].startswith("-"):
         opt = rest.pop(0)
         if opt in ("-h", "--help"):
@@ -74,6 +85,8 @@ def parse_args(argv: list[str]) -> tuple[str, list[str], Path]:
             out_dir = rest.pop(0)
         elif opt.startswith("--out-dir="):
             out_dir = opt.split("=", 1)[1]
+        elif opt in ("--from-lines", "--date") and rest:
+            EARLIER[opt[2:].replace("-", "_")] = rest.pop(0)
         else:
             raise SystemExit(f"{USAGE}\nrecord.py: unknown option {opt!r} before NAME.py")
     if not rest:
@@ -88,6 +101,14 @@ def parse_args(argv: list[str]) -> tuple[str, list[str], Path]:
         raise SystemExit(f"{USAGE}\nrecord.py: no benchmark {rest[0]!r} (one of: {known})")
     if out_dir == "":
         raise SystemExit(f"{USAGE}\nrecord.py: empty --out-dir")
+    if EARLIER and set(EARLIER) != {"from_lines", "date"}:
+        raise SystemExit(f"{USAGE}\nrecord.py: --from-lines FILE needs --date DATE, and back")
+    if EARLIER:
+        try:
+            datetime.datetime.strptime(EARLIER["date"], "%Y-%m-%dT%H:%M:%SZ")
+        except ValueError:
+            raise SystemExit(f"{USAGE}\nrecord.py: --date {EARLIER['date']!r}: give UTC as "
+                             "YYYY-MM-DDTHH:MM:SSZ") from None
     return name, args, Path(out_dir) if out_dir is not None else DEFAULT_OUT_DIR
 
 
@@ -140,6 +161,29 @@ def record(name: str, args: list[str], out_dir: Path) -> Path:
     return write_text_atomically(out_dir / dest_name, dumps(rec))
 
 
+def record_earlier(name: str, args: list[str], out_dir: Path, lines_file: str,
+                   date: str) -> Path:
+    """The record of an earlier run of ``benchmarks/NAME`` with ``args`` whose JSON lines the
+    benchmark kept in ``lines_file`` (its ``--json-out``), made at ``date``."""
+    sys.path.insert(0, str(ROOT))
+    from common.files import check_output_dir, input_problem, write_text_atomically
+
+    dest_name = Path(name).stem + ".json"
+    check_output_dir(out_dir, [dest_name])
+    why = input_problem(lines_file)
+    if why is not None:
+        raise RuntimeError(f"--from-lines {lines_file}: {why}")
+    try:
+        lines = parse_lines(Path(lines_file).read_text())
+    except ValueError as e:
+        raise RuntimeError(f"--from-lines {lines_file}: {e}") from None
+    rec = {"benchmark": name, "command": shlex.join(["python", f"benchmarks/{name}", *args]),
+           "date": date, "seconds": None, "machine": machine(), "load_average": None,
+           "from_lines": lines_file, "lines": lines}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return write_text_atomically(out_dir / dest_name, dumps(rec))
+
+
 def dumps(rec: dict) -> str:
     """The record as JSON, a field a line and a benchmark's line a line (readable diffs)."""
     head = [f" {json.dumps(k)}: {json.dumps(v)}" for k, v in rec.items() if k != "lines"]
@@ -153,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     from common.files import OutputError
 
     try:
-        path = record(name, args, out_dir)
+        path = (record_earlier(name, args, out_dir, EARLIER["from_lines"], EARLIER["date"])
+                if EARLIER else record(name, args, out_dir))
     except (RuntimeError, OutputError) as e:
         print(f"record.py: nothing recorded: {e}", file=sys.stderr)
         return 1

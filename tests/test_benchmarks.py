@@ -221,3 +221,27 @@ def test_the_calibration_payoff_table_in_the_docs_is_its_file():
     assert len(rows) == 2 + 6 * (len(lines) - 1)
     missing = [r for r in rows if r not in doc]
     assert not missing, missing[:3]
+
+
+def test_record_from_the_lines_an_earlier_run_kept(tmp_path):
+    """An hour-long run is recorded from the lines it kept (its --json-out), with the date it
+    ran and no duration or load; a bad lines file or date records nothing."""
+    lines = tmp_path / "lines.jsonl"
+    lines.write_text('{"x": 1, "target_x": 2, "target_met": false}\n')
+    cmd = [sys.executable, str(BENCH / "record.py"), "--from-lines", str(lines), "--date",
+           "2026-12-21T10:58:39Z", "--out-dir", str(tmp_path / "out"), "twin_accuracy.py",
+           "--sessions", "3"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    rec = json.loads((tmp_path / "out" / "twin_accuracy.json").read_text())
+    assert rec["command"] == "python benchmarks/twin_accuracy.py --sessions 3"
+    assert rec["date"] == "2026-12-21T10:58:39Z" and rec["from_lines"] == str(lines)
+    assert rec["seconds"] is None and rec["load_average"] is None
+    assert rec["lines"] == [{"x": 1, "target_x": 2, "target_met": False}]
+    for bad in (["--date", "yesterday"], ["--from-lines", str(tmp_path / "none")]):
+        args = list(cmd)
+        i = args.index(bad[0])
+        args[i + 1] = bad[1]
+        res = subprocess.run(args + ["--out-dir", str(tmp_path / "bad")], capture_output=True,
+                             text=True, timeout=60)
+        assert res.returncode != 0 and not (tmp_path / "bad").exists(), res.stderr
