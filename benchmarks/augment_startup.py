@@ -1,15 +1,21 @@
-"""Start-up and memory of ``etroll augment`` against the size of the request: for each requested
-number of rolls (default 10^3 and 10^6), the generator runs as a process with 2 local workers
-for a fixed window; this measures the time until the progress bar shows the first finished roll,
-the peak resident memory (VmHWM) of every process of the generator at the end of the window (the
+"""Start-up and early memory of ``etroll augment`` against the size of the request: for each
+requested number of rolls (default 10^3 and 10^6), the generator runs as a process with 2 local
+workers for a fixed window (``--window`` s) and is then stopped; this measures the time until
+the progress bar shows the first finished roll, the peak resident memory within that window
+(VmHWM, read at the end of the window, of every process of the generator then running: the
 driver, and the largest worker), and the master file's size; then it stops the generator with
 SIGTERM (the generator's clean stop: exit 143, resumable) and checks the exit code.
+
+The memory figures are peaks within the first ``--window`` s of each run only, not over a
+whole run (a run of 10^6 rolls takes days): they show whether the request's size costs memory
+up front, not what a run holds by its end. For the peak RSS of whole runs against their size,
+see ``benchmarks/augment_memory.py``.
 
     python benchmarks/augment_startup.py [--rolls 1000 1000000] [--window 20] [--workers 2]
 
 Targets (issue "datasets at scale"): the first roll is done within 5 s of the command starting,
-for any request; memory flat: the peak of the largest request at most 1.10x that of the
-smallest.
+for any request; memory flat within the window: the peak RSS within the first ``--window`` s of
+the largest request at most 1.10x that of the smallest.
 """
 
 from __future__ import annotations
@@ -27,8 +33,8 @@ import threading
 import time
 from pathlib import Path
 
-#: Targets: seconds from the command's start to the first finished roll; peak RSS of the
-#: largest request over the smallest's (dimensionless).
+#: Targets: seconds from the command's start to the first finished roll; peak RSS within the
+#: first window of the largest request over the smallest's (dimensionless).
 TARGET_FIRST_ROLL_S = 5.0
 TARGET_MEMORY_RATIO = 1.10
 
@@ -94,8 +100,8 @@ def measure(n_rolls: int, workers: int, window_s: float, directory: Path) -> dic
     reader.join(timeout=5)
     workers_hwm = [v for p, v in hwm.items() if p != proc.pid]
     return {"rolls_requested": n_rolls, "first_roll_s": round(first[0], 2) if first else None,
-            "driver_peak_rss_mb": round(hwm.get(proc.pid, 0.0), 1),
-            "worker_peak_rss_mb": round(max(workers_hwm, default=0.0), 1),
+            "driver_peak_rss_mb_in_window": round(hwm.get(proc.pid, 0.0), 1),
+            "worker_peak_rss_mb_in_window": round(max(workers_hwm, default=0.0), 1),
             "master_kb_after_window": round(master_kb, 1), "window_s": window_s,
             "exit_code_after_sigterm": code}
 
@@ -116,11 +122,17 @@ def main() -> None:
                                      and row["exit_code_after_sigterm"] == 128 + signal.SIGTERM)
             rows.append(row)
             print(json.dumps(row))
-    peak = [max(r["driver_peak_rss_mb"], r["worker_peak_rss_mb"]) for r in rows]
+    peak = [max(r["driver_peak_rss_mb_in_window"], r["worker_peak_rss_mb_in_window"])
+            for r in rows]
     ratio = peak[-1] / peak[0] if peak[0] else float("nan")
     print(json.dumps({"rolls_requested": [r["rolls_requested"] for r in rows],
-                      "peak_rss_mb": peak, "memory_ratio_largest_to_smallest": round(ratio, 3),
-                      "target_memory_ratio": TARGET_MEMORY_RATIO,
+                      "window_s": args.window,
+                      "peak_rss_mb_in_window": peak,
+                      "memory_ratio_largest_to_smallest_in_window": round(ratio, 3),
+                      "what": f"peak RSS (VmHWM) of the largest process within the first "
+                      f"{args.window:g} s of each run, not over a whole run (whole runs: "
+                      "benchmarks/augment_memory.py)",
+                      "target_memory_ratio_in_window": TARGET_MEMORY_RATIO,
                       "target_met": bool(ratio <= TARGET_MEMORY_RATIO)}))
 
 

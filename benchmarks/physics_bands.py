@@ -9,12 +9,19 @@ cost.
     python benchmarks/physics_bands.py [--per-class 30] [--cv-seeds 5] [--workers 2]
 
 Bands checked on the faster setting (one JSON line each setting, then one line comparing):
-the palm study's dynamic rotation within 2 deg of the no-slip prediction and its contact
-travel within 0.5 mm of the touched arc (tests/test_roll.py's bands); Table I durations within
-the paper's 32.6-33.8 s and samples within 1,500 +- 50; slip no larger than with PyBullet's
-default; every Table III model's mean accuracy within 2 sd of the default's, the sd of a
-difference of two accuracies from the fold choice (the CV seeds' pooled sd) and from the rolls
-(binomial, n rolls each).
+the palm study's dynamic rotation within 2 deg of the no-slip prediction (a looser band than
+tests/test_roll.py's 0.4 deg for the world's own palm study) and its contact travel within
+0.5 mm of the touched arc (tests/test_roll.py's band); Table I durations within the paper's
+32.6-33.8 s and samples within 1,500 +- 50; slip no larger than with PyBullet's default; every
+Table III model's mean accuracy within 2 sd of the default's; and a dataset roll's CPU seconds
+no more than with the default (the change must not cost CPU).
+
+The two settings classify the same rolls (the same configuration and roll indices: the same
+objects, poses and sensor draws, only the physics differs) with the same folds and model seeds
+(same labels, same CV seed), so their accuracies are paired, not independent samples: the sd of
+their difference comes from the per-roll differences of correctness (McNemar-like: only the
+discordant rolls, right in one setting and wrong in the other, count), over the rolls and
+across the CV seeds (formula in :func:`paired_difference`).
 """
 
 from __future__ import annotations
@@ -79,7 +86,7 @@ def _dataset_roll(args: tuple) -> tuple:
 
 def run_setting(breaking_m: float, per_class: int, cv_seeds: int, workers: int) -> dict:
     from augment.config import build_config
-    from augment.dataset import derive, max_samples, taxel_params
+    from augment.layout import derive, max_samples, taxel_params
     from learn.data import _filtered
     from learn.features import PeakFeatures
     from learn.models import evaluate
@@ -104,9 +111,12 @@ def run_setting(breaking_m: float, per_class: int, cv_seeds: int, workers: int) 
     y = np.array([r[4] for r in ok])
     feats = PeakFeatures(fs=TABLE_I.rate_hz, channels=sensor.used_channels, method="paper")
     accs: dict[str, list[float]] = {}
+    correct: dict[str, list[np.ndarray]] = {}  # per model, per CV seed: each ok roll right?
     for seed in range(cv_seeds):
-        for name, acc in evaluate(X, y, cv=3, seed=seed, features=feats)["models"].items():
+        res = evaluate(X, y, cv=3, seed=seed, features=feats)
+        for name, acc in res["models"].items():
             accs.setdefault(name, []).append(acc)
+            correct.setdefault(name, []).append(np.asarray(res["predictions"][name]) == y)
     return {
         "contact_breaking_m": breaking_m,
         "cpu_s_per_roll": round(float(np.mean([r[1] for r in out])), 3),
@@ -120,7 +130,43 @@ def run_setting(breaking_m: float, per_class: int, cv_seeds: int, workers: int) 
         "table_iii": {n: {"mean": round(float(np.mean(a)), 4), "sd": round(float(np.std(a)), 4)}
                       for n, a in accs.items()},
         "rolls": len(out),
+        # not printed: for compare()'s paired noise band
+        "_paired": {"index": [r[0] for r in ok], "correct": correct},
     }
+
+
+def paired_difference(base: dict, fast: dict, name: str) -> dict:
+    """Accuracy difference fast - default of model ``name`` over the rolls both settings
+    classified (a roll failed in either is left out: the folds then differ between the two, and
+    the pairing is of rolls only), and its noise, paired.
+
+    d[s, i] = correct_fast[s, i] - correct_default[s, i], in {-1, 0, 1}, for CV seed s = 1..S
+    and roll i = 1..n (the same roll, fold and model seed in both settings). The difference is
+    D = mean over s and i of d; D_s = mean_i d[s, i] is seed s's difference.
+      rolls: var_rolls = (mean_i dbar_i^2 - D^2) / n, dbar_i = mean_s d[s, i] (roll i's
+        difference averaged over the seeds): the sampling variance of a mean of n paired
+        differences. With one seed it is McNemar's, (b + c)/n^2 - (b - c)^2/n^3, b and c the
+        discordant rolls (right only with the default; right only with the fast setting):
+        rolls both get right, or both wrong, add nothing.
+      folds: var_folds = var_s(D_s) / S (sample variance, ddof 1; 0 with one seed): the fold
+        choice's variance of the seeds' mean difference.
+      noise_2sd = 2 sqrt(var_rolls + var_folds)."""
+    bi, fi = base["_paired"]["index"], fast["_paired"]["index"]
+    common = sorted(set(bi) & set(fi))
+    bpos, fpos = [bi.index(i) for i in common], [fi.index(i) for i in common]
+    d = np.stack([f[fpos].astype(int) - b[bpos].astype(int) for b, f in
+                  zip(base["_paired"]["correct"][name], fast["_paired"]["correct"][name],
+                      strict=True)])  # (S, n)
+    n_seeds, n = d.shape
+    diff, per_seed = float(d.mean()), d.mean(axis=1)
+    var_rolls = (float(np.mean(d.mean(axis=0) ** 2)) - diff ** 2) / n
+    var_folds = float(np.var(per_seed, ddof=1)) / n_seeds if n_seeds > 1 else 0.0
+    noise = 2 * math.sqrt(max(var_rolls, 0.0) + var_folds)
+    return {"difference": round(diff, 4), "noise_2sd": round(noise, 4),
+            "sd_rolls": round(math.sqrt(max(var_rolls, 0.0)), 4),
+            "sd_folds": round(math.sqrt(var_folds), 4), "paired_rolls": n,
+            "discordant_rolls": [int(np.count_nonzero(row)) for row in d],
+            "within": bool(abs(diff) <= noise)}
 
 
 def compare(base: dict, fast: dict) -> dict:
@@ -138,14 +184,9 @@ def compare(base: dict, fast: dict) -> dict:
     models = {}
     for name, f in fast["table_iii"].items():
         b = base["table_iii"][name]
-        # noise of a difference of two accuracies: the fold choice (the CV seeds' pooled sd) and
-        # the rolls themselves (binomial: each setting's rolls are a sample of n)
-        p = (f["mean"] + b["mean"]) / 2
-        noise = 2 * math.sqrt((f["sd"] ** 2 + b["sd"] ** 2) / 2 + 2 * p * (1 - p) / fast["rolls"])
+        # paired: the same rolls, folds and seeds in both settings (paired_difference)
         models[name] = {"default": b["mean"], "fast": f["mean"],
-                        "difference": round(f["mean"] - b["mean"], 4),
-                        "noise_2sd": round(noise, 4),
-                        "within": bool(abs(f["mean"] - b["mean"]) <= noise)}
+                        **paired_difference(base, fast, name)}
     checks = {
         "palm_rotation_within_2_deg": bands["palm_dynamic_rotation_vs_no_slip_deg"] <= 2.0,
         "palm_travel_within_0.5_mm": bands["palm_travel_vs_arc_mm"] <= 0.5,
@@ -172,7 +213,8 @@ def main() -> None:
     res = {}
     for m in (DEFAULT_M, FAST_M):
         res[m] = run_setting(m, args.per_class, args.cv_seeds, args.workers)
-        print(json.dumps({**res[m], "target_met": res[m]["failed_rolls"] == 0,
+        shown = {k: v for k, v in res[m].items() if not k.startswith("_")}
+        print(json.dumps({**shown, "target_met": res[m]["failed_rolls"] == 0,
                           "target_failed_rolls": 0}))
     print(json.dumps(compare(res[DEFAULT_M], res[FAST_M])))
 

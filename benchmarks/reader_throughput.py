@@ -3,8 +3,17 @@
 at scale): for a few batch sizes and three field sets (the stored ``raw_counts`` alone; the
 derived ``calibrated``; all four decoded poses), each time from opening the file (both verify
 every shard first) to the last batch, best of ``--repeat``. Also rolls a second through
-``ds[i]`` one roll at a time (a torch-style map dataset), and the peak of traced numpy
-allocations (tracemalloc) of each way for ``calibrated``.
+``ds[i]`` one roll at a time (a torch-style map dataset).
+
+Memory, for ``calibrated``: each way (``load``; the reader at each batch size) runs once in a
+child process of its own (this script's ``--child`` mode), which reads its peak resident set
+size (``getrusage(RUSAGE_SELF).ru_maxrss``) after its imports (the baseline) and again after the
+work: ``peak_rss_mb_calibrated`` is that peak, ``rss_over_baseline_mb_calibrated`` the peak less
+the baseline (what the work added, HDF5's C buffers and numpy's arrays alike), and
+``baseline_rss_mb_calibrated`` the baseline. (Resident memory, not traced Python allocations:
+tracemalloc does not see HDF5's own buffers.) The child is started through ``/bin/sh``, which
+forks it, so its ``ru_maxrss`` does not start at this process's peak: a process ``exec``'d
+straight from this one would inherit that high-water mark.
 
 Generates ``--per-class`` rolls of each object (``etroll augment``) in a temporary directory,
 or reads ``--dataset PATH``.
@@ -20,9 +29,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
+import subprocess
+import sys
 import tempfile
 import time
-import tracemalloc
 from pathlib import Path
 
 #: Target: reader rolls/s at the largest batch size / load's rolls/s, every field set
@@ -40,13 +51,38 @@ def best_s(fn, repeat: int) -> float:
     return min(times)
 
 
-def peak_mb(fn) -> float:
-    tracemalloc.start()
-    try:
-        fn()
-        return tracemalloc.get_traced_memory()[1] / 2**20
-    finally:
-        tracemalloc.stop()
+def child(way: str, path: Path, fields: tuple[str, ...], batch_size: int) -> dict:
+    """``--child`` mode: the imports (the baseline), then one read, in this process; its peak
+    resident set size before and after the read, in KiB (``ru_maxrss`` is KiB on Linux)."""
+    import h5py  # noqa: F401  (everything the read imports, before the baseline)
+    import numpy  # noqa: F401
+
+    import augment  # noqa: F401
+    from augment.dataset import load
+
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if way == "load":
+        load(path, fields=fields)
+    else:
+        stream(path, fields, batch_size)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"baseline_kib": base, "peak_kib": peak}
+
+
+def rss_mb(way: str, path: Path, fields: tuple[str, ...], batch_size: int = 0) -> dict:
+    """Peak RSS of one read in a child process of its own, and its baseline after imports (MB).
+    ``sh`` forks the child (``; exit $?`` keeps it from exec'ing in place): a fresh process
+    whose ``ru_maxrss`` starts at the shell's, not at this process's high-water mark."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", way, "--dataset", str(path),
+           "--fields", *fields, "--batch-sizes", str(max(batch_size, 1))]
+    res = subprocess.run(["/bin/sh", "-c", '"$0" "$@"; exit $?', *cmd], capture_output=True,
+                         text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"--child {way} failed: {res.stderr.strip()}")
+    kib = json.loads(res.stdout.strip().splitlines()[-1])
+    peak, base = kib["peak_kib"] / 1024, kib["baseline_kib"] / 1024
+    return {"peak": round(peak, 1), "over_baseline": round(peak - base, 1),
+            "baseline": round(base, 1)}
 
 
 def stream(path: Path, fields: tuple[str, ...], batch_size: int) -> int:
@@ -88,10 +124,14 @@ def measure(path: Path, batch_sizes: list[int], repeat: int) -> dict:
         out["ratio_to_load"][name] = {str(bs): round(r / base, 3) for bs, r in rates.items()}
     out["getitem_rolls_per_s"] = {
         "calibrated": round(n / best_s(lambda: items(path, ("calibrated",)), repeat), 1)}
-    out["peak_mb_calibrated"] = {
-        "load": round(peak_mb(lambda: load(path, fields=("calibrated",))), 2),
-        "reader": {str(bs): round(peak_mb(lambda b=bs: stream(path, ("calibrated",), b)), 2)
-                   for bs in batch_sizes}}
+    cal = ("calibrated",)
+    rss = {"load": rss_mb("load", path, cal),
+           "reader": {str(bs): rss_mb("reader", path, cal, bs) for bs in batch_sizes}}
+    for key, part in (("peak_rss_mb_calibrated", "peak"),
+                      ("rss_over_baseline_mb_calibrated", "over_baseline"),
+                      ("baseline_rss_mb_calibrated", "baseline")):
+        out[key] = {"load": rss["load"][part],
+                    "reader": {bs: r[part] for bs, r in rss["reader"].items()}}
     big = max(batch_sizes)
     out["target_ratio_to_load"] = TARGET_RATIO
     out["target_met"] = all(r[str(big)] >= TARGET_RATIO for r in out["ratio_to_load"].values())
@@ -111,7 +151,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 32])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--child", choices=("load", "reader"), default=None,
+                    help=argparse.SUPPRESS)  # one read of --dataset, for its peak RSS
+    ap.add_argument("--fields", nargs="+", default=["calibrated"], help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child is not None:
+        if args.dataset is None:
+            ap.error("--child needs --dataset")
+        print(json.dumps(child(args.child, args.dataset, tuple(args.fields),
+                               args.batch_sizes[0])))
+        return 0
     if min(args.batch_sizes) < 1 or args.repeat < 1:
         ap.error("--batch-sizes and --repeat must be >= 1")
     if args.dataset is not None:

@@ -1,21 +1,33 @@
-"""How long 10^6 rolls would take on a Ray cluster of 1, 8 and 64 nodes like this machine (issue
-12: datasets at scale), projected from figures measured here, and which resource binds.
+"""A projection, not a measurement: how long 10^6 rolls would take on a Ray cluster of 1, 8
+and 64 nodes like this machine (issue 12: datasets at scale), and which resource binds: a model
+(below) fed with one set of inputs, some measured elsewhere, some measured by this script.
 
-    python benchmarks/scale_projection.py [--rolls 3] [--scaling-rolls 2] [--tasks 200]
-                                          [--rate R] [--scaling E] [--nodes 1 8 64]
+    python benchmarks/scale_projection.py [--rate R] [--scaling E] [--rolls 3] [--tasks 200]
+                                          [--write-rolls 32] [--nodes 1 8 64]
 
-Measured (each can be given instead, from an earlier run):
+Inputs measured elsewhere, given by ``--rate`` and ``--scaling`` (their defaults are the
+figures measured by ``python benchmarks/augment_throughput.py --per-class 100``, recorded in
+docs/performance.md; rerun it and pass its figures for this machine as it is now):
 
-* the per-core roll rate: ``simulate_roll`` in this process, ``--rolls`` Table I rolls after one
-  warm-up roll (``--rate``, rolls/s);
-* the scaling of 2 cores: the same rolls in two independent processes at once against one alone
-  (the machine's ceiling, as ``augment_throughput.py`` measures it; ``--scaling``);
-* Ray's per-task cost, on a local Ray instance on loopback (the generator's own session): the
-  round trip of a trivial task, the driver's cost per task in a batch of ``--tasks``, and the
-  time for the driver to get a shard's arrays from the object store (same node);
+* ``--rate``, rolls/s a core (default 1.606): the generator's rate with one local worker,
+  augment_throughput.py's ``rolls_per_hour_1_workers`` / 3600 (5,780 / 3600);
+* ``--scaling``, 0-1 (default 0.868): its 1 -> 2 worker scaling,
+  ``scaling_efficiency_1_to_2``.
+
+Measured by this script, on this machine now (``load_average_1min``: other jobs slow them):
+
+* Ray's per-task cost, on a local Ray instance on loopback (the generator's own session): its
+  start, the round trip of a trivial task, the driver's cost per task in a batch of
+  ``--tasks``, and the time for the driver to get a shard's arrays from the object store (same
+  node): ``ray``;
 * the driver's shard-write rate: ``write_shard`` (gzip, fsync, rename: what the driver does for
-  every shard) on the simulated rolls tiled to a shard (synthetic arrays with ``--rate``), and
-  the bytes it writes and receives per roll.
+  every shard) on ``--rolls`` simulated Table I rolls tiled to a shard of ``--write-rolls``
+  (``--rolls 0``: synthetic arrays), and the bytes it writes and receives per roll:
+  ``driver.write_rolls_per_s``, ``driver.kb_written_per_roll``, ``driver.kb_received_per_roll``.
+
+Assumed: the driver's network link, ``--link-gbps`` (not measured), and the list printed in
+``assumptions``. Projected (the model's outputs): ``projection``, ``driver_binds_from_nodes``,
+and the driver's ``seconds_per_shard``, ``max_rolls_per_s`` (sums of the measured costs).
 
 The model: every node has ``--cores-per-node`` cores each running one task at a time at
 rate x scaling; the generator's shard size for 10^6 rolls (``auto_shard_size``: 256 rolls) makes
@@ -23,9 +35,8 @@ the work come in waves of one task per core; the one driver gets and writes ever
 turn, on one core of the head node (taken from the workers); the driver's network link
 (``--link-gbps``) carries every shard's arrays uncompressed. The wall time is the slowest of
 the three (compute, driver, link) plus the start; ``driver_binds_from_nodes`` is the cluster
-size from which the driver, not the rolls, sets the pace. The rate and scaling are this
-machine's at the time (``load_average_1min``: other jobs lower both). Target (this
-benchmark's own, not the issue's): 10^6 rolls within a day on 64 nodes.
+size from which the driver, not the rolls, sets the pace. Target (this benchmark's own, not the
+issue's): 10^6 rolls projected within a day on 64 nodes.
 """
 
 from __future__ import annotations
@@ -34,64 +45,39 @@ import argparse
 import json
 import math
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-#: The projected request, and the target: its wall time on the largest cluster, hours.
+#: The projected request, and the target: its projected wall time on the largest cluster, h.
 ROLLS = 10**6
 TARGET_HOURS_64_NODES = 24.0
+#: The inputs measured elsewhere (``--rate``, ``--scaling``): what
+#: ``python benchmarks/augment_throughput.py --per-class 100`` measured (docs/performance.md):
+#: ``rolls_per_hour_1_workers`` / 3600 (5,780 / 3600) rolls/s a core, and
+#: ``scaling_efficiency_1_to_2``.
+RATE_ROLLS_PER_S_PER_CORE = 1.606
+SCALING_2_CORES = 0.868
+MEASURED_BY = "python benchmarks/augment_throughput.py --per-class 100"
+KIND = "projection (a model from measured inputs, not a measurement)"
 
-_PLAIN = """
-import sys, time
-from augment.config import build_config
-from augment.dataset import max_samples
-from augment.simulate import simulate_roll
-cfg = build_config(per_class=int(sys.argv[3]) + 1, seed=5)
-s = max_samples()
-simulate_roll(cfg, 0, s)
-t0 = time.perf_counter()
-for i in range(int(sys.argv[1]), int(sys.argv[2])):
-    simulate_roll(cfg, i, s)
-print(time.perf_counter() - t0)
-"""
-
-
-def roll_rate(k: int) -> tuple[float, list[dict[str, np.ndarray]]]:
-    """Rolls per second of simulate_roll on one core (after a warm-up roll), and the rolls."""
+def simulated_rolls(k: int) -> list[dict[str, np.ndarray]]:
+    """k Table I rolls of the generator (``simulate_roll``), for the write test's arrays."""
     from augment.config import build_config
-    from augment.dataset import max_samples
+    from augment.layout import max_samples
     from augment.simulate import simulate_roll
 
-    cfg = build_config(per_class=k + 1, seed=5)
+    cfg = build_config(per_class=k, seed=5)
     samples = max_samples()
-    rolls = [simulate_roll(cfg, 0, samples)]  # warm-up: imports, the unit's calibration
-    t0 = time.perf_counter()
-    rolls += [simulate_roll(cfg, i, samples) for i in range(1, k + 1)]
-    return k / (time.perf_counter() - t0), rolls
-
-
-def two_core_scaling(k: int) -> float:
-    """Wall time of k rolls in one plain process over that of k rolls in each of two at once."""
-    def wall(parallel: int) -> float:
-        procs = [subprocess.Popen([sys.executable, "-c", _PLAIN, str(1 + j * k),
-                                   str(1 + (j + 1) * k), str(2 * k)], stdout=subprocess.PIPE,
-                                  stderr=subprocess.DEVNULL, text=True)
-                 for j in range(parallel)]
-        return max(float(p.communicate()[0].strip().splitlines()[-1]) for p in procs)
-
-    alone = wall(1)
-    return alone / wall(2)
+    return [simulate_roll(cfg, i, samples) for i in range(k)]
 
 
 def synthetic_roll() -> dict[str, np.ndarray]:
     """A roll's arrays with plausible content (a random walk of counts about an atmosphere, slow
-    angles and poses), for the write test when no roll is simulated (``--rate``)."""
-    from augment.dataset import max_samples
+    angles and poses), for the write test when no roll is simulated (``--rolls 0``)."""
+    from augment.layout import max_samples
     from augment.simulate import empty_roll
 
     rng = np.random.default_rng(0)
@@ -197,13 +183,14 @@ def project(nodes: int, cores_per_node: int, rate: float, scaling: float, shard:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rolls", type=int, default=3, help="rolls timed for the per-core rate")
-    ap.add_argument("--scaling-rolls", type=int, default=2,
-                    help="rolls per process for the 2-core scaling")
-    ap.add_argument("--rate", type=float, default=None,
-                    help="per-core rolls/s from an earlier run (no roll simulated)")
-    ap.add_argument("--scaling", type=float, default=None,
-                    help="2-core scaling efficiency from an earlier run (0-1)")
+    ap.add_argument("--rate", type=float, default=RATE_ROLLS_PER_S_PER_CORE,
+                    help="rolls/s a core: rolls_per_hour_1_workers / 3600 of "
+                    f"'{MEASURED_BY}' (default: {RATE_ROLLS_PER_S_PER_CORE}, its recorded figure)")
+    ap.add_argument("--scaling", type=float, default=SCALING_2_CORES,
+                    help=f"1 -> 2 worker scaling (0-1): scaling_efficiency_1_to_2 of "
+                    f"'{MEASURED_BY}' (default: {SCALING_2_CORES}, its recorded figure)")
+    ap.add_argument("--rolls", type=int, default=3,
+                    help="Table I rolls simulated for the write test's arrays (0: synthetic)")
     ap.add_argument("--tasks", type=int, default=200, help="trivial Ray tasks in the batch")
     ap.add_argument("--write-rolls", type=int, default=32, help="rolls in the test shard")
     ap.add_argument("--nodes", type=int, nargs="+", default=[1, 8, 64])
@@ -211,20 +198,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--link-gbps", type=float, default=1.0,
                     help="the driver's network link, Gbit/s (assumed, not measured)")
     args = ap.parse_args(argv)
+    if not (args.rate > 0 and 0 < args.scaling <= 1) or args.rolls < 0 or args.write_rolls < 1:
+        ap.error("--rate must be > 0, --scaling in (0, 1], --rolls >= 0, --write-rolls >= 1")
     from augment.generate import auto_shard_size
 
-    if args.rate is None:
-        rate, rolls = roll_rate(args.rolls)
-        rate_source, arrays_source = f"measured ({args.rolls} rolls, 1 process)", "simulated"
+    rate, scaling = args.rate, args.scaling
+    given = "default: the figure recorded from" if (
+        rate, scaling) == (RATE_ROLLS_PER_S_PER_CORE, SCALING_2_CORES) else "given, as from"
+    rate_source = f"input ({given} '{MEASURED_BY}': rolls_per_hour_1_workers / 3600)"
+    scaling_source = f"input ({given} '{MEASURED_BY}': scaling_efficiency_1_to_2)"
+    if args.rolls:
+        rolls, arrays_source = simulated_rolls(args.rolls), f"{args.rolls} simulated rolls"
     else:
-        rate, rolls = args.rate, [synthetic_roll()]
-        rate_source, arrays_source = "given (--rate)", "synthetic"
-    if args.scaling is None:
-        scaling = two_core_scaling(args.scaling_rolls)
-        scaling_source = f"measured (2 processes x {args.scaling_rolls} rolls against 1)"
-    else:
-        scaling, scaling_source = args.scaling, "given (--scaling)"
-    scaling = min(scaling, 1.0)
+        rolls, arrays_source = [synthetic_roll()], "synthetic"
     n = args.write_rolls
     arrays = shard_of(rolls, n)
     bytes_per_roll = sum(v.nbytes for v in arrays.values()) / n
@@ -243,6 +229,18 @@ def main(argv: list[str] | None = None) -> int:
     # the cluster size from which the one driver, not the rolls, sets the pace
     crossover = shard / driver_s_per_shard / (args.cores_per_node * rate * scaling)
     result = {
+        "kind": KIND,
+        "figures": {
+            "inputs_measured_elsewhere": ["rate_rolls_per_s_per_core", "scaling_2_cores"],
+            "measured_here": ["ray", "driver.write_rolls_per_s", "driver.kb_written_per_roll",
+                              "driver.kb_received_per_roll", "driver.shard_result_mb"],
+            "assumed": ["link_gbps", "assumptions"],
+            "projected": ["projection", "driver_binds_from_nodes", "driver.seconds_per_shard",
+                          "driver.max_rolls_per_s", "target_met"],
+        },
+        "what": f"a projection of {ROLLS} rolls onto Ray clusters of {args.nodes} nodes like "
+        "this one, from the inputs (rate, scaling), Ray's and the driver's costs measured "
+        "here and the assumptions listed: a model, not a measurement of a cluster",
         "rolls": ROLLS, "shard_size": shard,
         "rate_rolls_per_s_per_core": round(rate, 3), "rate_source": rate_source,
         "scaling_2_cores": round(scaling, 3), "scaling_source": scaling_source,
@@ -256,10 +254,12 @@ def main(argv: list[str] | None = None) -> int:
                    "write_arrays": arrays_source},
         "projection": projection,
         "driver_binds_from_nodes": round(crossover, 1),
+        "link_gbps": args.link_gbps,
         "load_average_1min": round(os.getloadavg()[0], 2), "cpu_count": os.cpu_count(),
         "assumptions": [
             f"every node like this one: {args.cores_per_node} cores, each at the per-core rate "
-            "x the 2-core scaling; nodes share nothing but the driver",
+            "x the 2-core scaling (the inputs, as augment_throughput.py measured them); nodes "
+            "share nothing but the driver",
             f"shards of {shard} rolls (the generator's own choice for {ROLLS} rolls), one task "
             "per core at a time, in waves; the last wave may leave cores idle",
             "one driver gets and writes every shard in turn on one core of the head node "
@@ -272,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
             "no node lost (a lost task reruns its shard: up to one task time more)",
         ],
         "target_hours_64_nodes": TARGET_HOURS_64_NODES,
-        "target_measured_with_nodes": last["nodes"],
+        "target_projected_with_nodes": last["nodes"],
         "target_met": bool(last["wall_h"] <= TARGET_HOURS_64_NODES),
     }
     print(json.dumps(result))

@@ -22,9 +22,15 @@ the mirror and the session writer are wrapped where run_twin builds them):
   (the Sync Writes), split into the read, the twin's compute, the writes and the rest (palm
   controller, commands);
 - missed 100 Hz deadlines (a deadline passed by a whole period), by cause;
-- the taxel samples in the sessions' ``/taxel_stream`` against those the emulator sent while the
-  twin listened (one a period on the device clock from the first to the last received), the
-  reader's drops, gaps and malformed lines;
+- the taxel samples in the sessions' ``/taxel_stream`` against those the emulator itself counts
+  as sent while the twin listened: the emulator (``etroll emulate``, run with a small hook that
+  answers a query on its stdin with the plant's ``taxel_sent``: samples sent so far and the
+  last one's device time) is asked right after the twin's taxel reader opened the port and
+  right before it stops; the samples sent between the two answers are those with a device
+  time in that window, and missed = the emulator's count in the window - the samples received
+  with a device time in it (exact at the edges: the window is on the device clock). As a
+  secondary check, one sample a period on the device clock from the first to the last
+  received; and the reader's drops, gaps and malformed lines;
 - the replay's speed: the run's duration over the replay's wall time.
 
     python benchmarks/twin_loop.py [--minutes 10] [--seed 0] [--quick]
@@ -43,6 +49,8 @@ import dataclasses
 import json
 import math
 import os
+import select
+import subprocess
 import sys
 import tempfile
 import time
@@ -51,6 +59,7 @@ from pathlib import Path
 import numpy as np
 from control_tick import Emulator, TimedGripper, missed_causes
 
+import real.tactile
 import twinmode.live
 import twinmode.mirror
 from real.hardware import HardwareConfig, HardwareGripper
@@ -75,12 +84,96 @@ TARGET_REPLAY_X = 20.0
 #: Histogram bin edges of the tick times, ms (the last bins: a 100 Hz and a 45 Hz period).
 BINS_MS = (0.0, 1.0, 2.0, 3.0, 5.0, 10.0, 1e3 / 45, math.inf)
 OBJECT = "cylinder"
+#: How long the emulator may take to answer a query of its sent taxel samples, s.
+QUERY_TIMEOUT_S = 5.0
+
+#: ``etroll emulate`` as the command runs it (its own main), plus a thread answering each line
+#: on stdin with the plant's ``taxel_sent`` (real.plant.EmulatedETroll) as one JSON line.
+_EMULATE = """
+import json, sys, threading
+import real.plant
+from etroll.cli import main
+plants = []
+_start = real.plant.EmulatedETroll.start
+def start(self):
+    plants.append(self)
+    return _start(self)
+real.plant.EmulatedETroll.start = start
+def answer():  # null: a plant without the counter (an older real.plant)
+    for _ in sys.stdin:
+        sent = getattr(plants[-1], "taxel_sent", None) if plants else (0, -1)
+        sys.stdout.write(json.dumps({"sent": sent}) + "\\n")
+        sys.stdout.flush()
+threading.Thread(target=answer, daemon=True).start()
+sys.exit(main(["emulate", "--seed", sys.argv[1]]))
+"""
 
 
 def host_config(port: str) -> HardwareConfig:
     """An emulator on the same machine: the SDK's 16 ms LATENCY_TIMER and two retries
     (``EmulatedETroll.host_config``): a reply window, not a delay."""
     return HardwareConfig(port=port, latency_timer_ms=16, retries=2)
+
+
+class CountingEmulator(Emulator):
+    """control_tick's emulator (``etroll emulate`` in its own process, stopped by its handle),
+    which also says how many taxel samples it has sent (:meth:`taxel_sent`)."""
+
+    def __init__(self, seed: int) -> None:
+        self._err = tempfile.TemporaryFile(mode="w+")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _EMULATE, str(seed)], stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE, stderr=self._err, text=True, bufsize=1)
+        try:
+            self.servo_port, self.taxel_port = self._ports()
+        except BaseException:
+            self.stop()
+            raise
+
+    def taxel_sent(self) -> tuple[int, int] | None:
+        """(samples the emulator has sent, the last one's device time in us), or None if it
+        does not answer within QUERY_TIMEOUT_S (or its plant has no such counter)."""
+        try:
+            self.proc.stdin.write("sent\n")
+            self.proc.stdin.flush()
+        except (OSError, ValueError):
+            return None
+        fd, buf = self.proc.stdout.fileno(), b""
+        deadline = time.monotonic() + QUERY_TIMEOUT_S
+        while not buf.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return None
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                return None
+            buf += chunk
+        sent = json.loads(buf.decode().strip().splitlines()[-1])["sent"]
+        return None if sent is None else (int(sent[0]), int(sent[1]))
+
+    def stop(self) -> dict:
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+        return super().stop()
+
+
+def windowed_reader(emu: CountingEmulator, window: dict) -> type:
+    """run_twin's taxel reader, which asks the emulator for its sent count right after it has
+    opened the port (pyserial flushes the input then) and right before it stops."""
+
+    class WindowedReader(real.tactile.TaxelStreamReader):
+        def start(self):
+            out = super().start()
+            window["start"] = emu.taxel_sent()
+            return out
+
+        def stop(self) -> None:
+            if "start" in window and "end" not in window:
+                window["end"] = emu.taxel_sent()
+            super().stop()
+
+    return WindowedReader
 
 
 class TwinTimedGripper(TimedGripper):
@@ -163,9 +256,11 @@ def patched(obj, name: str, value):
         setattr(obj, name, old)
 
 
-def twin_session(emu: Emulator, procedure, path: Path, out: dict) -> BaseException | None:
+def twin_session(emu: CountingEmulator, procedure, path: Path, out: dict
+                 ) -> BaseException | None:
     """One run_twin session on ``emu``; what it measured goes into ``out``."""
     probe = Probe()
+    window: dict = {}  # the emulator's (sent, device_us) as the twin starts and stops listening
     array, calibration = unit()
 
     def gripper(config):
@@ -192,6 +287,7 @@ def twin_session(emu: Emulator, procedure, path: Path, out: dict) -> BaseExcepti
     with (
         patched(twinmode.live, "HardwareGripper", gripper),
         patched(twinmode.mirror, "Mirror", timed_mirror(probe)),
+        patched(real.tactile, "TaxelStreamReader", windowed_reader(emu, window)),
     ):
         _, error = twinmode.live.run_twin(
             host_config(emu.servo_port),
@@ -209,7 +305,8 @@ def twin_session(emu: Emulator, procedure, path: Path, out: dict) -> BaseExcepti
     if error is not None:
         kind = "object lost" if isinstance(error, ProcedureError) else type(error).__name__
         out["failures"].append(f"{kind}: {error}")
-    if not path.exists():
+    if not path.exists():  # failed before its first tick: no session to compare against
+        out["taxel_windows_without_session"] += "start" in window
         return error
     s = read_session(path)
     timed = probe.gripper
@@ -247,6 +344,16 @@ def twin_session(emu: Emulator, procedure, path: Path, out: dict) -> BaseExcepti
     dev = np.asarray(s["taxel_stream"]["device_s"])
     st = s["taxel_stream_stats"]
     out["taxel_received"] += len(dev)
+    start, end = window.get("start"), window.get("end")
+    if start is not None and end is not None:
+        dev_us = np.round(dev * 1e6).astype(np.int64)
+        inside = int(((dev_us > start[1]) & (dev_us <= end[1])).sum())
+        out["taxel_sent_in_window"] += end[0] - start[0]
+        out["taxel_received_in_window"] += inside
+        out["taxel_received_outside_window"] += len(dev) - inside
+        out["taxel_windows"] += 1
+    elif "start" in window:  # listened, but the emulator did not answer: not counted
+        out["taxel_windows_unmeasured"] += 1
     if len(dev):
         steps = np.round(np.diff(dev) * NOMINAL_RATE_HZ).astype(int)
         out["taxel_expected"] += 1 + int(steps.sum())
@@ -371,7 +478,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         while True:
-            emu = Emulator(args.seed + out["emulators"])
+            emu = CountingEmulator(args.seed + out["emulators"])
             out["emulators"] += 1
             try:
                 if args.quick:
@@ -560,25 +667,44 @@ def main() -> None:
             f"file (first ticks {out['first_tick_ms']} ms) so that a replay starts identically."
         )
 
-    lost = int(out["taxel_expected"] - out["taxel_received"])  # gaps on the device clock
+    # the emulator's own count of what it sent while the twin listened, against what arrived
+    lost = int(out["taxel_sent_in_window"] - out["taxel_received_in_window"])
+    lost_clock = int(out["taxel_expected"] - out["taxel_received"])  # gaps on the device clock
     lines.append(
         {
             "figure": "taxel_samples_45hz",
-            "received": int(out["taxel_received"]),
-            "sent_while_listening": int(out["taxel_expected"]),
+            "received": int(out["taxel_received_in_window"]),
+            "sent_while_listening": int(out["taxel_sent_in_window"]),
             "missed": int(lost),
+            "listening_windows": int(out["taxel_windows"]),
+            "windows_unmeasured": int(out["taxel_windows_unmeasured"]),
+            "windows_without_session": int(out["taxel_windows_without_session"]),
+            "received_total": int(out["taxel_received"]),
+            "received_outside_window": int(out["taxel_received_outside_window"]),
+            "device_clock_check": {
+                "expected": int(out["taxel_expected"]),
+                "received": int(out["taxel_received"]),
+                "missed": lost_clock,
+                "what": "one sample a period on the device clock from the first to the last "
+                "sample each session received (derived from the received samples: blind to "
+                "samples lost at a session's edges)",
+            },
             "gap_samples_device_clock": int(out["taxel_gap_samples"]),
             "reader_dropped": int(out["reader_dropped"]),
             "reader_gaps": int(out["reader_gaps"]),
             "reader_malformed": int(out["reader_malformed"]),
             "backwards": int(out["taxel_backwards"]),
             "sent_by_emulator_total": int(plant["taxel_samples_sent"]),
-            "what": "sent while listening: one a period on the device clock from the "
-            "first to the last sample of each session; the emulator's total also counts "
-            "the samples before and between sessions and the replayed run's",
+            "what": "sent while listening: the emulator's own count of the samples it sent "
+            "between the twin's reader opening the port and its stop (asked of the emulator "
+            "at both; a write the full pty buffer dropped counts as sent); received: the "
+            "session's samples with a device time in that window; missed = sent - received. "
+            "The emulator's total also counts the samples before and between sessions and "
+            "the replayed run's",
             "target_missed": TARGET_MISSED_SAMPLES,
             "target_met": bool(
-                out["taxel_received"] > 0
+                out["taxel_received_in_window"] > 0
+                and out["taxel_windows_unmeasured"] == 0
                 and lost <= TARGET_MISSED_SAMPLES
                 and out["reader_dropped"] == 0
                 and out["reader_malformed"] == 0

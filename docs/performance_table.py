@@ -177,10 +177,11 @@ def augment_startup(lines: Lines) -> tuple[str, str]:
 
     asked = " / ".join(f"{x['rolls_requested']:,}" for x in runs)
     return (f"first roll after {' / '.join(first(x) for x in runs)} for {asked} rolls "
-            f"requested; peak RSS {' / '.join(f'{m:.1f}' for m in total['peak_rss_mb'])} MB: "
-            f"{total['memory_ratio_largest_to_smallest']:.3f}x",
-            f"first roll <= {runs[0]['target_first_roll_s']:g} s; memory <= "
-            f"{total['target_memory_ratio']:g}x")
+            f"requested; peak RSS in the first {total['window_s']:g} s "
+            f"{' / '.join(f'{m:.1f}' for m in total['peak_rss_mb_in_window'])} MB: "
+            f"{total['memory_ratio_largest_to_smallest_in_window']:.3f}x",
+            f"first roll <= {runs[0]['target_first_roll_s']:g} s; memory in the window <= "
+            f"{total['target_memory_ratio_in_window']:g}x")
 
 
 def sensor_read(lines: Lines) -> tuple[str, str]:
@@ -256,11 +257,11 @@ def reader_throughput(lines: Lines) -> tuple[str, str]:
     x = lines[0]
     big = str(max(x["batch_sizes"]))
     cal = "calibrated"
-    peak = x["peak_mb_calibrated"]
+    peak = x["peak_rss_mb_calibrated"]
     return (f"{x['rolls']:,} rolls, {cal}: {rate(x['reader_rolls_per_s'][cal][big])} rolls/s in "
             f"batches of {big} ({x['ratio_to_load'][cal][big]:.2f}x load's "
-            f"{rate(x['load_rolls_per_s'][cal])}) at a {peak['reader'][big]:.1f} MB peak against "
-            f"load's {peak['load']:.1f} MB; worst field set "
+            f"{rate(x['load_rolls_per_s'][cal])}) at a {peak['reader'][big]:.1f} MB peak RSS "
+            f"against load's {peak['load']:.1f} MB; worst field set "
             f"{min(r[big] for r in x['ratio_to_load'].values()):.2f}x",
             f">= {x['target_ratio_to_load']:g}x load at batch {big}, every field set")
 
@@ -279,10 +280,11 @@ def scale_projection(lines: Lines) -> tuple[str, str]:
     x = lines[0]
     parts = [f"{p['nodes']} node{'s' if p['nodes'] != 1 else ''} {p['wall_h']:.1f} h "
              f"({p['binding']})" for p in x["projection"]]
-    return (f"{x['rolls']:,} rolls: " + ", ".join(parts) + "; the driver binds from "
+    return ("a projection, not a measurement: " f"{x['rolls']:,} rolls: " + ", ".join(parts)
+            + "; the driver binds from "
             f"{x['driver_binds_from_nodes']:.0f} nodes (rate {x['rate_rolls_per_s_per_core']:.3f}"
             f" rolls/s a core, scaling {x['scaling_2_cores']:.3f})",
-            f"<= {x['target_hours_64_nodes']:g} h on {x['target_measured_with_nodes']} nodes")
+            f"<= {x['target_hours_64_nodes']:g} h on {x['target_projected_with_nodes']} nodes")
 
 
 def collect_emulated_rolls(lines: Lines) -> tuple[str, str]:

@@ -374,6 +374,11 @@ class EmulatedETroll:
         #: the plant's ground truth at each taxel sample, for checking a twin against it:
         #: (time s since the plant started, object link-frame position (3,) m, quaternion (4,))
         self.truth: list[tuple[float, np.ndarray, np.ndarray]] = []
+        #: (taxel samples sent so far, the last one's device time in us, unwrapped), set after
+        #: each sample's write in one assignment, so another thread reads a consistent pair (a
+        #: benchmark counts what was sent within a window); a write the full pty buffer
+        #: dropped counts as sent (the host did not read it in time)
+        self.taxel_sent: tuple[int, int] = (0, -1)
 
     # --- lifetime -------------------------------------------------------------------------------
     def start(self) -> tuple[str, str]:
@@ -589,9 +594,11 @@ class EmulatedETroll:
                                force)
         if self.taxel_faults.garbage and self.rng.random() < self.taxel_faults.garbage:
             self.taxels.write_garbage(self.rng, int(self.rng.integers(1, 40)))
-        if not self.taxels.write_sample(int(round(sim_t * 1e6)), raw):
+        device_us = int(round(sim_t * 1e6))
+        if not self.taxels.write_sample(device_us, raw):
             self.stats.taxel_dropped += 1
         self.stats.taxel_samples += 1
+        self.taxel_sent = (self.stats.taxel_samples, device_us)
 
 
 def lockstep_run(params: PlantParams, procedure=None, *, seed: int = 0, index: int = 0,
