@@ -1,9 +1,9 @@
 """Datasets of rolls: the generator's driver (:mod:`augment.generate`), its rolls and shard
 files (:mod:`augment.simulate`), its Ray backend (:mod:`augment.ray_backend`) and errors
 (:mod:`augment.errors`), snapshot strips of stored rolls (:mod:`augment.snapshots`), the layout
-and whole-dataset reading (:mod:`augment.dataset`), and streaming at scale
-(:func:`open_dataset`, :mod:`augment.reader`). Imported lazily: ``import augment`` loads nothing
-else."""
+(:mod:`augment.layout`) and whole-dataset reading (:mod:`augment.dataset`), and streaming at
+scale (:func:`open_dataset`, :mod:`augment.reader`). Imported lazily: ``import augment`` loads
+nothing else."""
 
 from __future__ import annotations
 

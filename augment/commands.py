@@ -100,7 +100,7 @@ def cmd_augment(args: argparse.Namespace) -> int:
                            ray_address=args.ray_address, progress=not args.no_progress,
                            shard_size=args.shard_size)
         if args.snapshots is not None:
-            from augment.dataset import DatasetError
+            from augment.layout import DatasetError
             from augment.snapshots import write_snapshots
 
             try:
@@ -167,7 +167,8 @@ def _add_dataset(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_dataset_info(args: argparse.Namespace) -> int:
-    from augment.dataset import DatasetError, info
+    from augment.dataset import info
+    from augment.layout import DatasetError
     from common.files import open_hdf5
     from twin.io import ROLL_FORMAT, roll_file_info
 
@@ -200,7 +201,8 @@ def cmd_dataset_check(args: argparse.Namespace) -> int:
 def cmd_dataset_show(args: argparse.Namespace) -> int:
     import os
 
-    from augment.dataset import DatasetError, stored_roll
+    from augment.dataset import stored_roll
+    from augment.layout import DatasetError
     from augment.simulate import STATUS_FAILED
     from augment.snapshots import snapshot_stored_roll
 

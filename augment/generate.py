@@ -39,7 +39,8 @@ import h5py
 
 import common.jobs
 from augment.config import AugmentConfig
-from augment.dataset import (
+from augment.errors import GeneratorError, Interrupted
+from augment.layout import (
     DATASET_FORMAT,
     DATASET_VERSION,
     kept_spans,
@@ -51,7 +52,6 @@ from augment.dataset import (
     shard_span,
     write_master,
 )
-from augment.errors import GeneratorError, Interrupted
 from augment.ray_backend import ray_session, run_ray
 from augment.simulate import simulate_shard_to_file, worker_init
 from common.pool import process_context, run_pool

@@ -3,7 +3,7 @@
 :func:`augment.dataset.load` reads a whole dataset at once: (N, S, 12) float32 calibrated
 traces are ~95 KB a Table I roll, so 10^6 rolls would need ~95 GB. :func:`open_dataset`
 verifies the shards exactly as ``load`` does (the same checks, the same one-line
-:class:`~augment.dataset.DatasetError` for a foreign, incomplete or unreadable shard; never
+:class:`~augment.layout.DatasetError` for a foreign, incomplete or unreadable shard; never
 reading through the master's virtual datasets) and then reads the shards directly, batch by
 batch::
 
@@ -46,15 +46,13 @@ from typing import Any
 import h5py
 import numpy as np
 
-from augment.dataset import (
+from augment.dataset import open_master, refuse_bad, scan_shards
+from augment.layout import (
     ROLL_FIELDS,
     DatasetError,
     Field,
     derive,
     field_shape,
-    open_master,
-    refuse_bad,
-    scan_shards,
     split_fields,
     unpack,
 )
@@ -502,7 +500,7 @@ def open_dataset(path: str | os.PathLike[str], max_open_shards: int = 8) -> Data
     """Open the dataset whose master file is ``path``, after checking every shard as
     :func:`augment.dataset.load` does (in the master's own directory only; never through the
     virtual datasets): a foreign, incomplete or unreadable shard is a
-    :class:`~augment.dataset.DatasetError` in one line naming it; a missing one leaves its
+    :class:`~augment.layout.DatasetError` in one line naming it; a missing one leaves its
     rows missing (status -1, fill values). ``max_open_shards``: shard files kept open at
     once. Reads the master's attributes only; the data are read on demand."""
     max_open_shards = _whole("max_open_shards", max_open_shards, 1)

@@ -20,7 +20,8 @@ import numpy as np
 
 import common.jobs
 from augment.config import SAMPLED, AugmentConfig, roll_sensor, sample_roll
-from augment.dataset import (
+from augment.errors import CodeMismatchError, ShardAborted
+from augment.layout import (
     ROLL_FIELDS,
     SHARD_FORMAT,
     field_attrs,
@@ -29,7 +30,6 @@ from augment.dataset import (
     shard_name,
     to_counts,
 )
-from augment.errors import CodeMismatchError, ShardAborted
 
 STATUS_OK, STATUS_FAILED, STATUS_TRUNCATED = 0, 1, 2
 
@@ -78,7 +78,7 @@ def simulate_roll(cfg: AugmentConfig, index: int, samples: int, on_tick=None,
 
 
 def empty_roll(samples: int, n_taxels: int) -> dict[str, np.ndarray]:
-    """One roll's arrays filled with their fill values (see augment.dataset.ROLL_FIELDS)."""
+    """One roll's arrays filled with their fill values (see augment.layout.ROLL_FIELDS)."""
     return {f.name: np.full(field_shape(f, 1, samples, n_taxels)[1:], f.logical_fill,
                             dtype=f.logical_dtype) for f in ROLL_FIELDS}
 
@@ -110,7 +110,7 @@ _PACKED = {fld.name: fld for fld in ROLL_FIELDS if fld.packed}
 
 
 def stored_row(row: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A roll's arrays as a shard stores them (poses packed, :func:`augment.dataset.pack`)."""
+    """A roll's arrays as a shard stores them (poses packed, :func:`augment.layout.pack`)."""
     return {name: pack(_PACKED[name], v) if name in _PACKED else v for name, v in row.items()}
 
 

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from augment.config import AugmentConfig, sample_roll
-from augment.dataset import ROLL_FIELDS, pack, stored_roll
+from augment.dataset import stored_roll
+from augment.layout import ROLL_FIELDS, pack
 from augment.simulate import STATUS_FAILED, STATUS_OK, STATUS_TRUNCATED, simulate_roll
 
 
@@ -34,7 +35,8 @@ def snapshot_stored_roll(path: str | os.PathLike[str], index: int,
     config), write its snapshot strip to ``strip``, and compare the re-run's arrays with the
     stored ones. Returns ``{"index", "matches_stored", "differs", "renderer", "status"}``
     (``differs``: the fields that are not identical; another etroll version, say)."""
-    from twin.snapshots import FrameRecorder, write_strip
+    from twin.snapshots import FrameRecorder
+    from twin.strip import write_strip
 
     stored = stored_roll(path, index)
     cfg = AugmentConfig.from_dict(stored["config"])

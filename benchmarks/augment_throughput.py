@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 
 from augment.config import build_config
-from augment.dataset import max_samples
 from augment.generate import generate
+from augment.layout import max_samples
 from augment.simulate import simulate_roll
 
 #: Targets: Table I rolls per hour on this 2-core machine (issue "datasets at scale"), and the
@@ -34,7 +34,7 @@ TARGET_SCALING = 0.90
 _PLAIN = """
 import sys, time
 from augment.config import build_config
-from augment.dataset import max_samples
+from augment.layout import max_samples
 from augment.simulate import simulate_roll
 cfg = build_config(per_class=int(sys.argv[1]), seed=123)
 s = max_samples()

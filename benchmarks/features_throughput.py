@@ -58,7 +58,7 @@ def replicate(src: Path, times: int, dst: Path) -> Path:
     same traces again: for throughput and memory only (cross-validation then sees
     duplicates)."""
     from augment.config import AugmentConfig
-    from augment.dataset import shard_dir, shard_files, shard_name, shard_span, write_master
+    from augment.layout import shard_dir, shard_files, shard_name, shard_span, write_master
 
     with h5py.File(src, "r") as f:
         cfg0 = json.loads(f.attrs["config"])

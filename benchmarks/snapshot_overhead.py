@@ -32,13 +32,8 @@ TIMES_S = (0.0, 9.0, 17.0, 25.0)
 def main() -> None:
     from twin.render import RENDERER_CHOICES
     from twin.roll import RollConfig, initial_pose, run_roll
-    from twin.snapshots import (
-        FrameRecorder,
-        annotate,
-        colour_lut,
-        colour_scale_n,
-        write_strip,
-    )
+    from twin.snapshots import FrameRecorder, annotate, colour_lut, colour_scale_n
+    from twin.strip import write_strip
     from twin.taxels import sense_roll
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)

@@ -184,7 +184,8 @@ def calibration_figures(object_name: str, plant_name: str, rows: list[dict], rec
     known placement, the calibrated twin on the cell's sessions, and what the fit recovered."""
     from twin.sensor import calibrate
     from twin.taxels import UNIT_SEED, StreamingSensor
-    from twinmode.compare import load_session, noise_floor
+    from twinmode.compare import noise_floor
+    from twinmode.compare_io import load_session
 
     paths = [work / f"default_{i}.h5" for i in range(len(rows))]
     default = [compared(r["_observer"], p) for r, p in zip(rows, paths, strict=True)]

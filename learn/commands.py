@@ -139,7 +139,7 @@ def _stored_features(paths: list[str], method: str, window: str) -> tuple[dict |
 def cmd_classify(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from augment.dataset import DatasetError
+    from augment.layout import DatasetError
     from learn.data import load_any
     from learn.features import counts_stats, detector_stats
     from learn.models import PAPER_PCA_COMPONENTS, PAPER_TABLE_III, check_folds, evaluate
@@ -277,7 +277,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 
 def cmd_predict(args: argparse.Namespace) -> int:
 
-    from augment.dataset import DATASET_FORMAT, DatasetError
+    from augment.layout import DATASET_FORMAT, DatasetError
     from learn.data import load_roll_trace, load_traces
     from learn.models import ModelFileError, load_model
 

@@ -85,10 +85,10 @@ def peak_features_for(rate_hz: float, used_channels: tuple[int, ...], method: st
 
 
 #: The modules a stored feature row follows from (besides numpy's and scipy's versions: the
-#: filter and the peak search are theirs): the calibration on read (augment.dataset.derive),
+#: filter and the peak search are theirs): the calibration on read (augment.layout.derive),
 #: the filter and window (learn.data), the moving average (twin.sensor), the features
 #: (learn.features) and this module's per-roll function.
-FEATURE_MODULES = ("augment.dataset", "learn.data", "learn.features", "learn.store",
+FEATURE_MODULES = ("augment.layout", "learn.data", "learn.features", "learn.store",
                    "twin.sensor")
 
 
@@ -128,7 +128,7 @@ def roll_features(counts: np.ndarray, length: int, phase: np.ndarray, quantum_pa
     windowed by :func:`learn.data.filtered_traces`, then ``feats.transform`` and
     :func:`learn.features.peak_counts`: the classify pipeline's own steps, so the row is the
     pipeline's bit for bit."""
-    from augment.dataset import derive
+    from augment.layout import derive
     from learn.data import filtered_traces
     from learn.features import peak_counts
 
@@ -237,7 +237,7 @@ class _Dataset:
     label_names: list[str]
 
     def spans(self) -> Iterator[tuple[int, int, int]]:
-        from augment.dataset import n_shards, shard_span
+        from augment.layout import n_shards, shard_span
 
         for k in range(n_shards(self.n, self.size)):
             yield (k, *shard_span(k, self.n, self.size))
@@ -245,7 +245,7 @@ class _Dataset:
 
 def _dataset(path: str | os.PathLike[str]) -> _Dataset:
     """A dataset's identity from its master file; FeaturesError (one line) if it is not one."""
-    from augment.dataset import DATASET_FORMAT, DATASET_VERSION
+    from augment.layout import DATASET_FORMAT, DATASET_VERSION
 
     p = Path(path)
     with open_hdf5(p, FeaturesError) as f:
@@ -334,7 +334,7 @@ def _run_pool(tasks: list[_Task], workers: int, on_done: Callable[[_Task], None]
     stopped pool lets its running files finish, whole (:func:`common.pool.run_pool`)."""
     from common.pool import process_context, run_pool
 
-    ctx = process_context(["learn.store", "learn.data", "augment.dataset", "common.files"])
+    ctx = process_context(["learn.store", "learn.data", "augment.layout", "common.files"])
     run_pool(compute_shard_file, tasks, lambda task: (task,), workers, ctx,
              lambda task, _result: on_done(task), initializer=_worker_init,
              initargs=(os.getpid(),),
@@ -357,7 +357,8 @@ def compute_features(dataset: str | os.PathLike[str], workers: int | None = None
     ``workers`` processes (default: all cores). Only the shards without a verified file are
     computed. Returns a summary. Raises :class:`FeaturesError` (one line, nothing written) and
     :class:`Interrupted` after SIGINT or SIGTERM (the finished files kept)."""
-    from augment.dataset import DatasetError, info, shard_files
+    from augment.dataset import info
+    from augment.layout import DatasetError, shard_files
 
     ds = _dataset(dataset)
     feats, opts, od = _options(ds, method, window)

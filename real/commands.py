@@ -182,7 +182,7 @@ def report_stop(prog: str, error: BaseException, where: str) -> int:
     """One line for a run that a fault or a signal stopped; its exit status (130 Ctrl-C,
     143 SIGTERM, 1 a fault). Anything else is a bug and is raised."""
     from real.errors import DynamixelError
-    from real.tactile import TaxelStreamError
+    from real.taxel_format import TaxelStreamError
     from twin.procedure import ProcedureError
 
     if isinstance(error, KeyboardInterrupt):

@@ -1,6 +1,6 @@
 """A taxel stream recorded to a file and replayed from it.
 
-A recording is the stream's line format (:mod:`real.tactile`) with the arrival time first: a
+A recording is the stream's line format (:mod:`real.taxel_format`) with the arrival time first: a
 header comment (:data:`RECORDING_MAGIC`), then one line per sample,
 ``arrival_s,device_us,p_0,...,p_{n-1}``. :class:`StreamRecorder` writes the samples a
 :class:`real.tactile.TaxelStreamReader` drains; :func:`replay_stream` yields them again.
@@ -17,7 +17,13 @@ from pathlib import Path
 from typing import IO
 
 from common.files import check_output
-from real.tactile import NUMBER_RE, MalformedLine, TaxelSample, parse_pressures, split_fields
+from real.taxel_format import (
+    NUMBER_RE,
+    MalformedLine,
+    TaxelSample,
+    parse_pressures,
+    split_fields,
+)
 
 #: Recording header (first line of a file written by StreamRecorder).
 RECORDING_MAGIC = "# etroll taxel stream recording v1"

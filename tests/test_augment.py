@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from augment.config import ConfigError, Range, build_config, sample_roll
-from augment.dataset import DatasetError, check, info, load, shard_dir
+from augment.dataset import check, info, load
 from augment.generate import GeneratorError, exclusive, generate
+from augment.layout import DatasetError, shard_dir
 from augment.simulate import simulate_roll
 
 FIELDS = ("raw_counts", "length", "label", "status", "theta", "palm_width",
@@ -135,7 +136,7 @@ def test_poses_read_back_within_their_stated_step(one_worker):
     (CF packing: scale_factor, _FillValue): read back, each is the roll's own value (the roll
     run again here) to within half a step, NaN past the roll's length; plain h5py sees the
     integers and the attributes that decode them."""
-    from augment.dataset import ROLL_FIELDS
+    from augment.layout import ROLL_FIELDS
     from twin.roll import run_roll
 
     cfg = build_config(**SMALL)

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from augment.config import AugmentConfig, ConfigError, Range, build_config, roll_sensor, sample_roll
-from augment.dataset import load, max_samples
+from augment.dataset import load
 from augment.generate import generate
+from augment.layout import max_samples
 from augment.params import CalibratedParams
 from augment.simulate import simulate_roll
 from etroll.cli import main

@@ -318,11 +318,12 @@ def test_every_hdf5_reader_says_why_it_cannot_open_a_file_in_the_same_words(case
     """Permission denied read as "not an HDF5 file (truncated or foreign)", a missing file
     as "not an HDF5 file" in classify and predict: every reader now opens through
     common.files.open_hdf5."""
-    from augment.dataset import DatasetError, info
+    from augment.dataset import info
+    from augment.layout import DatasetError
     from learn.data import load_traces
     from learn.store import FeaturesError, load_stored
     from twin.io import check_roll_file, read_roll_file
-    from twinmode.compare import SessionError, load_session
+    from twinmode.compare_io import SessionError, load_session
     from twinmode.session import read_session
 
     path = tmp_path / "f.h5"

@@ -18,14 +18,9 @@ import numpy as np
 import pytest
 
 from etroll.cli import main
-from twinmode.compare import (
-    SessionError,
-    compare_session,
-    compare_traces,
-    fill_gaps,
-    load_session,
-    write_session,
-)
+from twinmode.compare import compare_session, compare_traces
+from twinmode.compare_io import SessionError, load_session, write_session
+from twinmode.trace_checks import fill_gaps
 
 RATE = 45.0
 

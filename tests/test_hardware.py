@@ -183,7 +183,7 @@ def test_a_servo_that_stops_answering_is_named(tmp_path):
 
 def test_the_port_vanishing_is_a_typed_error_and_the_file_stays_valid(tmp_path):
     from real.errors import PortLostError
-    from real.tactile import TaxelStreamLost
+    from real.taxel_format import TaxelStreamLost
 
     rec, error, _, path = _in_process_run("vanish@3.0", tmp_path)
     assert isinstance(error, PortLostError | TaxelStreamLost), error

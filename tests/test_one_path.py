@@ -72,7 +72,7 @@ def test_frames_do_not_change_the_roll():
 def test_dataset_layout_follows_the_sensor_not_a_constant():
     """The taxel count, used channels and rate of a dataset come from the sensor it is sensed
     with (urdf.spec through twin.taxels.unit), and the pose frame is said."""
-    from augment.dataset import ROLL_FIELDS, field_shape, taxel_params
+    from augment.layout import ROLL_FIELDS, field_shape, taxel_params
 
     p = taxel_params()
     raw = next(f for f in ROLL_FIELDS if f.name == "raw_counts")

@@ -40,8 +40,9 @@ import pytest
 ray = pytest.importorskip("ray", reason="the cluster test needs ray (pip install -e '.[cluster]')")
 
 from augment.config import build_config  # noqa: E402
-from augment.dataset import check, shard_dir  # noqa: E402
+from augment.dataset import check  # noqa: E402
 from augment.generate import generate  # noqa: E402
+from augment.layout import shard_dir  # noqa: E402
 
 OBJECTS = ("cylinder", "hexagon")
 CONFIG = {"objects": list(OBJECTS), "per_class": 3, "seed": 7}

@@ -20,8 +20,9 @@ import pytest
 
 from augment import open_dataset
 from augment.config import build_config
-from augment.dataset import ROLL_FIELDS, DatasetError, load, shard_dir
+from augment.dataset import load
 from augment.generate import generate
+from augment.layout import ROLL_FIELDS, DatasetError, shard_dir
 
 ALL = tuple(f.name for f in ROLL_FIELDS) + ("raw", "calibrated")
 POSES = ("theta", "palm_width", "object_pos", "object_quat")

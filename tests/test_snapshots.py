@@ -34,7 +34,8 @@ def plain():
 def framed():
     """The same roll with the default Fig. 5 frames (segmentation masks kept) and an
     animation track, rendered by TinyRenderer."""
-    from twin.snapshots import AnimationLayout, snapshot_roll
+    from twin.animation import AnimationLayout
+    from twin.snapshots import snapshot_roll
 
     layout = AnimationLayout.of(*ANIMATION_SIZE)
     return snapshot_roll(hexagon_config(), segmentation=True, every_s=2.0,
@@ -142,7 +143,8 @@ def test_taxel_bar_colours_follow_the_readings(framed):
 
 
 def test_the_strip_is_the_annotated_frames_pixel_for_pixel(framed, tmp_path):
-    from twin.snapshots import annotate, colour_scale_n, write_strip
+    from twin.snapshots import annotate, colour_scale_n
+    from twin.strip import write_strip
 
     path = tmp_path / "strip.png"
     write_strip(framed.frames, framed.traces.calibrated_n, path, what="hexagon")
@@ -177,7 +179,8 @@ def test_fixed_palm_snapshot_keeps_the_fixed_palm(tmp_path, capsys):
 
 
 def test_same_seed_same_pictures(framed, tmp_path):
-    from twin.snapshots import snapshot_roll, write_strip
+    from twin.snapshots import snapshot_roll
+    from twin.strip import write_strip
 
     again = snapshot_roll(hexagon_config(), renderer="tiny")
     for a, b in zip(framed.frames, again.frames, strict=True):
@@ -188,7 +191,7 @@ def test_same_seed_same_pictures(framed, tmp_path):
 
 
 def test_gif_has_the_expected_frames_and_size(plain, tmp_path, capsys):
-    from twin.snapshots import gif_delay_cs
+    from twin.animation import gif_delay_cs
 
     out = tmp_path / "roll.gif"
     fps, speed = 5, 4
@@ -215,7 +218,8 @@ def test_gif_has_the_expected_frames_and_size(plain, tmp_path, capsys):
 
 
 def test_animation_heatmap_grows_with_the_readings(framed):
-    from twin.snapshots import AnimationLayout, animation_images, colour_lut
+    from twin.animation import AnimationLayout, animation_images
+    from twin.snapshots import colour_lut
 
     layout = AnimationLayout.of(*ANIMATION_SIZE)
     roll, cal = framed.roll, framed.traces.calibrated_n
@@ -233,19 +237,19 @@ def test_mp4_and_its_one_line_without_imageio_ffmpeg(tmp_path, capsys, monkeypat
     without it (patched away) the command says so in one line and writes nothing."""
     import imageio_ffmpeg
 
-    import twin.snapshots
+    import twin.animation
 
     out = tmp_path / "roll.mp4"
     args = ["snapshot", "--object", "cylinder", "--renderer", "tiny", "--gif", str(out),
             "--fps", "5", "--speed", "8", "--size", "320x160"]
-    assert twin.snapshots.mp4_available()
+    assert twin.animation.mp4_available()
     assert main(args) == 0
     reader = imageio_ffmpeg.read_frames(str(out))
     meta = next(reader)
     assert tuple(meta["size"]) == (320, 160)
     assert sum(1 for _ in reader) > 10
     out.unlink()
-    monkeypatch.setattr(twin.snapshots, "mp4_available", lambda: False)
+    monkeypatch.setattr(twin.animation, "mp4_available", lambda: False)
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "imageio-ffmpeg" in err[0]
@@ -306,7 +310,8 @@ def datasets(tmp_path_factory):
 
 
 def test_augment_snapshots_leave_the_dataset_as_it_is(datasets, capsys):
-    from augment.dataset import ROLL_FIELDS, load
+    from augment.dataset import load
+    from augment.layout import ROLL_FIELDS
 
     capsys.readouterr()
     names = tuple(f.name for f in ROLL_FIELDS)
@@ -365,7 +370,7 @@ def test_augment_snapshots_more_than_the_rolls_is_refused(tmp_path, capsys):
 def test_a_frame_factory_writes_the_same_animation_as_a_list(fmt, tmp_path):
     """A GIF render held every frame three times over (900 MB for a Table I roll); made
     from a factory, no RGB frame is kept, and the file is the same."""
-    from twin.snapshots import write_animation
+    from twin.animation import write_animation
 
     rng = np.random.default_rng(0)
     base = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)

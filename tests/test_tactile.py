@@ -1,6 +1,7 @@
-"""The taxel stream (real/tactile.py, real/stream_record.py) through a real pseudo-terminal: an
-EmulatedTaxelPort (real/emulator/taxels.py) writes, a TaxelStreamReader reads with pyserial in
-its thread. No mocks. Every emulator and reader is closed by its own context manager."""
+"""The taxel stream (real/taxel_format.py, real/tactile.py, real/stream_record.py) through a real
+pseudo-terminal: an EmulatedTaxelPort (real/emulator/taxels.py) writes, a TaxelStreamReader reads
+with pyserial in its thread. No mocks. Every emulator and reader is closed by its own context
+manager."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ import pytest
 
 from real.emulator import EmulatedTaxelPort
 from real.stream_record import StreamRecorder, replay_stream
-from real.tactile import (
+from real.tactile import TaxelStreamReader
+from real.taxel_format import (
     DEFAULT_N_TAXELS,
     DEVICE_TIME_WRAP_US,
     MAX_LINE_BYTES,
@@ -22,7 +24,6 @@ from real.tactile import (
     TaxelSample,
     TaxelStreamError,
     TaxelStreamLost,
-    TaxelStreamReader,
     format_sample,
     parse_line,
 )

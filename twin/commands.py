@@ -238,7 +238,7 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
     fps = 10.0 if args.fps is None else args.fps
     speed = 1.0 if args.speed is None else args.speed
     size = args.size or (720, 300)
-    from twin.snapshots import MAX_FPS, MP4_MISSING, AnimationLayout, mp4_available
+    from twin.animation import MAX_FPS, MP4_MISSING, AnimationLayout, mp4_available
 
     layout = None
     if args.gif:
@@ -268,14 +268,9 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
     output_path(args.gif, force=args.force, suffixes=(".gif", ".mp4"))
     if args.out and args.gif and os.path.realpath(args.out) == os.path.realpath(args.gif):
         raise CliError("--out and --gif name the same file")
-    from twin.snapshots import (
-        animation_images,
-        playback,
-        roll_title,
-        snapshot_roll,
-        write_animation,
-        write_strip,
-    )
+    from twin.animation import animation_images, playback, write_animation
+    from twin.snapshots import roll_title, snapshot_roll
+    from twin.strip import write_strip
 
     every_s = speed / fps if args.gif else None
     anim_size = (layout.hand_width, layout.render_height) if layout else None

@@ -377,15 +377,9 @@ def _json_ready(value: object) -> object:
 def cmd_compare(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from twinmode.compare import (
-        FILTER_WINDOW,
-        SessionError,
-        compare_figure,
-        compare_traces,
-        load_session,
-        noise_floor,
-        with_floor,
-    )
+    from twinmode.compare import compare_traces, noise_floor, with_floor
+    from twinmode.compare_io import FILTER_WINDOW, SessionError, load_session
+    from twinmode.compare_plot import compare_figure
 
     output_path(args.plot, force=args.force, suffixes=(".png",))
     if args.max_lag_s is not None and args.max_lag_s < 0:

@@ -160,8 +160,8 @@ class SessionWriter:
             self.flush()
 
     def add_stream(self, samples) -> None:
-        """Taxel samples received (:class:`real.tactile.TaxelSample`, oldest first), every one
-        of them; written to ``/taxel_stream`` at the next flush, with the ticks."""
+        """Taxel samples received (:class:`real.taxel_format.TaxelSample`, oldest first), every
+        one of them; written to ``/taxel_stream`` at the next flush, with the ticks."""
         self._stream.extend(samples)
 
     def flush(self) -> None:

@@ -4,7 +4,7 @@ Parts, each run by the project's own commands or library functions, in this orde
 
     palm      the palm study (Fig. 2): twin.studies.palm_study and its two rolls drawn
     snapshot  a snapshot strip of a cylinder roll (Fig. 5): ``etroll snapshot``'s frames, three
-              a row (twin.snapshots, twin.plots.frames_figure)
+              a row (twin.snapshots, twin.strip, twin.plots.frames_figure)
     rolls     a Table I roll of the cylinder, hexagon and square with its Fig. 10: ``etroll roll``
     dataset   the paper's 90 rolls, 30 per class (``--quick``: 3 per class): ``etroll augment``
     table3    Table III beside the paper's, PCA, the confusion matrix (Fig. 13) and the peaks

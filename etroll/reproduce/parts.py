@@ -267,14 +267,8 @@ def _run_snapshot(ctx: Context) -> dict:
     SNAPSHOT_COLUMNS a row instead of the command's one row."""
     from twin.plots import frames_figure
     from twin.roll import RollConfig, initial_pose
-    from twin.snapshots import (
-        annotate,
-        colour_lut,
-        colour_scale_n,
-        roll_title,
-        snapshot_roll,
-        strip_caption,
-    )
+    from twin.snapshots import annotate, colour_lut, colour_scale_n, roll_title, snapshot_roll
+    from twin.strip import strip_caption
 
     x0, angle0 = initial_pose("cylinder", ctx.seed, 0)
     config = RollConfig("cylinder", seed=ctx.seed, index=0, x0_m=x0, angle0_rad=angle0)
@@ -316,7 +310,8 @@ def _dataset_digest(path: Path) -> str | None:
 
 def _run_dataset(ctx: Context) -> dict:
     from augment.config import build_config
-    from augment.dataset import load, shard_dir
+    from augment.dataset import load
+    from augment.layout import shard_dir
 
     path = ctx.out / "dataset.h5"
     before = ctx.previous.get("dataset")

@@ -1,5 +1,5 @@
 """An emulated taxel device on a pseudo-terminal: it writes the stream's line format
-(:func:`real.tactile.format_sample`) for a :class:`real.tactile.TaxelStreamReader` to read, for
+(:func:`real.taxel_format.format_sample`) for a :class:`real.tactile.TaxelStreamReader` to read, for
 tests and the emulated E-TRoll (:mod:`real.plant`), with the stream's faults on demand (garbage,
 truncated lines, the device going away)."""
 
@@ -12,7 +12,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from real.emulator.terminal import Pty
-from real.tactile import DEFAULT_N_TAXELS, DEVICE_TIME_WRAP_US, format_sample
+from real.taxel_format import DEFAULT_N_TAXELS, DEVICE_TIME_WRAP_US, format_sample
 
 
 class EmulatedTaxelPort:
