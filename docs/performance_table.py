@@ -80,12 +80,21 @@ def twin_accuracy(lines: Lines) -> tuple[str, str]:
     calibrated = per_object(lambda c: max(c["calibration"]["calibrated_observer_pos_p95_mm"])
                             if "calibration" in c else None)
     met = sum(c["target_met"] for c in cells)
-    fig = (f"position p95, worst session over {plural(len({c['plant'] for c in cells}), 'plant')}"
-           f": default twin {default}")
-    if calibrated:
-        fig += f"; calibrated {calibrated}"
-    fig += f"; {met} of {len(cells)} cells met"
     c = cells[0]
+
+    def calibrated_met(x: dict) -> bool:
+        cal = x.get("calibration") or {}
+        pos, ang = (cal.get("calibrated_observer_pos_p95_mm"),
+                    cal.get("calibrated_observer_angle_p95_deg"))
+        return bool(pos and ang) and (max(pos) <= x["target_pos_p95_mm"]
+                                      and max(ang) <= x["target_angle_p95_deg"])
+
+    fig = (f"position p95, worst session over {plural(len({c['plant'] for c in cells}), 'plant')}"
+           f": default twin {default} ({met} of {len(cells)} cells met)")
+    if calibrated:
+        cal_met = [x for x in cells if calibrated_met(x)]
+        fig += (f"; calibrated {calibrated} ({len(cal_met)} of {len(cells)} cells met: "
+                + (", ".join(f"{x['object']} {x['plant']}" for x in cal_met) or "none") + ")")
     return fig, (f"p95 <= {c['target_pos_p95_mm']:g} mm and {c['target_angle_p95_deg']:g} deg, "
                  "every cell")
 
