@@ -107,7 +107,11 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     # benchmark's figure, not this test's), and each tick's real reading is the newest sample of
     # the stream by then
     assert s["rate_hz"] == 100.0 and s["ended"] == "complete"
-    assert np.median(np.diff(s["t"])) == pytest.approx(0.01, abs=1e-3)
+    # on the 10 ms grid on average: a late tick is followed by quicker ones that catch up with
+    # the grid (absolute deadlines), so the median spacing depends on the machine's load (8.3 ms
+    # seen on 2 busy cores) but the mean does not
+    t = s["t"]
+    assert (t[-1] - t[0]) / (t.size - 1) == pytest.approx(0.01, abs=1e-3)
     assert s["ticks"] > sent
     rows = {r.tobytes() for r in stream["raw"]}
     assert all(r.tobytes() in rows for r in s["real_raw"])
