@@ -414,7 +414,8 @@ def cell(text: str) -> str:
 
 def render(records: list[dict]) -> str:
     """The table (one row per benchmark of :data:`ROWS`, those without a record saying so) and
-    the machines it was measured on, as markdown; ValueError for a record of no known
+    the machines it was measured on (and the load, 1-minute average, at the run's start and
+    end), as markdown; ValueError for a record of no known
     benchmark, two records of one, or a record whose lines lack what its row needs."""
     by_name: dict[str, dict] = {}
     for rec in records:
@@ -446,8 +447,12 @@ def render(records: list[dict]) -> str:
             machines.append(rec["machine"])
         m = machines.index(rec["machine"]) + 1
         date = f"[{rec['date'][:10]}](benchmarks/{Path(name).stem}.json)"
+        load = rec.get("load_average")  # the 1-minute load at the start and at the end
+        busy = (f", load {load[0][0]:.1f}-{load[1][0]:.1f}" if load else
+                ", from its kept lines" if rec.get("from_lines") else "")
         out.append(f"| {cell(row.what)} | {cell(figure)} | {cell(target)} | {verdict} | {date} "
-                   f"| {cell(short_machine(rec['machine']))} (m{m}) | `{cell(rec['command'])}` |")
+                   f"| {cell(short_machine(rec['machine']))} (m{m}{busy}) | "
+                   f"`{cell(rec['command'])}` |")
     if machines:
         out += ["", "Machines:", ""]
         out += [f"- m{i}: {cell(d)}" for i, d in enumerate(machines, 1)]

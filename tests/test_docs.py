@@ -104,3 +104,34 @@ def test_the_figures_script_writes_the_performance_table(tmp_path):
     page = (tmp_path / "performance.md").read_text()
     assert pt.block(page) == pt.render(pt.load_records())
     assert page == (ROOT / "docs" / "performance.md").read_text()
+
+
+def test_the_readme_headlines_are_their_records():
+    """The README's headline figures are the records' (docs/benchmarks/*.json): a headline
+    typed in, or a record rerun without its headline, fails here."""
+    import json
+
+    readme = " ".join((ROOT / "README.md").read_text().split())  # one line: wraps ignored
+    rec = {p.stem: json.loads(p.read_text())["lines"]
+           for p in (ROOT / "docs" / "benchmarks").glob("*.json")}
+    at = rec["augment_throughput"][0]
+    assert f"{at['rolls_per_hour_2_workers']:,.0f} Table I rolls an hour" in readme
+    ro = rec["roll_overhead"][0]
+    assert f"bare steps of a roll in {ro['bare_stepping_s']:.3f} s" in readme
+    assert f"costs {ro['ratio']:.3f}x its own bare physics steps" in readme
+    cells = {(c["object"], c["plant"]): c for c in rec["twin_accuracy"]
+             if c.get("figure") == "twin object error"}
+
+    def calibrated(obj: str, plant: str) -> float:
+        return max(cells[obj, plant]["calibration"]["calibrated_observer_pos_p95_mm"])
+
+    cyl = [calibrated("cylinder", p) for p in ("default", "soft", "sloppy")]
+    assert f"within {min(cyl):.2f}-{max(cyl):.2f} mm" in readme
+    hexagon = max(calibrated("hexagon", p) for p in ("default", "sloppy"))
+    square = max(calibrated("square", p) for p in ("default", "sloppy"))
+    assert f"hexagon stays within {hexagon:.2f} mm" in readme
+    assert f"square within {square:.2f} mm" in readme
+    soft = (calibrated("hexagon", "soft"), calibrated("square", "soft"))
+    assert f"({soft[0]:.2f} and {soft[1]:.2f} mm)" in readme
+    loop = next(x for x in rec["twin_loop"] if x["figure"] == "tick_twin_ms")
+    assert f"compute is p99 {loop['p99']:.2f} ms with the observer" in readme
