@@ -15,6 +15,7 @@ from common.cli import (
     nonneg_int,
     output_path,
     print_summary,
+    warn,
     wrote,
 )
 
@@ -132,7 +133,9 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
             raise CliError(f"no servo answers on {args.port} at {args.baud} baud "
                            f"(IDs {', '.join(map(str, config.ids))}); check power, cable, "
                            "baud and IDs")
+        delays = {}
         for dxl_id, info in sorted(found.items()):
+            delays[dxl_id] = bus.read_raw(dxl_id, "return_delay_time") * ct.RETURN_DELAY_UNIT_S
             mode = bus.read_raw(dxl_id, "operating_mode")
             torque = bus.read_raw(dxl_id, "torque_enable")
             pos = bus.read_raw(dxl_id, "present_position")
@@ -157,17 +160,62 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
         finally:
             quiet.setLevel(level)
     missing = [i for i in config.ids if i not in found]
+    budget, timer_ms = bus_budget(args.port, args.baud, max(delays.values(), default=0.0))
     if args.json:
         print(json.dumps({"port": args.port, "baud": args.baud, "servos": rows,
-                          "missing": missing}, indent=2))
+                          "missing": missing,
+                          "bus_budget": {"tick_bytes": budget.tx_bytes + budget.rx_bytes,
+                                         "return_delay_s": budget.return_delay_s,
+                                         "bus_ms": round(budget.bus_s * 1e3, 2),
+                                         "tick_ms": round(budget.period_s * 1e3, 2),
+                                         "fits": budget.fits},
+                          "usb_latency_timer_ms": timer_ms}, indent=2))
         return 0
     for r in rows:
         print(f"ID {r['id']:>3}  {r['role']:<15} {r['model']:<13} firmware {r['firmware']:<3} "
               f"{r['mode']:<9} torque {'on ' if r['torque'] else 'off'}  "
               f"position {r['position_deg']:8.2f} deg")
+    print(f"bus: {budget.advice()}")
     if missing:
         sys.stderr.write(f"etroll hw ping: missing IDs: {', '.join(map(str, missing))}\n")
+    if timer_ms is not None and timer_ms > 1:
+        from real.budget import latency_advice
+
+        warn("etroll hw ping", latency_advice(args.port, timer_ms))
     return 0
+
+
+def bus_budget(port: str, baud: int, return_delay_s: float):
+    """The Table I tick's bus budget at ``baud`` with the servos' Return Delay Time
+    (:func:`real.budget.table_i_tick`), and the port's USB latency timer (ms; None: none)."""
+    from real.budget import table_i_tick, usb_latency_timer_ms
+    from twin.procedure import TABLE_I
+
+    return (table_i_tick(baud, return_delay_s, 1.0 / TABLE_I.rate_hz),
+            usb_latency_timer_ms(port))
+
+
+def check_bus_before_moving(prog: str, config) -> None:
+    """Before a run moves anything: read the servos' Return Delay Time and warn (one line each)
+    when the tick's bus traffic does not fit the tick at the configured baud, or when the USB
+    adapter's latency timer is above 1 ms. A bus that does not answer is left to the run."""
+    from real import control_table as ct
+    from real.budget import latency_advice
+    from real.bus import ServoBus
+    from real.errors import DynamixelError
+
+    delays = []
+    try:
+        with ServoBus.from_config(config.bus_config()) as bus:
+            delays = [bus.read_raw(i, "return_delay_time") * ct.RETURN_DELAY_UNIT_S
+                      for i in config.ids]
+    except DynamixelError:
+        return  # the run opens the bus again and says what is wrong
+    budget, timer_ms = bus_budget(config.port, config.baud, max(delays, default=0.0))
+    if not budget.fits:
+        warn(prog, f"the bus is too slow for the tick: {budget.advice()}")
+    if timer_ms is not None and timer_ms > 1:
+        warn(prog, latency_advice(config.port, timer_ms))
 
 
 class _Terminated(KeyboardInterrupt):
@@ -211,6 +259,7 @@ def _hw_run(args: argparse.Namespace) -> int:
     config = hardware_config(args)
     output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
     procedure = TABLE_I if args.procedure == "table1" else PALM_STUDY
+    check_bus_before_moving("etroll hw run", config)
     palm = make_palm_controller(args.palm)
     bar = None
     if not args.no_progress and not args.json:

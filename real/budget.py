@@ -1,0 +1,131 @@
+"""The bus budget of a control tick: how long its packets take on the wire at the servos' baud
+rate and Return Delay Time, against the tick's period.
+
+Protocol 2.0 (ROBOTIS e-Manual, "DYNAMIXEL Protocol 2.0"): an instruction packet is a 4-byte
+header (FF FF FD 00), the ID, a 2-byte length, the instruction, its parameters and a 2-byte
+CRC: 10 bytes and the parameters; a status packet adds the error byte: 11 and the parameters
+(byte stuffing, FF FF FD in the data, is rare and not counted). A byte is 10 bits on the wire
+(8N1: a start bit, 8 data bits, a stop bit). A servo sends its status after its Return Delay
+Time (control table address 9, 2 us a unit, 250 = 0.5 ms from the factory); a Sync Read's
+servos answer one after another, each after its own delay.
+
+A tick of :class:`real.hardware.HardwareGripper` is one Sync Read of the state block of the
+three servos and one Sync Write per goal kind (:meth:`real.bus.ServoBus.write_goals`): at its
+largest, Profile Velocity and Goal Position for the pulling finger and the palm, Goal Current
+for the pushing finger (:func:`table_i_tick`). At 57600 baud, the XM430's factory setting, its
+145 bytes and three return delays take 26.7 ms, more than the 22.2 ms of a 45 Hz tick; at
+1 Mbaud with Return Delay Time 0, 1.45 ms.
+
+The wire is not the only wait: a USB serial adapter holds what it received until its latency
+timer expires or its buffer fills (an FTDI chip such as the U2D2's: 16 ms by default on Linux,
+``/sys/bus/usb-serial/devices/ttyUSB0/latency_timer``), and a tick waits for its statuses once
+(one Sync Read). :func:`usb_latency_timer_ms` reads it.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from real import control_table as ct
+
+#: Bytes of an instruction packet besides its parameters (header 4, ID, length 2,
+#: instruction, CRC 2: e-Manual, Protocol 2.0 "Instruction Packet").
+INSTRUCTION_OVERHEAD = 10
+#: Bytes of a status packet besides its parameters (an instruction packet's and the error byte).
+STATUS_OVERHEAD = 11
+#: Bits on the wire a byte (8N1: start, 8 data, stop; e-Manual, "Communication").
+BITS_PER_BYTE = 10
+#: Sync Read / Sync Write parameters before the per-servo data: start address 2, length 2.
+SYNC_HEADER = 4
+
+
+def sync_read_bytes(n_servos: int, length: int) -> tuple[int, int]:
+    """(instruction bytes, status bytes) of a Sync Read of ``length`` bytes from ``n_servos``."""
+    return (INSTRUCTION_OVERHEAD + SYNC_HEADER + n_servos,
+            n_servos * (STATUS_OVERHEAD + length))
+
+
+def sync_write_bytes(n_servos: int, length: int) -> int:
+    """Bytes of a Sync Write of ``length`` bytes to each of ``n_servos`` (no status)."""
+    return INSTRUCTION_OVERHEAD + SYNC_HEADER + n_servos * (1 + length)
+
+
+@dataclass(frozen=True)
+class TickBudget:
+    """A tick's packets on the wire: bytes out and in, status packets, and the time they take
+    at ``baud`` with each status after ``return_delay_s``, against ``period_s``."""
+
+    baud: int
+    return_delay_s: float
+    tx_bytes: int
+    rx_bytes: int
+    statuses: int
+    period_s: float
+
+    @property
+    def wire_s(self) -> float:
+        return (self.tx_bytes + self.rx_bytes) * BITS_PER_BYTE / self.baud
+
+    @property
+    def bus_s(self) -> float:
+        """Wire time and the return delays: the least time the tick's bus traffic can take."""
+        return self.wire_s + self.statuses * self.return_delay_s
+
+    @property
+    def fits(self) -> bool:
+        """The traffic leaves at least half the period to the host (its controller, the taxel
+        stream, the scheduler's jitter)."""
+        return self.bus_s <= 0.5 * self.period_s
+
+    def advice(self) -> str:
+        """One sentence: whether the tick fits, and what to change when it does not."""
+        share = self.bus_s / self.period_s
+        head = (f"a tick's {self.tx_bytes + self.rx_bytes} bytes and {self.statuses} return "
+                f"delays take {self.bus_s * 1e3:.1f} ms at {self.baud} baud with Return Delay "
+                f"Time {self.return_delay_s * 1e6:.0f} us: {share:.0%} of the "
+                f"{self.period_s * 1e3:.1f} ms tick")
+        if self.fits:
+            return head
+        fast = table_i_tick(1_000_000, 0.0, self.period_s)
+        return (f"{head}, which does not fit (at most half the tick is left to the bus); at "
+                f"1000000 baud with Return Delay Time 0 it takes {fast.bus_s * 1e3:.1f} ms: set "
+                "the servos' Baud Rate (address 8) to 3 and Return Delay Time (address 9) to 0, "
+                "then give --baud 1000000")
+
+
+def table_i_tick(baud: int, return_delay_s: float, period_s: float,
+                 n_servos: int = 3) -> TickBudget:
+    """The largest tick of :class:`real.hardware.HardwareGripper`: the Sync Read of the state
+    block (:data:`real.control_table.STATE_BLOCK_SIZE` bytes a servo) and Sync Writes of
+    Profile Velocity (2 servos), Goal Current (1) and Goal Position (2)."""
+    if not (isinstance(baud, int) and baud > 0):
+        raise ValueError(f"baud must be a positive integer, got {baud!r}")
+    if not (return_delay_s >= 0 and period_s > 0):
+        raise ValueError("return_delay_s must be >= 0 and period_s > 0")
+    tx, rx = sync_read_bytes(n_servos, ct.STATE_BLOCK_SIZE)
+    size = {name: ct.BY_NAME[name].size for name in ("profile_velocity", "goal_current",
+                                                     "goal_position")}
+    tx += (sync_write_bytes(2, size["profile_velocity"]) + sync_write_bytes(1, size["goal_current"])
+           + sync_write_bytes(2, size["goal_position"]))
+    return TickBudget(baud, return_delay_s, tx, rx, n_servos, period_s)
+
+
+def usb_latency_timer_ms(port: str) -> int | None:
+    """The latency timer of the USB serial adapter behind ``port`` (ms, Linux sysfs), or None
+    when there is none to read (a pseudo-terminal, a native UART, another OS)."""
+    name = Path(os.path.realpath(port)).name
+    path = Path("/sys/bus/usb-serial/devices") / name / "latency_timer"
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def latency_advice(port: str, timer_ms: int) -> str:
+    """What a latency timer above 1 ms costs and the command that sets it to 1 ms."""
+    name = Path(os.path.realpath(port)).name
+    return (f"{port}: the USB adapter's latency timer is {timer_ms} ms (each Sync Read waits up "
+            f"to that for its statuses); set it to 1 ms: echo 1 | sudo tee "
+            f"/sys/bus/usb-serial/devices/{name}/latency_timer")

@@ -1,0 +1,98 @@
+"""The bus budget of a control tick (real.budget): the bytes the official SDK puts on the wire,
+and the time they take at the servos' baud and Return Delay Time, against the e-Manual's packet
+layout and the tick's period."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+from test_dynamixel import hand  # tests/ is on the path (pytest prepend mode)
+
+from real import control_table as ct
+from real.budget import (
+    latency_advice,
+    sync_read_bytes,
+    sync_write_bytes,
+    table_i_tick,
+    usb_latency_timer_ms,
+)
+from real.bus import Goal
+
+TICK_S = 1 / 45  # Table I: 45 Hz (the paper)
+
+
+def test_packet_sizes_follow_the_e_manual():
+    # e-Manual, Protocol 2.0: the Sync Read example (addresses 132, 4 bytes, IDs 1 and 2) is
+    # FF FF FD 00 FE 09 00 82 84 00 04 00 01 02 CRC CRC: 16 bytes; each status FF FF FD 00 ID
+    # 08 00 55 00 + 4 data + CRC: 15 bytes
+    assert sync_read_bytes(2, 4) == (16, 2 * 15)
+    # the Sync Write example (address 116, 4 bytes, IDs 1 and 2): 10 + 4 + 2 x 5 = 24 bytes
+    assert sync_write_bytes(2, 4) == 24
+
+
+def test_the_table_i_tick_does_not_fit_at_the_factory_baud():
+    """At 57600 baud with the factory Return Delay Time (250 = 0.5 ms) the largest tick is
+    145 bytes, 25.2 ms of wire and 1.5 ms of return delays: more than the 22.2 ms tick."""
+    slow = table_i_tick(57600, 250 * ct.RETURN_DELAY_UNIT_S, TICK_S)
+    assert slow.tx_bytes + slow.rx_bytes == 17 + 3 * 21 + 24 + 17 + 24 == 145
+    assert slow.bus_s == pytest.approx(145 * 10 / 57600 + 3 * 0.5e-3)
+    assert slow.bus_s > TICK_S and not slow.fits
+    advice = slow.advice()
+    assert "does not fit" in advice and "--baud 1000000" in advice and "address 9" in advice
+    fast = table_i_tick(1_000_000, 0.0, TICK_S)
+    assert fast.bus_s == pytest.approx(1.45e-3) and fast.fits
+    assert "does not fit" not in fast.advice()
+    with pytest.raises(ValueError):
+        table_i_tick(0, 0.0, TICK_S)
+
+
+def test_a_tick_puts_on_the_wire_the_bytes_the_budget_counts():
+    """A second count: the instruction packets the official SDK sent for one tick (the Sync
+    Read, and the Sync Writes of the largest tick), as the emulated bus received them."""
+    with hand() as (bus, sb):
+        sb.read_states()
+        time.sleep(0.05)
+        bus.history.clear()
+        sb.read_states()
+        sb.write_goals({1: Goal(position_rad=0.1, profile_velocity_rad_s=1.0),
+                        2: Goal(current_a=0.1),
+                        3: Goal(position_rad=0.0, profile_velocity_rad_s=1.0)})
+        deadline = time.monotonic() + 2.0
+        while len(bus.history) < 4 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sent = [len(pkt) for pkt in bus.history]
+    assert len(sent) == 4  # one Sync Read, three Sync Writes
+    assert sum(sent) == table_i_tick(57600, 0.0, TICK_S).tx_bytes
+
+
+def test_no_usb_latency_timer_on_a_pseudo_terminal(tmp_path):
+    import os
+
+    master, slave = os.openpty()
+    try:
+        assert usb_latency_timer_ms(os.ttyname(slave)) is None
+    finally:
+        os.close(master)
+        os.close(slave)
+    line = latency_advice("/dev/ttyUSB0", 16)
+    assert "16 ms" in line and "/sys/bus/usb-serial/devices/ttyUSB0/latency_timer" in line
+
+
+def test_hw_ping_says_the_budget(tmp_path):
+    """`hw ping` at the factory 57600 baud says the tick does not fit, and what to change."""
+    from test_hardware import Emulator, run
+
+    emu = Emulator()
+    try:
+        res = run("hw", "ping", "--port", emu.servo_port)
+        assert res.returncode == 0, res.stderr
+        line = next(x for x in res.stdout.splitlines() if x.startswith("bus: "))
+        assert "145 bytes" in line and "does not fit" in line, line
+        out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--json").stdout)
+        assert out["bus_budget"]["tick_bytes"] == 145 and not out["bus_budget"]["fits"]
+        assert out["bus_budget"]["return_delay_s"] == pytest.approx(0.5e-3)
+        assert out["usb_latency_timer_ms"] is None
+    finally:
+        emu.stop()
