@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from real.hardware import HardwareConfig
-from real.plant import EmulatedETroll, PlantParams, load_plant_file
+from real.plant import EmulatedETroll
+from real.plant_params import PlantParams, load_plant_file
 from real.record import config_dict, run_hardware, save_hardware_record
 from twin.controllers import make_palm_controller
 from twin.procedure import PALM_STUDY, TABLE_I, draw_initial_pose
@@ -34,8 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out-dir", default=None, help="where the roll files go (required unless "
                     "--quick, which uses a temporary directory)")
     ap.add_argument("--plant-seed", type=int, default=7, help="which emulated robot")
-    ap.add_argument("--plant", default=None, help="a plant file (real/plant.py; its object and "
-                    "pose are replaced by each roll's, its seed by --plant-seed)")
+    ap.add_argument("--plant", default=None, help="a plant file (real/plant_params.py; its "
+                    "object and pose are replaced by each roll's, its seed by --plant-seed)")
     ap.add_argument("--seed", type=int, default=100, help="initial poses")
     ap.add_argument("--first", type=int, default=0, help="first roll index (to extend a set)")
     ap.add_argument("--quick", action="store_true", help="one palm study (smoke test)")

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from real.hardware import HardwareConfig
-from real.plant import EmulatedETroll, PlantParams
+from real.plant import EmulatedETroll
+from real.plant_params import PlantParams
 from real.record import run_hardware, save_hardware_record
 from twin.controllers import make_palm_controller
 from twin.io import read_roll_file

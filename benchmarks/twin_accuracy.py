@@ -75,7 +75,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from real.plant import load_plant_file, lockstep_run  # noqa: E402
+from real.plant import lockstep_run  # noqa: E402
+from real.plant_params import load_plant_file  # noqa: E402
 from twinmode.mirror import replay  # noqa: E402
 from urdf.spec import resolve_object  # noqa: E402
 

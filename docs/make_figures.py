@@ -65,7 +65,8 @@ def middle_frame(gif: Path, out: Path) -> None:
 def compare_example(out: Path, work: Path) -> None:
     import dataclasses
 
-    from real.plant import PlantParams, lockstep_run
+    from real.plant import lockstep_run
+    from real.plant_params import PlantParams
     from twinmode.mirror import replay
     from twinmode.session import save_session
 

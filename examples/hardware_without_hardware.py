@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from real.plant import EmulatedETroll, load_plant_file
+from real.plant import EmulatedETroll
+from real.plant_params import load_plant_file
 from real.record import run_hardware
 from twin.controllers import make_palm_controller
 from twin.procedure import PALM_STUDY

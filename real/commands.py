@@ -308,7 +308,7 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
                        "until Ctrl-C or SIGTERM.")
     from urdf.spec import ALL_OBJECTS
 
-    p.add_argument("--plant", default=None, help="plant file (TOML, see real/plant.py)")
+    p.add_argument("--plant", default=None, help="plant file (TOML, see real/plant_params.py)")
     p.add_argument("--object", choices=list(ALL_OBJECTS), default=None,
                    help="the object in the emulated hand (default: the plant file's, or the "
                    "cylinder); a twin must be told the same one (etroll twin --object)")
@@ -322,7 +322,8 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:
-    from real.plant import EmulatedETroll, PlantError, load_plant_file, parse_faults
+    from real.plant import EmulatedETroll, parse_faults
+    from real.plant_params import PlantError, load_plant_file
 
     try:
         params, hardware = load_plant_file(args.plant)

@@ -434,7 +434,8 @@ def _plant_session(seed: int, observe: bool = False, x0_known: bool = True) -> d
     """A palm study of the emulated E-TRoll (real.plant, stepped in lockstep with its host, so
     deterministic) whose strip has known gains and a 1.0 mm hole offset, the object placed at
     the array midpoint (x0 = 0, as a jig would), mirrored by the twin."""
-    from real.plant import PlantParams, lockstep_run
+    from real.plant import lockstep_run
+    from real.plant_params import PlantParams
     from twinmode.mirror import replay
 
     plant = PlantParams(seed=seed, hole_offset_m=TRUE_HOLE_M, x0_m=0.0,

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from real.hardware import HardwareConfig
-from real.plant import EmulatedETroll, PlantParams, load_plant_file
+from real.plant import EmulatedETroll
+from real.plant_params import PlantParams, load_plant_file
 from twin.controllers import make_palm_controller
 from twin.procedure import PALM_STUDY
 

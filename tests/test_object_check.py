@@ -8,7 +8,8 @@ import math
 import subprocess
 import sys
 
-from real.plant import PlantParams, lockstep_run
+from real.plant import lockstep_run
+from real.plant_params import PlantParams
 from twinmode.object_check import MARGIN, ObjectFit
 
 ETROLL = [sys.executable, "-m", "etroll"]

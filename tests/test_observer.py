@@ -16,7 +16,8 @@ import h5py
 import numpy as np
 import pytest
 
-from real.plant import PlantParams, lockstep_run
+from real.plant import lockstep_run
+from real.plant_params import PlantParams
 from twin.gripper import GripperState
 from twin.taxels import unit
 from twinmode.mirror import replay

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from real.plant import PlantError, PlantParams, ServoSlop, load_plant_file, lockstep_run
+from real.plant import ServoSlop, lockstep_run
+from real.plant_params import PlantError, PlantParams, load_plant_file
 from twin.gripper import Finger
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from real.hardware import HardwareConfig
-from real.plant import EmulatedETroll, PlantParams
+from real.plant import EmulatedETroll
+from real.plant_params import PlantParams
 from twin.gripper import Finger
 from twin.taxels import unit
 from twinmode.session import SessionWriter, read_session

@@ -12,7 +12,8 @@ import pytest
 
 import real.tactile
 from real.hardware import HardwareConfig
-from real.plant import EmulatedETroll, PlantParams
+from real.plant import EmulatedETroll
+from real.plant_params import PlantParams
 from twin.taxels import unit
 from twinmode.session import SessionWriter, read_session
 

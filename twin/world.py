@@ -58,7 +58,7 @@ class PhysicsParams:
     object_mass_scale: float = 1.0  # multiplies the trimesh-computed mass (and inertia)
     # The finger surfaces' contact compliance, N/m and N s/m (PyBullet per-link contact
     # stiffness and damping); None: rigid (the twin's default, docs/architecture.md). An
-    # emulated plant with softer or stiffer rubber sets them (real.plant.PlantParams).
+    # emulated plant with softer or stiffer rubber sets them (real.plant_params.PlantParams).
     finger_contact_stiffness_n_m: float | None = None
     finger_contact_damping_n_s_m: float | None = None
     contact_gap_m: float = 0.0002  # initial clearance between object and each finger surface

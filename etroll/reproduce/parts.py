@@ -398,7 +398,8 @@ def _run_overlay(ctx: Context) -> dict:
     from dataclasses import replace
 
     from real.hardware import HardwareConfig
-    from real.plant import EmulatedETroll, PlantParams
+    from real.plant import EmulatedETroll
+    from real.plant_params import PlantParams
     from real.record import config_dict, run_hardware, save_hardware_record
     from twin.controllers import make_palm_controller
     from twin.io import read_roll_file

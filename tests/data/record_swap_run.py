@@ -20,7 +20,8 @@ import h5py
 import numpy as np
 
 from real.hardware import HardwareConfig
-from real.plant import EmulatedETroll, PlantParams
+from real.plant import EmulatedETroll
+from real.plant_params import PlantParams
 from real.record import run_hardware, save_hardware_record
 from twin.controllers import make_palm_controller
 from twin.gripper import Finger
