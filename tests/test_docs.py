@@ -117,7 +117,7 @@ def test_the_readme_headlines_are_their_records():
     at = rec["augment_throughput"][0]
     assert f"{at['rolls_per_hour_2_workers']:,.0f} Table I rolls an hour" in readme
     ro = rec["roll_overhead"][0]
-    assert f"bare steps of a roll in {ro['bare_stepping_s']:.3f} s" in readme
+    assert f"bare PyBullet steps in {ro['bare_stepping_s']:.3f} s" in readme
     assert f"costs {ro['ratio']:.3f}x its own bare physics steps" in readme
     cells = {(c["object"], c["plant"]): c for c in rec["twin_accuracy"]
              if c.get("figure") == "twin object error"}
