@@ -203,7 +203,9 @@ def test_emulated_servo_rules():
     # Reg Write / Action
     assert s.reg_write(65, b"\x01") == 0 and s.get("registered_instruction") == 1
     assert s.get("led") == 0 and s.action() == 0 and s.get("led") == 1
-    assert s.action() == p.ERR_RESULT_FAIL
+    # e-Manual, Protocol 2.0 error table: "Action has been used without Reg Write" is an
+    # Instruction Error (it was Result Fail)
+    assert s.action() == p.ERR_INSTRUCTION
 
 
 def test_emulated_servo_mode_change_resets_profile_and_goal_current():
@@ -604,3 +606,40 @@ def test_hardware_error_on_every_servo_without_shutdown_and_factory_reset():
         assert (result, error) == (0, 0)
         s3 = bus.servo(3)
         assert (s3.dxl_id, s3.get("max_position_limit"), s3.get("led")) == (3, 4095, 0)
+
+
+def test_action_without_reg_write_and_clear_at_rest_as_the_e_manual_says():
+    """Through the official SDK: Action with nothing registered answers Instruction Error; Clear
+    (multi-turn) fails (Result Fail) only while the servo moves ("The Clear instruction can only
+    be applied when DYNAMIXEL is stopped"), torque on or off; it used to fail whenever the
+    torque was on."""
+    with emulated() as bus:
+        port = sdk.PortHandler(bus.port)
+        assert port.setBaudRate(57600)
+        try:
+            from dynamixel_sdk import protocol2_packet_handler as p2
+
+            # the SDK's action() (and txRxPacket for an Action) sends without reading the
+            # status: the packet is sent with txPacket and the status read with rxPacket
+            tx = [0] * 10
+            tx[p2.PKT_ID], tx[p2.PKT_LENGTH_L], tx[p2.PKT_INSTRUCTION] = 1, 3, sdk.INST_ACTION
+            assert PH.txPacket(port, tx) == sdk.COMM_SUCCESS
+            port.setPacketTimeout(11)  # a status without data (what txRxPacket would set)
+            rx, result = PH.rxPacket(port, False)
+            assert result == sdk.COMM_SUCCESS and rx[p2.PKT_ERROR] == p.ERR_INSTRUCTION
+            assert PH.write1ByteTxRx(port, 1, 64, 1) == (0, 0)  # torque on, at rest
+            assert PH.clearMultiTurn(port, 1) == (0, 0)
+            assert PH.write4ByteTxRx(port, 1, 112, 20) == (0, 0)  # slow profile
+            assert PH.write4ByteTxRx(port, 1, 116, 3500) == (0, 0)  # a long move
+            deadline = time.monotonic() + 2.0
+            while not bus.servo(1).get("moving") and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert bus.servo(1).get("moving") == 1
+            assert PH.clearMultiTurn(port, 1) == (0, p.ERR_RESULT_FAIL)
+            assert PH.write1ByteTxRx(port, 1, 64, 0) == (0, 0)  # torque off: it stops
+            deadline = time.monotonic() + 2.0
+            while bus.servo(1).get("moving") and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert PH.clearMultiTurn(port, 1) == (0, 0)
+        finally:
+            port.closePort()

@@ -280,10 +280,11 @@ class EmulatedServo:
             return self.status_error(code)
 
     def action(self) -> int:
-        """Run the registered Write, if any (Result Fail when none is registered)."""
+        """Run the registered Write; Instruction Error when none is registered (e-Manual,
+        Protocol 2.0 error table: "Action has been used without Reg Write")."""
         with self._lock:
             if self._registered is None:
-                return self.status_error(p.ERR_RESULT_FAIL)
+                return self.status_error(p.ERR_INSTRUCTION)
             address, data = self._registered
             self._registered = None
             self.set_raw("registered_instruction", 0)
@@ -317,12 +318,13 @@ class EmulatedServo:
             return self.status_error()
 
     def clear(self, params: bytes) -> int:
-        """Clear: with the multi-turn key, Present Position back within one turn (torque off
-        only: Result Fail otherwise); other parameters are a Data Range error."""
+        """Clear: with the multi-turn key, Present Position back within one turn, only while the
+        servo is stopped (e-Manual, Protocol 2.0 "Clear": Result Fail "if DYNAMIXEL is in
+        motion", whatever the torque); other parameters are a Data Range error."""
         with self._lock:
             if bytes(params) != _CLEAR_MULTI_TURN:
                 return self.status_error(p.ERR_DATA_RANGE)
-            if self.get("torque_enable"):
+            if self.get("moving"):
                 return self.status_error(p.ERR_RESULT_FAIL)
             pos = self.get("present_position") % 4096
             self.set_present(pos, 0, 0)
