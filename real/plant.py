@@ -295,7 +295,7 @@ class EmulatedETroll:
                 self.taxels.vanish()
                 vanish_at = None
             if sim_t + 1e-12 >= next_taxel:
-                self._taxel_sample(sim_t)
+                self._taxel_sample(sim_t, next_taxel)
                 next_taxel += taxel_dt
 
     def _apply(self, goals) -> None:
@@ -367,7 +367,11 @@ class EmulatedETroll:
         raw_c = int(min(max(round(cal.sign * amps / cur.scale), lo), hi))
         self.bus.servo(dxl_id).set_present(raw_p, raw_v, raw_c)
 
-    def _taxel_sample(self, sim_t: float) -> None:
+    def _taxel_sample(self, sim_t: float, device_s: float) -> None:
+        """The strip's sample due at ``device_s`` on the device's own clock (one a sampling
+        period; it was stamped with the physics step's time, so the period read 20,833 or
+        25,000 us and the host logged 48 Hz for 45), sensed from the plant at ``sim_t``, the
+        first physics step at or after it (at most one step, 4.2 ms at 240 Hz, later)."""
         w = self.world
         st = w.state()
         pos, quat = w.object_pose()
@@ -377,7 +381,7 @@ class EmulatedETroll:
                                force)
         if self.taxel_faults.garbage and self.rng.random() < self.taxel_faults.garbage:
             self.taxels.write_garbage(self.rng, int(self.rng.integers(1, 40)))
-        device_us = int(round(sim_t * 1e6))
+        device_us = int(round(device_s * 1e6))
         if not self.taxels.write_sample(device_us, raw):
             self.stats.taxel_dropped += 1
         self.stats.taxel_samples += 1

@@ -255,3 +255,26 @@ def test_emulate_object_sets_the_plants_object(tmp_path):
     assert "plant: square" in res.stderr
     res = run("emulate", "--object", "sphere", "--duration-s", "0.5")
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+
+def test_the_emulated_strip_stamps_its_samples_on_its_own_clock():
+    """The emulated E-TRoll's taxel device clock stepped with the plant's 240 Hz physics
+    (20,833 or 25,000 us), so a 45 Hz stream logged 48 Hz; a device stamps each sample on its
+    own clock, one sampling period apart."""
+    from real.tactile import TaxelStreamReader
+
+    emu = EmulatedETroll(PlantParams(), HardwareConfig())
+    try:
+        _, taxel_port = emu.start()
+        with TaxelStreamReader(taxel_port) as reader:
+            reader.wait_for_first(5.0)
+            time.sleep(1.5)
+            samples = reader.drain()
+            stats = reader.stats()
+    finally:
+        emu.stop()
+    t_us = np.array([s.device_time_s for s in samples]) * 1e6
+    assert len(samples) >= 45
+    steps = np.diff(np.round(t_us))
+    assert np.all(np.abs(steps - 1e6 / 45.0) <= 1.0), np.unique(steps)[:6]  # 22,222 or 22,223
+    assert stats["rate_hz"] == pytest.approx(45.0, rel=1e-3)
