@@ -175,6 +175,9 @@ class EmulatedETroll:
                                       np.random.default_rng([p.seed, 3]),
                                       rate_hz=self._taxel_rate)
         servos = {i: EmulatedServo(i) for i in hw.ids}
+        # the servo wired to each joint, by the ID it had at power-up: writing its ID register
+        # renames it on the bus (as a real XM430 does, at once) but it drives the same joint
+        self._joint_servo = dict(servos)
         self.bus = EmulatedBus(servos, faults=self.servo_faults, rng=self.rng,
                                default_plant=False, switch_interval_s=self._switch)
         self._publish()  # the servos report where the simulated joints are before the host asks
@@ -233,7 +236,7 @@ class EmulatedETroll:
         hw = self.hardware
         dxl_id = hw.palm_id if finger_or_palm == "palm" else hw.finger_id(finger_or_palm)
         assert self.bus is not None
-        return self.bus.servo(dxl_id)
+        return self._joint_servo[dxl_id]
 
     # --- the plant loop -------------------------------------------------------------------------
     def _run(self) -> None:
@@ -267,7 +270,7 @@ class EmulatedETroll:
                 if lag > dt:
                     self.stats.late_steps += 1
             sim_t = k * dt
-            goals = {i: self.bus.servo(i).goals() for i in self.hardware.ids}
+            goals = {i: self._joint_servo[i].goals() for i in self.hardware.ids}
             powered = any(g.torque_enabled for g in goals.values())
             if was_powered and not powered:
                 # a run ended (every torque off): the operator takes the object out, sets the
@@ -365,7 +368,7 @@ class EmulatedETroll:
         raw_v = int(round(cal.sign * v / vel.scale))
         lo, hi = cur.raw_range
         raw_c = int(min(max(round(cal.sign * amps / cur.scale), lo), hi))
-        self.bus.servo(dxl_id).set_present(raw_p, raw_v, raw_c)
+        self._joint_servo[dxl_id].set_present(raw_p, raw_v, raw_c)
 
     def _taxel_sample(self, sim_t: float, device_s: float) -> None:
         """The strip's sample due at ``device_s`` on the device's own clock (one a sampling

@@ -278,3 +278,36 @@ def test_the_emulated_strip_stamps_its_samples_on_its_own_clock():
     steps = np.diff(np.round(t_us))
     assert np.all(np.abs(steps - 1e6 / 45.0) <= 1.0), np.unique(steps)[:6]  # 22,222 or 22,223
     assert stats["rate_hz"] == pytest.approx(45.0, rel=1e-3)
+
+
+def test_a_new_id_renames_the_servo_and_the_plant_goes_on():
+    """Writing a servo's ID (3 -> 10, torque off) killed the emulated plant ("no emulated
+    servo with ID 3"); a real XM430 takes its new ID at once and still drives its joint. A bus
+    whose IDs differ from the configuration is then one clear line. A broadcast Factory Reset
+    with option 0xFF is not executed (firmware 42 and later: e-Manual, "Factory Reset")."""
+    import dynamixel_sdk as sdk
+
+    emu = EmulatedETroll(PlantParams(), HardwareConfig())
+    try:
+        servo_port, _ = emu.start()
+        port, ph = sdk.PortHandler(servo_port), sdk.PacketHandler(2.0)
+        assert port.openPort() and port.setBaudRate(57600)
+        try:
+            assert ph.write1ByteTxRx(port, 3, 7, 10)[1:] == (0,)  # ID (address 7) := 10
+            time.sleep(0.3)
+            assert ph.ping(port, 10)[1] == sdk.COMM_SUCCESS
+            assert ph.ping(port, 3)[1] != sdk.COMM_SUCCESS
+            steps = emu.stats.steps
+            time.sleep(0.3)
+            assert emu.error is None and emu.stats.steps > steps  # the plant goes on
+            assert emu.servo("palm").get("id") == 10  # the same servo drives the palm
+            ph.factoryReset(port, sdk.BROADCAST_ID, 0xFF)  # no status to a broadcast
+            time.sleep(0.3)
+            assert ph.ping(port, 10)[1] == sdk.COMM_SUCCESS  # not reset: still ID 10
+        finally:
+            port.closePort()
+        res = run("hw", "ping", "--port", servo_port)
+        assert res.returncode == 0 and "missing IDs: 3" in res.stderr, res.stderr
+        assert emu.error is None
+    finally:
+        emu.stop()

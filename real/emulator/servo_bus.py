@@ -338,6 +338,8 @@ class EmulatedBus:
                 s.reboot()
         elif inst == p.FACTORY_RESET:
             for s in self._targets(dxl_id):
+                if broadcast and bytes(params[:1]) == b"\xff" and s.get("firmware_version") >= 42:
+                    continue  # e-Manual, "Factory Reset": not activated from FW 42 on
                 err = (s.factory_reset(params[0]) if len(params) == 1
                        else s.status_error(p.ERR_DATA_LENGTH))
                 if not broadcast:
