@@ -643,3 +643,30 @@ def test_action_without_reg_write_and_clear_at_rest_as_the_e_manual_says():
             assert PH.clearMultiTurn(port, 1) == (0, 0)
         finally:
             port.closePort()
+
+
+def test_bus_watchdog_expires_stops_the_servo_and_locks_its_goals():
+    """Bus Watchdog (98), e-Manual XM430: with the torque on, a silence longer than its value
+    (x 20 ms) stops the servo, Bus Watchdog reads -1 and the goals refuse writes until a 0 is
+    written. It was stored and ignored."""
+    with emulated() as bus:
+        port = sdk.PortHandler(bus.port)
+        assert port.setBaudRate(57600)
+        try:
+            assert PH.write1ByteTxRx(port, 1, 64, 1) == (0, 0)  # torque on
+            assert PH.write1ByteTxRx(port, 1, 98, 5) == (0, 0)  # 100 ms
+            for _ in range(5):  # talking every 50 ms keeps it alive
+                time.sleep(0.05)
+                assert PH.write4ByteTxRx(port, 1, 116, 2100) == (0, 0)
+            assert PH.read1ByteTxRx(port, 1, 98)[0] == 5
+            time.sleep(0.3)  # silence: expired
+            value, result, error = PH.read1ByteTxRx(port, 1, 98)
+            assert result == 0 and value == 0xFF  # -1
+            s1 = bus.servo(1)
+            assert s1.get("goal_position") == s1.get("present_position")  # stopped
+            assert PH.write4ByteTxRx(port, 1, 116, 2500) == (0, p.ERR_DATA_RANGE)
+            assert PH.write1ByteTxRx(port, 1, 98, 0) == (0, 0)  # cleared
+            assert PH.write4ByteTxRx(port, 1, 116, 2500) == (0, 0)
+            assert s1.get("goal_position") == 2500
+        finally:
+            port.closePort()

@@ -39,6 +39,11 @@ class ServoGoals:
 _FACTORY_KEEP = {0xFF: (), 0x01: ("id",), 0x02: ("id", "baud_rate")}
 #: Parameters of the Clear instruction that clear the multi-turn position (e-manual).
 _CLEAR_MULTI_TURN = bytes([0x01, 0x44, 0x58, 0x4C, 0x22])
+#: Bus Watchdog (98): its unit, s, and what it reads after expiring (-1: e-Manual, XM430).
+WATCHDOG_UNIT_S = 0.020
+WATCHDOG_ERROR_RAW = 0xFF
+#: The goal items a Bus Watchdog Error makes read only (e-Manual, XM430 "Bus Watchdog").
+WATCHDOG_GOALS = ("goal_pwm", "goal_current", "goal_velocity", "goal_position")
 
 
 class EmulatedServo:
@@ -69,6 +74,7 @@ class EmulatedServo:
         self._registered: tuple[int, bytes] | None = None
         self._position_f = float(self.get("present_position"))
         self._t0 = time.monotonic()
+        self._last_comm = self._t0  # the last instruction packet to this servo (Bus Watchdog)
 
     # raw access (no protocol rules: for plants, tests and the bus) -------------------------------
 
@@ -227,6 +233,8 @@ class EmulatedServo:
             if self.get("torque_enable") and any(f.area == "EEPROM" for f in items):
                 return p.ERR_ACCESS
             values = {f.name: f.decode(data[f.address - address:f.end - address]) for f in items}
+            if self.watchdog_expired and any(f.name in WATCHDOG_GOALS for f in items):
+                return p.ERR_DATA_RANGE  # Bus Watchdog Error: the goals are read only
             for f in items:
                 if not f.in_range(values[f.name]):
                     return p.ERR_DATA_RANGE
@@ -239,6 +247,33 @@ class EmulatedServo:
                 if rng is not None and not rng[0] <= values[f.name] <= rng[1]:
                     return p.ERR_DATA_LIMIT
             return 0
+
+    # Bus Watchdog (98): e-Manual, XM430 control table ----------------------------------------
+
+    @property
+    def watchdog_expired(self) -> bool:
+        """Bus Watchdog Error: Bus Watchdog reads -1 (0xFF) until 0 is written."""
+        return self.get("bus_watchdog") == WATCHDOG_ERROR_RAW
+
+    def note_communication(self, now: float) -> None:
+        """An instruction packet reached this servo (its ID, or broadcast) at ``now``."""
+        self._last_comm = now
+
+    def check_watchdog(self, now: float) -> None:
+        """With the torque on and Bus Watchdog 1-127 (x 20 ms), a longer silence expires it:
+        the servo stops (Goal Position := Present Position, Goal Velocity and Current 0) and
+        Bus Watchdog reads -1; the goal items then refuse writes (Data Range) until a 0 is
+        written to Bus Watchdog."""
+        with self._lock:
+            units = self.get("bus_watchdog")
+            if not (1 <= units <= 127 and self.get("torque_enable")):
+                return
+            if now - self._last_comm <= units * WATCHDOG_UNIT_S:
+                return
+            self._mem[ct.BY_NAME["bus_watchdog"].address] = WATCHDOG_ERROR_RAW
+            self.set_raw("goal_position", self.get("present_position"))
+            self.set_raw("goal_velocity", 0)
+            self.set_raw("goal_current", 0)
 
     def write(self, address: int, data: bytes) -> int:
         """Apply a Write (all or nothing) and return the status error field."""

@@ -232,7 +232,12 @@ class EmulatedBus:
                     self.vanish()
                     return
                 for pkt in parser.feed(data, now):
+                    if not isinstance(pkt, p.BadPacket):
+                        for s in self._targets(pkt.dxl_id):
+                            s.note_communication(now)
                     self._handle(pkt)
+                for s in self._servos:
+                    s.check_watchdog(now)
                 with self._plant_lock:
                     if self._default_plant:
                         for s in self._servos:
