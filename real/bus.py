@@ -188,6 +188,18 @@ class _WaitingPortHandler(sdk.PortHandler):
     #: Longest wait per readPort call, s (the SDK's timeouts may overshoot by this much).
     WAIT_S = 5e-4
 
+    def drop_input(self) -> None:
+        """Discard what is waiting on the line before an instruction goes out: a status that
+        arrived after its own instruction timed out (a loaded host, a slow servo) would be
+        taken for the next instruction's reply (a write's status read as a 1-byte read gives
+        its CRC byte as the value)."""
+        import termios
+
+        try:
+            self.ser.reset_input_buffer()
+        except (AttributeError, OSError, ValueError, termios.error):
+            pass  # a port that vanished: the instruction's own I/O says so (PortLostError)
+
     def readPort(self, length):  # noqa: N802 - the SDK's name
         ser = self.ser
         if not ser.in_waiting:
@@ -352,6 +364,11 @@ class ServoBus:
         if error & 0x7F:
             raise StatusError(dxl_id, address, error)
 
+    def _drop_input(self) -> None:
+        drop = getattr(self._port, "drop_input", None)
+        if drop is not None:
+            drop()
+
     def _retrying(self, fn: Callable[[], _T]) -> _T:
         for attempt in range(self.config.retries + 1):
             try:
@@ -373,6 +390,7 @@ class ServoBus:
     def _read_bytes(self, dxl_id: int, address: int, length: int, *,
                     alert_ok: bool = False) -> bytes:
         def once() -> bytes:
+            self._drop_input()
             data, result, error = self._sdk(
                 lambda: self._ph.readTxRx(self._port, dxl_id, address, length), dxl_id, address)
             self._check(result, error, dxl_id, address, alert_ok=alert_ok)
@@ -386,6 +404,7 @@ class ServoBus:
     def _write_bytes(self, dxl_id: int, address: int, data: bytes, *,
                      alert_ok: bool = False) -> None:
         with self._lock:
+            self._drop_input()
             result, error = self._sdk(lambda: self._ph.writeTxRx(
                 self._port, dxl_id, address, len(data), list(data)), dxl_id, address)
             self._check(result, error, dxl_id, address, alert_ok=alert_ok)
@@ -589,6 +608,7 @@ class ServoBus:
     def _read_states_once(self, ids: tuple[int, ...]) -> dict[int, ServoState]:
         self._require_open()
         grp = self._sync_read(ids)
+        self._drop_input()
         result = self._sdk(grp.txPacket, None, _STATE_ADDR)
         if result != sdk.COMM_SUCCESS:
             raise DynamixelError(f"sync read not sent: {self._ph.getTxRxResult(result)}", None,
