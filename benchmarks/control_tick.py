@@ -64,11 +64,18 @@ STOP_TIMEOUT_S = 10.0
 class Emulator:
     """``etroll emulate`` as a subprocess, stopped by its own Popen handle only."""
 
+    #: the emulator's stdin (None: inherited; a subclass that talks to it: subprocess.PIPE)
+    STDIN: int | None = None
+
+    def command(self, seed: int) -> list[str]:
+        """The emulator's command line."""
+        return [sys.executable, "-m", "etroll", "emulate", "--seed", str(seed)]
+
     def __init__(self, seed: int) -> None:
         self._err = tempfile.TemporaryFile(mode="w+")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "etroll", "emulate", "--seed", str(seed)],
-            stdout=subprocess.PIPE, stderr=self._err, text=True, bufsize=1)
+        self.proc = subprocess.Popen(self.command(seed), stdin=self.STDIN,
+                                     stdout=subprocess.PIPE, stderr=self._err, text=True,
+                                     bufsize=1)
         try:
             self.servo_port, self.taxel_port = self._ports()
         except BaseException:

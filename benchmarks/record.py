@@ -37,7 +37,6 @@ from pathlib import Path
 BENCH = Path(__file__).resolve().parent
 ROOT = BENCH.parent
 DEFAULT_OUT_DIR = ROOT / "docs" / "benchmarks"
-USAGE = "usage: python benchmarks/record.py NAME.py [ARGS...] [--out-dir DIR]"
 
 
 def machine() -> str:
@@ -88,9 +87,9 @@ def parse_args(argv: list[str]) -> tuple[str, list[str], Path]:
         elif opt in ("--from-lines", "--date") and rest:
             EARLIER[opt[2:].replace("-", "_")] = rest.pop(0)
         else:
-            raise SystemExit(f"{USAGE}\nrecord.py: unknown option {opt!r} before NAME.py")
+            raise SystemExit(f"record.py: error: unknown option {opt!r} before NAME.py")
     if not rest:
-        raise SystemExit(f"{USAGE}\nrecord.py: name the benchmark")
+        raise SystemExit("record.py: error: name the benchmark")
     name, args = Path(rest[0]).name, rest[1:]
     if out_dir is None and len(args) >= 2 and args[-2] == "--out-dir":
         out_dir, args = args[-1], args[:-2]
@@ -98,16 +97,16 @@ def parse_args(argv: list[str]) -> tuple[str, list[str], Path]:
         out_dir, args = args[-1].split("=", 1)[1], args[:-1]
     if not name.endswith(".py") or name == Path(__file__).name or not (BENCH / name).is_file():
         known = ", ".join(sorted(p.name for p in BENCH.glob("*.py") if p.name != "record.py"))
-        raise SystemExit(f"{USAGE}\nrecord.py: no benchmark {rest[0]!r} (one of: {known})")
+        raise SystemExit(f"record.py: error: no benchmark {rest[0]!r} (one of: {known})")
     if out_dir == "":
-        raise SystemExit(f"{USAGE}\nrecord.py: empty --out-dir")
+        raise SystemExit("record.py: error: empty --out-dir")
     if EARLIER and set(EARLIER) != {"from_lines", "date"}:
-        raise SystemExit(f"{USAGE}\nrecord.py: --from-lines FILE needs --date DATE, and back")
+        raise SystemExit("record.py: error: --from-lines FILE needs --date DATE, and back")
     if EARLIER:
         try:
             datetime.datetime.strptime(EARLIER["date"], "%Y-%m-%dT%H:%M:%SZ")
         except ValueError:
-            raise SystemExit(f"{USAGE}\nrecord.py: --date {EARLIER['date']!r}: give UTC as "
+            raise SystemExit(f"record.py: error: --date {EARLIER['date']!r}: give UTC as "
                              "YYYY-MM-DDTHH:MM:SSZ") from None
     return name, args, Path(out_dir) if out_dir is not None else DEFAULT_OUT_DIR
 

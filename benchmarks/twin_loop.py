@@ -119,16 +119,10 @@ class CountingEmulator(Emulator):
     """control_tick's emulator (``etroll emulate`` in its own process, stopped by its handle),
     which also says how many taxel samples it has sent (:meth:`taxel_sent`)."""
 
-    def __init__(self, seed: int) -> None:
-        self._err = tempfile.TemporaryFile(mode="w+")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", _EMULATE, str(seed)], stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE, stderr=self._err, text=True, bufsize=1)
-        try:
-            self.servo_port, self.taxel_port = self._ports()
-        except BaseException:
-            self.stop()
-            raise
+    STDIN = subprocess.PIPE
+
+    def command(self, seed: int) -> list[str]:
+        return [sys.executable, "-c", _EMULATE, str(seed)]
 
     def taxel_sent(self) -> tuple[int, int] | None:
         """(samples the emulator has sent, the last one's device time in us), or None if it

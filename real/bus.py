@@ -27,6 +27,7 @@ import logging
 import math
 import os
 import select
+import termios
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -193,8 +194,6 @@ class _WaitingPortHandler(sdk.PortHandler):
         arrived after its own instruction timed out (a loaded host, a slow servo) would be
         taken for the next instruction's reply (a write's status read as a 1-byte read gives
         its CRC byte as the value)."""
-        import termios
-
         try:
             self.ser.reset_input_buffer()
         except (AttributeError, OSError, ValueError, termios.error):
