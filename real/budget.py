@@ -39,6 +39,9 @@ STATUS_OVERHEAD = 11
 BITS_PER_BYTE = 10
 #: Sync Read / Sync Write parameters before the per-servo data: start address 2, length 2.
 SYNC_HEADER = 4
+#: The E-TRoll's bus rate, bit/s: what ``etroll hw setup`` gives the servos (Baud Rate 3), and
+#: the host's default. The XM430's factory 57600 cannot carry the 45 Hz tick (:func:`table_i_tick`).
+DEFAULT_BAUD = 1_000_000
 
 
 def sync_read_bytes(n_servos: int, length: int) -> tuple[int, int]:

@@ -39,6 +39,7 @@ import serial
 from dynamixel_sdk import port_handler as sdk_port_handler
 
 from real import control_table as ct
+from real.budget import DEFAULT_BAUD
 from real.errors import (
     CrcError,
     DynamixelError,
@@ -96,7 +97,7 @@ class ServoBusConfig:
     ``model_number``: what :meth:`ServoBus.check_models` expects (1020, XM430-W350-R)."""
 
     port: str
-    baud: int = 57600
+    baud: int = DEFAULT_BAUD
     ids: tuple[int, ...] = (1, 2, 3)
     calibration: Mapping[int, JointCalibration] = field(default_factory=dict)
     latency_timer_ms: int = 1
@@ -219,7 +220,7 @@ class ServoBus:
 
     Thread-safe (one lock around the port). See the module docstring for units and timing."""
 
-    def __init__(self, port: str, baud: int = 57600, ids: Iterable[int] = (1, 2, 3), *,
+    def __init__(self, port: str, baud: int = DEFAULT_BAUD, ids: Iterable[int] = (1, 2, 3), *,
                  calibration: Mapping[int, JointCalibration] | None = None,
                  latency_timer_ms: int = 1, retries: int = 0,
                  model_number: int = ct.MODEL_NUMBER) -> None:

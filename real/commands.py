@@ -18,6 +18,7 @@ from common.cli import (
     warn,
     wrote,
 )
+from real.budget import DEFAULT_BAUD
 
 PROCEDURES = ("table1", "palm-study")
 #: Checks of a finished ``etroll hw run``: ``check(run_path, args) -> dict | None`` (added to the
@@ -34,7 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def port_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--port", required=required, default=None,
                    help="servo bus port, e.g. /dev/ttyUSB0")
-    p.add_argument("--baud", type=int, default=57600, help="servo bus baud rate")
+    p.add_argument("--baud", type=int, default=DEFAULT_BAUD,
+                   help=f"servo bus baud rate (default {DEFAULT_BAUD}, as etroll hw setup "
+                   "leaves the servos; the XM430's factory rate is 57600)")
     p.add_argument("--ids", type=int, nargs=3, default=[1, 2, 3],
                    metavar=("SENSING", "RUBBER", "PALM"), help="servo IDs")
     p.add_argument("--latency-timer-ms", type=int, default=None,
@@ -104,6 +107,9 @@ def _add_hw(sub: argparse._SubParsersAction) -> None:
                     help="skip the check that the taxels fit the --object named (the twin "
                     "mirrors the run with each of the paper's objects: ~15 s)")
     pr.add_argument("--force", action="store_true", help="replace an existing --out")
+    pr.add_argument("--slow-bus", action="store_true",
+                    help="run even when the tick's bus traffic does not fit the tick at --baud "
+                    "(the run then misses its deadlines; see etroll hw ping)")
     pr.add_argument("--no-progress", action="store_true")
     pr.add_argument("--json", action="store_true")
     pr.set_defaults(func=cmd_hw_run)
@@ -185,19 +191,22 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
     return 0
 
 
-def bus_budget(port: str, baud: int, return_delay_s: float):
-    """The Table I tick's bus budget at ``baud`` with the servos' Return Delay Time
-    (:func:`real.budget.table_i_tick`), and the port's USB latency timer (ms; None: none)."""
+def bus_budget(port: str, baud: int, return_delay_s: float, rate_hz: float | None = None):
+    """The procedure tick's bus budget at ``baud`` with the servos' Return Delay Time
+    (:func:`real.budget.table_i_tick`; ``rate_hz``: the tick rate, default Table I's 45 Hz),
+    and the port's USB latency timer (ms; None: none)."""
     from real.budget import table_i_tick, usb_latency_timer_ms
     from twin.procedure import TABLE_I
 
-    return (table_i_tick(baud, return_delay_s, 1.0 / TABLE_I.rate_hz),
+    return (table_i_tick(baud, return_delay_s, 1.0 / (rate_hz or TABLE_I.rate_hz)),
             usb_latency_timer_ms(port))
 
 
-def check_bus_before_moving(prog: str, config) -> None:
-    """Before a run moves anything: read the servos' Return Delay Time and warn (one line each)
-    when the tick's bus traffic does not fit the tick at the configured baud, or when the USB
+def check_bus_before_moving(prog: str, config, *, slow_ok: bool = False,
+                            rate_hz: float | None = None) -> None:
+    """Before a run moves anything: read the servos' Return Delay Time; refuse in one line
+    (:class:`CliError`) when the tick's bus traffic does not fit the tick at the configured baud
+    (with ``slow_ok``, warn instead: the run will not keep its rate), and warn when the USB
     adapter's latency timer is above 1 ms. A bus that does not answer is left to the run."""
     from real import control_table as ct
     from real.budget import latency_advice
@@ -211,7 +220,10 @@ def check_bus_before_moving(prog: str, config) -> None:
                       for i in config.ids]
     except DynamixelError:
         return  # the run opens the bus again and says what is wrong
-    budget, timer_ms = bus_budget(config.port, config.baud, max(delays, default=0.0))
+    budget, timer_ms = bus_budget(config.port, config.baud, max(delays, default=0.0), rate_hz)
+    if not budget.fits and not slow_ok:
+        raise CliError(f"the bus is too slow for the tick: {budget.advice()} (or give "
+                       "--slow-bus to run anyway, not keeping the procedure's rate)")
     if not budget.fits:
         warn(prog, f"the bus is too slow for the tick: {budget.advice()}")
     if timer_ms is not None and timer_ms > 1:
@@ -259,7 +271,7 @@ def _hw_run(args: argparse.Namespace) -> int:
     config = hardware_config(args)
     output_path(args.out, force=args.force, suffixes=(".h5", ".hdf5"))
     procedure = TABLE_I if args.procedure == "table1" else PALM_STUDY
-    check_bus_before_moving("etroll hw run", config)
+    check_bus_before_moving("etroll hw run", config, slow_ok=args.slow_bus)
     palm = make_palm_controller(args.palm)
     bar = None
     if not args.no_progress and not args.json:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from real import control_table as ct
+from real.budget import DEFAULT_BAUD
 from real.bus import Goal, JointCalibration, ServoBus, ServoBusConfig, ServoState
 from twin.gripper import DriveEvent, Finger, GripperState
 from urdf.spec import DEFAULT_GRIPPER, GripperSpec
@@ -38,15 +39,16 @@ class HardwareConfig:
     ``[hardware]``), not a constant: ports, IDs, direction signs and zero offsets differ from one
     E-TRoll to the next.
 
-    Defaults: IDs 1 (sensing finger), 2 (rubber finger), 3 (palm pinion), 57600 baud (the XM430's
-    factory setting, datasheet), every zero at motor angle pi (raw 2048, the middle of position
+    Defaults: IDs 1 (sensing finger), 2 (rubber finger), 3 (palm pinion), 1 Mbaud
+    (:data:`real.bus.DEFAULT_BAUD`: what ``etroll hw setup`` sets; the XM430's factory 57600 is
+    too slow for the 45 Hz tick), every zero at motor angle pi (raw 2048, the middle of position
     mode's 0-4095 range) so that +-90 deg of finger travel and the palm's +-2.1 rad of pinion
     travel both stay inside position mode. ``palm_zero_width_m``: the palm width at that zero,
     100 mm (assumption: set it by measuring the width at the zero; ``etroll hw ping`` prints the
     width it computes). ``pinion_radius_m``: urdf.spec (assumption: module 1, 24 teeth)."""
 
     port: str = ""
-    baud: int = 57600
+    baud: int = DEFAULT_BAUD
     sensing_id: int = 1
     rubber_id: int = 2
     palm_id: int = 3

@@ -175,6 +175,12 @@ class EmulatedETroll:
                                       np.random.default_rng([p.seed, 3]),
                                       rate_hz=self._taxel_rate)
         servos = {i: EmulatedServo(i) for i in hw.ids}
+        rates = {b: k for k, b in ct.BAUD_RATES.items()}
+        if hw.baud not in rates:
+            raise ValueError(f"baud {hw.baud} is not an XM430 rate")
+        for s in servos.values():  # as etroll hw setup leaves them (real.setup)
+            s.set_raw("baud_rate", rates[hw.baud])
+            s.set_raw("return_delay_time", p.return_delay_time)
         # the servo wired to each joint, by the ID it had at power-up: writing its ID register
         # renames it on the bus (as a real XM430 does, at once) but it drives the same joint
         self._joint_servo = dict(servos)

@@ -28,11 +28,13 @@ Plant file (every key optional; units in the names)::
     edge_radius_mm = 0.0         # the prism's edges rounded (a worn or printed edge)
     backlash_deg = 0.0           # the finger servos' gear backlash (dead band on reversal)
     servo_stiffness_nm_per_deg = 0  # the finger servos' compliance under load (0: stiff)
+    return_delay_us = 0          # the servos' Return Delay Time (etroll hw setup sets 0; the
+                                 #   factory's is 500); their Baud Rate is [hardware] baud
     [hardware]                   # the servo mapping, as real.hardware.HardwareConfig
     sensing_id = 1
     rubber_id = 2
     palm_id = 3
-    baud = 57600
+    baud = 1000000               # the servos' and the host's (any XM430 rate: factory 57600)
     palm_zero_width_mm = 100.0
 """
 
@@ -46,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from real import control_table as ct
 from real.hardware import HardwareConfig
 from urdf.spec import ALL_OBJECTS
 
@@ -77,6 +80,7 @@ class PlantParams:
     edge_radius_m: float = 0.0
     backlash_rad: float = 0.0
     servo_stiffness_nm_per_rad: float = 0.0
+    return_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.object not in ALL_OBJECTS:
@@ -109,6 +113,17 @@ class PlantParams:
             raise PlantError("plant edge_radius_mm must be at most 5 mm")
         if self.backlash_rad > math.radians(5.0):
             raise PlantError("plant backlash_deg must be at most 5 deg")
+        rdt = self.return_delay_s / ct.RETURN_DELAY_UNIT_S
+        if not (isinstance(self.return_delay_s, int | float) and math.isfinite(rdt)
+                and 0 <= round(rdt) <= ct.BY_NAME["return_delay_time"].raw_range[1]
+                and abs(rdt - round(rdt)) < 1e-6):
+            raise PlantError(f"plant return_delay_us must be a multiple of 2 from 0 to 508, got "
+                             f"{self.return_delay_s * 1e6:g}")
+
+    @property
+    def return_delay_time(self) -> int:
+        """The servos' Return Delay Time register (address 9, 2 us a unit)."""
+        return round(self.return_delay_s / ct.RETURN_DELAY_UNIT_S)
 
     def prism(self):
         """The plant's object: the named one, its edges rounded by ``edge_radius_m`` (a
@@ -178,7 +193,7 @@ _PLANT_KEYS = {"object", "x0_mm", "angle0_deg", "seed", "object_friction", "stri
                "rubber_friction", "taxel_gain_spread", "taxel_gains", "hole_offset_mm",
                "noise_pa", "dead_time_ms", "physics_hz", "rubber_stiffness_n_m",
                "rubber_damping_n_s_m", "object_mass_scale", "edge_radius_mm", "backlash_deg",
-               "servo_stiffness_nm_per_deg"}
+               "servo_stiffness_nm_per_deg", "return_delay_us"}
 _HARDWARE_KEYS = {"sensing_id", "rubber_id", "palm_id", "baud", "palm_zero_width_mm"}
 
 
@@ -209,7 +224,8 @@ def load_plant_file(path: str | Path | None) -> tuple[PlantParams, HardwareConfi
              "dead_time_ms": ("dead_time_s", 1e-3), "angle0_deg": ("angle0_rad", math.pi / 180),
              "edge_radius_mm": ("edge_radius_m", 1e-3),
              "backlash_deg": ("backlash_rad", math.pi / 180),
-             "servo_stiffness_nm_per_deg": ("servo_stiffness_nm_per_rad", 180 / math.pi)}
+             "servo_stiffness_nm_per_deg": ("servo_stiffness_nm_per_rad", 180 / math.pi),
+             "return_delay_us": ("return_delay_s", 1e-6)}
     try:
         for k, v in plant.items():
             if k in scale:
@@ -227,6 +243,9 @@ def load_plant_file(path: str | Path | None) -> tuple[PlantParams, HardwareConfi
             else:
                 hkw[k] = int(v)
         hardware = HardwareConfig(**hkw)
+        if hardware.baud not in ct.BAUD_RATES.values():
+            raise PlantError(f"[hardware] baud {hardware.baud} is not an XM430 rate; choose from "
+                             f"{', '.join(map(str, ct.BAUD_RATES.values()))}")
     except PlantError as e:
         raise PlantError(f"plant file {path}: {e}") from None
     except (TypeError, ValueError) as e:

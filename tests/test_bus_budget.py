@@ -80,19 +80,44 @@ def test_no_usb_latency_timer_on_a_pseudo_terminal(tmp_path):
     assert "16 ms" in line and "/sys/bus/usb-serial/devices/ttyUSB0/latency_timer" in line
 
 
+FACTORY_PLANT = "[plant]\nreturn_delay_us = 500\n[hardware]\nbaud = 57600\n"
+
+
 def test_hw_ping_says_the_budget(tmp_path):
-    """`hw ping` at the factory 57600 baud says the tick does not fit, and what to change."""
+    """`hw ping` at the factory 57600 baud says the tick does not fit, and what to change;
+    `hw run` refuses it before it moves anything; at 1 Mbaud the tick fits."""
     from test_hardware import Emulator, run
 
-    emu = Emulator()
+    plant = tmp_path / "factory.toml"
+    plant.write_text(FACTORY_PLANT)
+    emu = Emulator("--plant", str(plant))
     try:
-        res = run("hw", "ping", "--port", emu.servo_port)
+        res = run("hw", "ping", "--port", emu.servo_port, "--baud", "57600")
         assert res.returncode == 0, res.stderr
         line = next(x for x in res.stdout.splitlines() if x.startswith("bus: "))
         assert "145 bytes" in line and "does not fit" in line, line
-        out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--json").stdout)
+        out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--baud", "57600",
+                             "--json").stdout)
         assert out["bus_budget"]["tick_bytes"] == 145 and not out["bus_budget"]["fits"]
         assert out["bus_budget"]["return_delay_s"] == pytest.approx(0.5e-3)
         assert out["usb_latency_timer_ms"] is None
+        before = {s["id"]: s["position_deg"] for s in out["servos"]}
+        res = run("hw", "run", "--port", emu.servo_port, "--baud", "57600", "--taxel-port",
+                  emu.taxel_port, "--object", "cylinder", "--out", str(tmp_path / "r.h5"),
+                  "--no-progress")
+        assert res.returncode == 2 and "too slow for the tick" in res.stderr, res.stderr
+        assert "--baud 1000000" in res.stderr and "--slow-bus" in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "r.h5").exists()
+        out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--baud", "57600",
+                             "--json").stdout)
+        assert not any(s["torque"] for s in out["servos"])  # nothing moved
+        assert {s["id"]: s["position_deg"] for s in out["servos"]} == pytest.approx(before,
+                                                                                   abs=0.1)
+    finally:
+        emu.stop()
+    emu = Emulator()  # the emulated E-TRoll as hw setup leaves it: 1 Mbaud, no return delay
+    try:
+        out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--json").stdout)
+        assert out["bus_budget"]["fits"] and out["bus_budget"]["return_delay_s"] == 0.0
     finally:
         emu.stop()

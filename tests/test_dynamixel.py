@@ -15,6 +15,7 @@ import importlib.metadata
 import math
 import os
 import select
+import termios
 import time
 
 import dynamixel_sdk as sdk
@@ -24,6 +25,7 @@ import serial
 
 from real import control_table as ct
 from real import protocol as p
+from real.budget import DEFAULT_BAUD
 from real.bus import Goal, JointCalibration, ServoBus, ServoBusConfig, ServoInfo
 from real.emulator import EmulatedBus, EmulatedServo, FaultSpec, HardwareErrorAt
 from real.errors import (
@@ -54,11 +56,19 @@ def wait_for(condition, timeout_s=1.0):
     return True
 
 
+def configured(dxl_id=None, **kw):
+    """An XM430 as ``etroll hw setup`` leaves it (real.setup): 1 Mbaud, Return Delay Time 0."""
+    servo = EmulatedServo(dxl_id, **kw)
+    servo.set_raw("baud_rate", 3)
+    servo.set_raw("return_delay_time", 0)
+    return servo
+
+
 @contextlib.contextmanager
 def emulated(servos=None, faults=None, seed=0, **kw):
-    """A started EmulatedBus (three default servos unless given), stopped by its own handle."""
-    servos = {1: EmulatedServo(), 2: EmulatedServo(), 3: EmulatedServo()} if servos is None \
-        else servos
+    """A started EmulatedBus (three servos as hw setup leaves them unless given), stopped by its
+    own handle."""
+    servos = {1: configured(), 2: configured(), 3: configured()} if servos is None else servos
     bus = EmulatedBus(servos, faults=faults, rng=np.random.default_rng(seed), **kw)
     bus.start()
     try:
@@ -271,8 +281,8 @@ def test_constructor_never_talks_and_config_is_validated():
 
 
 def test_ping_scan_models_and_broadcast_ping():
-    servos = {1: EmulatedServo(), 2: EmulatedServo(), 3: EmulatedServo(firmware_version=46)}
-    with hand(servos, baud=1_000_000) as (bus, sb):
+    servos = {1: configured(), 2: configured(), 3: configured(firmware_version=46)}
+    with hand(servos) as (bus, sb):
         assert sb.ping(2) == 1020
         assert sb.check_models() == {1: 1020, 2: 1020, 3: 1020}
         assert sb.scan([1, 2, 3, 7]) == {1: ServoInfo(1020, 48), 2: ServoInfo(1020, 48),
@@ -287,12 +297,12 @@ def test_ping_scan_models_and_broadcast_ping():
 
 
 def test_wrong_model_and_missing_servo():
-    servos = {1: EmulatedServo(), 2: EmulatedServo(model_number=1060), 3: EmulatedServo()}
+    servos = {1: configured(), 2: configured(model_number=1060), 3: configured()}
     with hand(servos) as (_, sb):
         with pytest.raises(WrongModelError, match=r"ID 2.*1060.*1020") as info:
             sb.check_models()
         assert info.value.model == 1060 and info.value.dxl_id == 2
-    with hand({1: EmulatedServo(), 3: EmulatedServo()}) as (_, sb):
+    with hand({1: configured(), 3: configured()}) as (_, sb):
         with pytest.raises(NoReplyError, match="ID 2"):
             sb.check_models()
         with pytest.raises(MissingServoError, match=r"ID\(s\) 2 did not answer") as info:
@@ -391,7 +401,7 @@ def test_sdk_group_instructions_and_stuffing_both_ways():
     SDK's unstuffed packets as well as correctly stuffed ones from another host."""
     with emulated() as bus:
         port = sdk.PortHandler(bus.port)
-        assert port.setBaudRate(57600)
+        assert port.setBaudRate(DEFAULT_BAUD)
         try:
             s1 = bus.servo(1)
             # extended position mode, then Goal Position -131073 = FF FF FD FF (SDK: unstuffed)
@@ -431,7 +441,7 @@ def test_sdk_group_instructions_and_stuffing_both_ways():
         finally:
             port.closePort()
         # another host that stuffs as the protocol says
-        with serial.Serial(bus.port, 57600, timeout=0.5) as host:
+        with serial.Serial(bus.port, DEFAULT_BAUD, timeout=0.5) as host:
             params = bytes([116, 0]) + (-131073 & 0xFFFFFFFF).to_bytes(4, "little")
             pkt = p.encode_packet(1, p.WRITE, params, stuffing=True)
             assert b"\xff\xff\xfd\xfd" in pkt
@@ -443,7 +453,7 @@ def test_sdk_group_instructions_and_stuffing_both_ways():
 
 def test_status_return_level_and_unknown_instruction():
     with emulated() as bus:
-        with serial.Serial(bus.port, 57600, timeout=0.2) as host:
+        with serial.Serial(bus.port, DEFAULT_BAUD, timeout=0.2) as host:
             host.write(p.encode_packet(1, 0x42))
             assert p.parse_status(host.read(11)) == (1, p.ERR_INSTRUCTION, b"")
             bus.servo(2).set_raw("status_return_level", 1)
@@ -565,6 +575,9 @@ def test_emulator_thread_uses_only_the_pty():
         assert path.startswith("/dev/pts/") and os.path.exists(path)
         fd = os.open(path, os.O_RDWR | os.O_NOCTTY)
         try:
+            attrs = termios.tcgetattr(fd)  # the line speed the servos listen at (1 Mbaud)
+            attrs[4] = attrs[5] = termios.B1000000
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
             os.write(fd, p.encode_packet(1, p.PING))
             ready, _, _ = select.select([fd], [], [], 1.0)
             assert ready
@@ -615,7 +628,7 @@ def test_action_without_reg_write_and_clear_at_rest_as_the_e_manual_says():
     torque was on."""
     with emulated() as bus:
         port = sdk.PortHandler(bus.port)
-        assert port.setBaudRate(57600)
+        assert port.setBaudRate(DEFAULT_BAUD)
         try:
             from dynamixel_sdk import protocol2_packet_handler as p2
 
@@ -651,7 +664,7 @@ def test_bus_watchdog_expires_stops_the_servo_and_locks_its_goals():
     written. It was stored and ignored."""
     with emulated() as bus:
         port = sdk.PortHandler(bus.port)
-        assert port.setBaudRate(57600)
+        assert port.setBaudRate(DEFAULT_BAUD)
         try:
             assert PH.write1ByteTxRx(port, 1, 64, 1) == (0, 0)  # torque on
             assert PH.write1ByteTxRx(port, 1, 98, 5) == (0, 0)  # 100 ms

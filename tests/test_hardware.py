@@ -16,6 +16,7 @@ import h5py
 import numpy as np
 import pytest
 
+from real.budget import DEFAULT_BAUD
 from real.hardware import HardwareConfig
 from real.plant import EmulatedETroll
 from real.plant_params import PlantParams, load_plant_file
@@ -91,10 +92,7 @@ def test_hw_run_of_the_palm_study_gives_a_roll_file_learn_accepts(emulator, tmp_
               "--object", "cylinder", "--procedure", "palm-study", "--out", str(out),
               "--no-progress", "--json", "--no-object-check")
     assert res.returncode == 0, res.stderr
-    # the factory 57600 baud cannot carry a 45 Hz tick on a real bus: said before anything moves
-    # (real.budget; the emulated bus does not yet model the wire, so the run still keeps time)
-    warned = [x for x in res.stderr.splitlines() if "the bus is too slow for the tick" in x]
-    assert len(warned) == 1 and "--baud 1000000" in warned[0], res.stderr
+    assert "too slow" not in res.stderr, res.stderr  # 1 Mbaud carries the tick
     summary = json.loads(res.stdout)
     assert summary["ended"] == "complete"
     # real-time figures belong to benchmarks/control_tick.py; here only that the loop keeps up
@@ -214,9 +212,7 @@ def test_sigterm_stops_a_run_with_torque_off_and_the_ticks_written(emulator, tmp
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 143, err
-    # one line for the stop (besides the bus budget's warning before the run: 57600 baud)
-    lines = [x for x in err.strip().splitlines() if "the bus is too slow" not in x]
-    assert "interrupted" in err and len(lines) == 1, err
+    assert "interrupted" in err and len(err.strip().splitlines()) == 1, err
     with h5py.File(out) as f:
         assert f.attrs["ended"] == "interrupted" and f["t"].shape[0] > 45
     assert not any(s["torque"] for s in ping(emulator.servo_port)["servos"])
@@ -291,7 +287,7 @@ def test_a_new_id_renames_the_servo_and_the_plant_goes_on():
     try:
         servo_port, _ = emu.start()
         port, ph = sdk.PortHandler(servo_port), sdk.PacketHandler(2.0)
-        assert port.openPort() and port.setBaudRate(57600)
+        assert port.openPort() and port.setBaudRate(DEFAULT_BAUD)
         try:
             assert ph.write1ByteTxRx(port, 3, 7, 10)[1:] == (0,)  # ID (address 7) := 10
             time.sleep(0.3)

@@ -24,7 +24,14 @@ from common.cli import (
     warn,
     wrote,
 )
-from real.commands import PROCEDURES, hardware_config, on_sigterm, port_args, report_stop
+from real.commands import (
+    PROCEDURES,
+    check_bus_before_moving,
+    hardware_config,
+    on_sigterm,
+    port_args,
+    report_stop,
+)
 
 #: The fastest live twin loop, Hz: the twin's compute per tick is up to ~4 ms (p99,
 #: benchmarks/twin_loop.py), and a palm-study tick's bus traffic (a median 118 bytes at 10 bits
@@ -99,6 +106,9 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    "calibrate can fit the hole offset on it (docs/twin.md)")
     p.add_argument("--out", required=True, help="session file to write (HDF5)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument("--slow-bus", action="store_true",
+                   help="live, active: run even when a tick's bus traffic does not fit the tick "
+                   "at --baud (the loop then misses its deadlines; see etroll hw ping)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_twin)
@@ -272,6 +282,8 @@ def _twin_live(args: argparse.Namespace) -> int:
                              flush_every=per_second,
                              placement_known=args.x0_m is not None and args.no_observer)
 
+    if args.mode == "active":
+        check_bus_before_moving("etroll twin", config, slow_ok=args.slow_bus, rate_hz=rate)
     bar = None
     if not args.no_progress and not args.json:
         from tqdm import tqdm

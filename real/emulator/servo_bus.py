@@ -30,6 +30,7 @@ from real.emulator.faults import FaultInjector, FaultSpec
 from real.emulator.instructions import bulk_write_entries, choose_params, u16
 from real.emulator.servo import EmulatedServo
 from real.emulator.terminal import Pty
+from real.emulator.wire import Wire, hears
 
 
 class EmulatedBus:
@@ -39,8 +40,10 @@ class EmulatedBus:
     with their IDs set. ``faults``: a :class:`FaultSpec` or its string. ``rng``: the explicit
     seeded generator the random faults draw from (required when any is non-zero).
     ``default_plant``: step :meth:`EmulatedServo.step_default_plant` every ``period_s``; set
-    False when an outside plant calls ``set_present``. ``return_delay``: wait each servo's
-    Return Delay Time (2 us/unit) before its status packet.
+    False when an outside plant calls ``set_present``. ``wire``: keep the line's time
+    (:mod:`real.emulator.wire`): bytes at the host's line speed, each status after its servo's
+    Return Delay Time, and only servos whose Baud Rate register matches the host's speed hear
+    it; False answers every servo at memory speed.
 
     ``switch_interval_s``: while running, the interpreter's thread switch interval
     (``sys.setswitchinterval``; restored by :meth:`stop`). The SDK polls the port in a busy
@@ -54,7 +57,7 @@ class EmulatedBus:
 
     def __init__(self, servos: Mapping[int, EmulatedServo] | Iterable[EmulatedServo], *,
                  faults: FaultSpec | str | None = None, rng: np.random.Generator | None = None,
-                 default_plant: bool = True, return_delay: bool = True,
+                 default_plant: bool = True, wire: bool = True,
                  period_s: float = 0.002, switch_interval_s: float | None = 5e-5) -> None:
         if isinstance(servos, Mapping):
             items = list(servos.items())
@@ -82,7 +85,12 @@ class EmulatedBus:
         self._saved_interval: float | None = None
         self._plant_lock = threading.Lock()
         self._default_plant = bool(default_plant)
-        self.return_delay = return_delay
+        self.wire = bool(wire)
+        self._wire = Wire()
+        #: the host's line speed (bit/s) as of the last read, and when the instruction being
+        #: handled was in (monotonic s): the bus thread's own
+        self._host_baud: int | None = None
+        self._rx_end = 0.0
         self.period_s = period_s
         self._lock = threading.Lock()
         self._counts: collections.Counter[str] = collections.Counter()
@@ -222,6 +230,9 @@ class EmulatedBus:
                         return
                     raise
                 now = time.monotonic()
+                if data and self.wire:
+                    pty = self._pty
+                    self._host_baud = None if pty is None else pty.speed()
                 hw_errors, muted, vanish = self._injector.due(now - self._t_start)
                 for h in hw_errors:
                     for s in self._servos:
@@ -232,6 +243,9 @@ class EmulatedBus:
                     self.vanish()
                     return
                 for pkt in parser.feed(data, now):
+                    self._rx_end = now
+                    if self.wire and self._host_baud:
+                        self._rx_end = self._wire.receive(len(pkt.raw), now, self._host_baud)
                     if not isinstance(pkt, p.BadPacket):
                         for s in self._targets(pkt.dxl_id):
                             s.note_communication(now)
@@ -254,12 +268,10 @@ class EmulatedBus:
         """Write one status packet (or a fast-read packet) after the return delay, with faults."""
         if servo is not None and servo.dxl_id in self._muted:
             return
-        if self.return_delay and servo is not None:
-            delay = servo.get("return_delay_time") * ct.RETURN_DELAY_UNIT_S
-            if delay > 0:  # spin: a sleeping thread can wake milliseconds late on a busy host
-                end = time.perf_counter() + delay
-                while time.perf_counter() < end:
-                    pass
+        if self.wire and self._host_baud:  # at the rate the servo heard the instruction at
+            delay = (0.0 if servo is None
+                     else servo.get("return_delay_time") * ct.RETURN_DELAY_UNIT_S)
+            _wait_until(self._wire.transmit(len(packet), self._rx_end, delay, self._host_baud))
         if faults:
             mangled = self._injector.mangle(packet)
             if mangled is None:
@@ -293,9 +305,12 @@ class EmulatedBus:
             self._send(servo, p.status_packet(servo.dxl_id, error, params))
 
     def _targets(self, dxl_id: int) -> list[EmulatedServo]:
-        if dxl_id == p.BROADCAST_ID:
-            return sorted(self._servos, key=lambda s: s.dxl_id)
-        return [s for s in self._servos if s.dxl_id == dxl_id]
+        """The servos an instruction to ``dxl_id`` reaches: those with that ID (all for the
+        broadcast ID, in ID order) that hear the host's line speed."""
+        found = [s for s in self._servos if dxl_id in (p.BROADCAST_ID, s.dxl_id)]
+        if self.wire:
+            found = [s for s in found if hears(self._host_baud, ct.BAUD_RATES[s.get("baud_rate")])]
+        return sorted(found, key=lambda s: s.dxl_id)
 
     def _handle(self, pkt: p.Packet | p.BadPacket) -> None:
         self.history.append(pkt.raw)
@@ -422,3 +437,13 @@ class EmulatedBus:
             out += bytes([crc & 0xFF, crc >> 8])
         self._send(found[0] if complete and entries else None, bytes(out), faults=complete)
 
+
+
+def _wait_until(t: float) -> None:
+    """Return at monotonic time ``t``: sleep while it is far, then spin (a sleeping thread can
+    wake a millisecond late on a busy host, longer than a status takes at 1 Mbaud)."""
+    remaining = t - time.monotonic()
+    if remaining > 2e-3:
+        time.sleep(remaining - 1e-3)
+    while time.monotonic() < t:
+        pass
