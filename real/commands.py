@@ -76,7 +76,7 @@ def hardware_config(args: argparse.Namespace):
 
 
 def _add_hw(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("hw", help="the E-TRoll hardware (ping, run)",
+    p = sub.add_parser("hw", help="the E-TRoll hardware (setup, ping, run)",
                        description="Talk to the E-TRoll's three XM430-W350-R servos (Protocol "
                        "2.0, dynamixel-sdk) and its taxel stream.")
     hsub = p.add_subparsers(dest="action", metavar="ACTION", parser_class=Parser)
@@ -85,6 +85,23 @@ def _add_hw(sub: argparse._SubParsersAction) -> None:
     port_args(pp)
     pp.add_argument("--json", action="store_true")
     pp.set_defaults(func=cmd_hw_ping)
+    ps = hsub.add_parser("setup", help="bring new XM430-W350-Rs to the E-TRoll's configuration",
+                         description="Find the servos at any XM430 rate and give each its "
+                         "role's ID, --baud (1 Mbaud), Return Delay Time 0, Drive Mode 0, "
+                         "position mode and position limits around its joint's travel; every "
+                         "write with the torque off and read back. New servos all answer as "
+                         "ID 1: connect one at a time and give --role. Servos that already "
+                         "have their role's IDs are set up together without --role.")
+    port_args(ps)
+    from real.setup import ROLES
+
+    ps.add_argument("--role", choices=ROLES, default=None,
+                    help="set up the one servo connected as this joint's")
+    ps.add_argument("--from-baud", type=int, default=None,
+                    help="the rate the servos answer at now (default: try every XM430 rate, "
+                    "the factory 57600 first)")
+    ps.add_argument("--dry-run", action="store_true", help="print the plan, write nothing")
+    ps.set_defaults(func=cmd_hw_setup)
     pr = hsub.add_parser("run", help="run a procedure on the hardware and record it",
                          description="Run the Table I procedure (or the palm study) on the "
                          "hardware with the eq. (5) palm controller, recording joint states "
@@ -138,7 +155,8 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
         if not found:
             raise CliError(f"no servo answers on {args.port} at {args.baud} baud "
                            f"(IDs {', '.join(map(str, config.ids))}); check power, cable, "
-                           "baud and IDs")
+                           "baud and IDs (new servos answer as ID 1 at 57600 baud: set them "
+                           f"up with etroll hw setup --port {args.port})")
         delays = {}
         for dxl_id, info in sorted(found.items()):
             delays[dxl_id] = bus.read_raw(dxl_id, "return_delay_time") * ct.RETURN_DELAY_UNIT_S
@@ -188,6 +206,41 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
         from real.budget import latency_advice
 
         warn("etroll hw ping", latency_advice(args.port, timer_ms))
+    return 0
+
+
+def cmd_hw_setup(args: argparse.Namespace) -> int:
+    from real import control_table as ct
+    from real import setup
+    from real.errors import DynamixelError
+
+    config = hardware_config(args)
+    rates = setup.SCAN_RATES
+    if args.from_baud is not None:
+        if args.from_baud not in ct.BAUD_RATES.values():
+            raise CliError(f"--from-baud {args.from_baud} is not an XM430 rate; choose from "
+                           f"{', '.join(map(str, ct.BAUD_RATES.values()))}")
+        rates = (args.from_baud,)
+    try:
+        setup.target_registers(config, args.role or "sensing")  # --baud and limits, before I/O
+        found = setup.scan(config, rates, stop_at_first=args.role is not None,
+                           on_rate=lambda b: print(f"scanning {args.port} at {b} baud ...",
+                                                   file=sys.stderr))
+        if not found:
+            raise CliError(f"no servo answers on {args.port} at "
+                           f"{', '.join(map(str, rates))} baud; check power and cable")
+        plans = setup.plan(config, setup.assign_roles(config, found, args.role))
+        for pl in plans:
+            print("\n".join(pl.lines()))
+        if args.dry_run:
+            print("dry run: nothing written")
+            return 0
+        setup.apply(config, plans)
+    except DynamixelError as e:
+        raise CliError(str(e)) from None
+    ids = " ".join(str(pl.target_id) for pl in plans)
+    print(f"done; check with: etroll hw ping --port {args.port} --baud {config.baud}"
+          + ("" if args.role else f" --ids {ids}"))
     return 0
 
 

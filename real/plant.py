@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from real import control_table as ct
+from real import setup
 from real.emulator import EmulatedBus, EmulatedServo, EmulatedTaxelPort, FaultSpec
 from real.hardware import HALF_PI, HardwareConfig
 from real.plant_params import PlantParams
@@ -175,12 +176,12 @@ class EmulatedETroll:
                                       np.random.default_rng([p.seed, 3]),
                                       rate_hz=self._taxel_rate)
         servos = {i: EmulatedServo(i) for i in hw.ids}
-        rates = {b: k for k, b in ct.BAUD_RATES.items()}
-        if hw.baud not in rates:
-            raise ValueError(f"baud {hw.baud} is not an XM430 rate")
-        for s in servos.values():  # as etroll hw setup leaves them (real.setup)
-            s.set_raw("baud_rate", rates[hw.baud])
-            s.set_raw("return_delay_time", p.return_delay_time)
+        for role, dxl_id in zip(setup.ROLES, hw.ids, strict=True):
+            # as etroll hw setup leaves them, at the plant's baud and Return Delay Time
+            for name, raw in setup.target_registers(hw, role).items():
+                if name != "id":
+                    servos[dxl_id].set_raw(name, raw)
+            servos[dxl_id].set_raw("return_delay_time", p.return_delay_time)
         # the servo wired to each joint, by the ID it had at power-up: writing its ID register
         # renames it on the bus (as a real XM430 does, at once) but it drives the same joint
         self._joint_servo = dict(servos)
