@@ -201,11 +201,15 @@ class HardwareGripper:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def state(self) -> GripperState:
-        """The joints now: one Sync Read (its time is added to the tick's bus time)."""
+        """The joints now: one Sync Read (its time is added to the tick's bus time). The
+        state's time is when the Sync Read was sent, the tick's first bus action: a fixed
+        point of the tick, whatever the read then takes (its length varies with the bus, the
+        retries and the adapter's latency; the servos sample their present values when the
+        instruction reaches them, a constant wire time later)."""
         t = time.monotonic()
         servos = self.bus.read_states(self.config.ids)
         self._last_read_s = time.monotonic() - t
-        return gripper_state(self.config, servos, self.time_s)
+        return gripper_state(self.config, servos, 0.0 if self._t0 is None else t - self._t0)
 
     def command_finger_position(self, finger: Finger, theta_rad: float,
                                 profile_velocity_rad_s: float) -> None:

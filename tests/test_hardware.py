@@ -307,3 +307,32 @@ def test_a_new_id_renames_the_servo_and_the_plant_goes_on():
         assert emu.error is None
     finally:
         emu.stop()
+
+
+def test_a_sample_is_stamped_when_its_sync_read_is_sent_not_when_it_returns():
+    """A tick's state carries the time its Sync Read was sent: a fixed point of the tick. It was
+    taken after the read, whose length varies (retries, the adapter's latency, the bus), so the
+    samples' spacing carried that jitter."""
+    from real.bus import ServoBus
+    from real.hardware import HardwareGripper
+
+    rng = np.random.default_rng(5)
+    sent: list[float] = []
+
+    class SlowReturningBus(ServoBus):
+        def read_states(self, ids=None):
+            sent.append(time.monotonic())
+            states = super().read_states(ids)
+            time.sleep(float(rng.uniform(0.0, 0.008)))  # a read that returns late, by chance
+            return states
+
+    with EmulatedETroll(PlantParams(), HardwareConfig()) as emu:
+        config = emu.host_config()
+        bus = SlowReturningBus.from_config(config.bus_config())
+        stamps = []
+        with HardwareGripper(config, bus=bus) as gripper:
+            for k in range(20):
+                stamps.append(gripper.state().time_s)
+                gripper.advance((k + 1) / 45.0)
+    spacing = np.diff(stamps) - np.diff(sent[-len(stamps):])
+    assert np.abs(spacing).max() < 2e-4, spacing

@@ -51,8 +51,10 @@ class PassiveGripper:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def state(self) -> GripperState:
-        """The joints now: one Sync Read (reads only)."""
-        return gripper_state(self.config, self.bus.read_states(self.config.ids), self.time_s)
+        """The joints now: one Sync Read (reads only), stamped when it was sent (as
+        :meth:`real.hardware.HardwareGripper.state`)."""
+        t = self.time_s
+        return gripper_state(self.config, self.bus.read_states(self.config.ids), t)
 
     def pulling(self) -> Finger:
         """The finger in a position mode pulls (the other pushes in current mode); read from
