@@ -7,6 +7,7 @@
     |-- StatusError           the servo answered with an error number (access, data range, ...)
     |-- HardwareFaultError    the Alert bit: Hardware Error Status has bits set (decoded)
     |-- WrongModelError       the servo is not an XM430-W350-R (model number 1020)
+    |-- NotSetUpError         a register the host relies on is not as etroll hw setup leaves it
     `-- PortLostError         the serial port failed (unplugged adapter, closed pty)
 """
 
@@ -122,6 +123,17 @@ class WrongModelError(DynamixelError):
         self.model = model
         self.expected = expected
         super().__init__(f"model number {model}, expected {expected} (XM430-W350-R)", dxl_id, 0)
+
+
+class NotSetUpError(DynamixelError):
+    """A servo whose configuration the host does not follow (a reversed Drive Mode, a
+    time-based profile, a Homing Offset): the joints would be read and driven wrongly."""
+
+    def __init__(self, dxl_id: int, item: str, value: int, why: str) -> None:
+        self.item = item
+        self.value = value
+        super().__init__(f"{item} is {value} ({why}); etroll hw setup sets the E-TRoll's "
+                         "configuration", dxl_id)
 
 
 class PortLostError(DynamixelError):

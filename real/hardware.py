@@ -27,6 +27,7 @@ import numpy as np
 from real import control_table as ct
 from real.budget import DEFAULT_BAUD
 from real.bus import Goal, JointCalibration, ServoBus, ServoBusConfig, ServoState
+from real.errors import NotSetUpError
 from twin.gripper import DriveEvent, Finger, GripperState
 from urdf.spec import DEFAULT_GRIPPER, GripperSpec
 
@@ -123,6 +124,26 @@ def gripper_state(config: HardwareConfig, servos: Mapping[int, ServoState],
     )
 
 
+def check_setup(bus: ServoBus, ids: tuple[int, ...]) -> None:
+    """Refuse servos whose registers change what the host reads or means
+    (:class:`real.errors.NotSetUpError`): Drive Mode's reverse bit (the joint's direction is
+    configuration here, ``JointCalibration.sign``) or time-based profile bit (Profile Velocity
+    would be a time), or a Homing Offset (the zero is ``JointCalibration.zero_rad``). Reads
+    only."""
+    for dxl_id in ids:
+        mode = bus.read_raw(dxl_id, "drive_mode")
+        if mode & 1:
+            raise NotSetUpError(dxl_id, "Drive Mode", mode, "bit 0, reverse, is set: the joint's "
+                                "direction is its calibration's sign here")
+        if mode & 4:
+            raise NotSetUpError(dxl_id, "Drive Mode", mode, "bit 2, a time-based profile, is "
+                                "set: Profile Velocity would be read as a time")
+        offset = bus.read_raw(dxl_id, "homing_offset")
+        if offset:
+            raise NotSetUpError(dxl_id, "Homing Offset", offset, "the joint's zero is its "
+                                "calibration's zero here")
+
+
 @dataclass
 class TickTiming:
     """What :meth:`HardwareGripper.advance` measured: per tick the bus time (goal write plus
@@ -168,6 +189,7 @@ class HardwareGripper:
         self.bus.open()
         try:
             self.bus.check_models()
+            check_setup(self.bus, c.ids)
             self.bus.load_limits()
             for dxl_id in c.ids:
                 self.bus.set_operating_mode(dxl_id, ct.POSITION_MODE, enable_torque=False)

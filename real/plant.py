@@ -188,6 +188,8 @@ class EmulatedETroll:
         self.bus = EmulatedBus(servos, faults=self.servo_faults, rng=self.rng,
                                default_plant=False, switch_interval_s=self._switch)
         self._publish()  # the servos report where the simulated joints are before the host asks
+        for servo in servos.values():
+            servo.power_on()  # Goal Position := Present Position, as a servo powering up
         servo_port = self.bus.start()
         self.taxels = EmulatedTaxelPort()
         self._thread = threading.Thread(target=self._run, name="etroll-plant", daemon=True)

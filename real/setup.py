@@ -7,6 +7,7 @@ XM430-W350-R control table). The E-TRoll needs, per servo (:func:`target_registe
   pinion), so three new servos are set up one at a time (they all answer as ID 1 until then);
 * Return Delay Time 0 and 1 Mbaud (:data:`real.budget.DEFAULT_BAUD`): the 45 Hz tick's traffic
   fits in 7 % of the tick instead of 120 % (:mod:`real.budget`);
+* Homing Offset 0 (the joint's zero is configuration too: ``JointCalibration.zero_rad``);
 * Drive Mode 0: normal direction (the joint's sign is configuration, ``JointCalibration``, so a
   reversed servo is a sign, not a register) and a velocity-based profile (``Goal``'s Profile
   Velocity is a speed, not a time: Drive Mode bit 2 clear), torque not switched on by a goal;
@@ -139,7 +140,7 @@ def target_registers(config: HardwareConfig, role: str) -> dict[str, int]:
         raise SetupError(f"--baud {config.baud} is not an XM430 rate; choose from "
                          f"{', '.join(map(str, ct.BAUD_RATES.values()))}")
     lo, hi = joint_limits_raw(config, role)
-    return {"operating_mode": ct.POSITION_MODE, "drive_mode": DRIVE_MODE,
+    return {"operating_mode": ct.POSITION_MODE, "drive_mode": DRIVE_MODE, "homing_offset": 0,
             "return_delay_time": RETURN_DELAY_TIME, "min_position_limit": lo,
             "max_position_limit": hi, "id": role_id(config, role),
             "baud_rate": rates[config.baud]}

@@ -683,3 +683,94 @@ def test_bus_watchdog_expires_stops_the_servo_and_locks_its_goals():
             assert s1.get("goal_position") == 2500
         finally:
             port.closePort()
+
+
+@contextlib.contextmanager
+def sdk_port(bus):
+    port = sdk.PortHandler(bus.port)
+    assert port.setBaudRate(DEFAULT_BAUD)
+    try:
+        yield port
+    finally:
+        port.closePort()
+
+
+def test_a_rebooting_servo_is_silent_while_it_boots():
+    """A servo rebooting is silent until it has booted (it answered a ping 4-17 ms later);
+    ServoBus.reboot waits for it, and its Realtime Tick starts again."""
+    from real.emulator.servo import BOOT_S
+
+    with emulated() as bus, sdk_port(bus) as port:
+        time.sleep(0.7)
+        before = PH.read2ByteTxRx(port, 2, 120)[0]
+        assert before >= 650  # ms since power-on (Realtime Tick, 1 ms a unit)
+        t0 = time.monotonic()
+        assert PH.reboot(port, 2)[0] == sdk.COMM_SUCCESS
+        assert PH.ping(port, 2)[1] == sdk.COMM_RX_TIMEOUT
+        assert PH.ping(port, 1)[1] == sdk.COMM_SUCCESS  # the others answer
+        while PH.ping(port, 2)[1] != sdk.COMM_SUCCESS:
+            assert time.monotonic() - t0 < 2.0
+        assert time.monotonic() - t0 >= BOOT_S
+        assert PH.read2ByteTxRx(port, 2, 120)[0] < before
+    with hand() as (_, sb):
+        t0 = time.monotonic()
+        sb.reboot(3)
+        assert time.monotonic() - t0 >= BOOT_S and sb.ping(3) == 1020
+
+
+def test_homing_offset_and_reverse_mode_move_the_registers_not_the_motor():
+    """Present Position = Actual Position + Homing Offset (e-Manual, XM430 (20)); Reverse Mode
+    (Drive Mode bit 0) inverts Goal and Present Position. They were stored and ignored."""
+    with emulated() as bus, sdk_port(bus) as port:
+        s1 = bus.servo(1)
+        actual = s1.goals().goal_position
+        assert PH.read4ByteTxRx(port, 1, 132)[0] == 2048 == actual
+        assert PH.write4ByteTxRx(port, 1, 20, 100) == (0, 0)  # Homing Offset
+        time.sleep(0.05)
+        assert PH.read4ByteTxRx(port, 1, 132)[0] == 2148
+        assert PH.write4ByteTxRx(port, 1, 20, 5000) == (0, 0)  # beyond +-1024: ignored
+        time.sleep(0.05)
+        assert PH.read4ByteTxRx(port, 1, 132)[0] == 2048
+        assert PH.write4ByteTxRx(port, 1, 20, 0) == (0, 0)
+        assert PH.write1ByteTxRx(port, 1, 10, 1) == (0, 0)  # Reverse Mode
+        assert PH.write4ByteTxRx(port, 1, 116, 2048 + 300) == (0, 0)  # goal, reversed frame
+        assert PH.write1ByteTxRx(port, 1, 64, 1) == (0, 0)
+        wait_for(lambda: abs(PH.read4ByteTxRx(port, 1, 132)[0] - 2348) <= 2)
+        assert abs(s1.goals().goal_position - (2048 - 300)) <= 1  # the motor turned CW
+        assert abs(PH.read4ByteTxRx(port, 1, 132)[0] - 2348) <= 2
+
+
+def test_a_stalled_servo_reports_its_pwm_and_raises_overload():
+    """A servo held still at full current saturates its output: Present PWM at its limit, and
+    after a persistent stall the Overload bit (5, in the factory Shutdown mask), torque off.
+    It showed Present PWM 0 and never raised Overload."""
+    from real.emulator.servo import OVERLOAD_S
+
+    with emulated() as bus, sdk_port(bus) as port:
+        assert PH.write1ByteTxRx(port, 1, 11, 0) == (0, 0)  # current mode
+        assert PH.write1ByteTxRx(port, 1, 64, 1) == (0, 0)
+        assert PH.write2ByteTxRx(port, 1, 102, 1193) == (0, 0)  # 3.2 A, the Current Limit
+        time.sleep(0.1)
+        pwm = PH.read2ByteTxRx(port, 1, 124)[0]
+        assert pwm == 885  # 100 %: 3.2 A is more than the 2.3 A stall current at 12 V
+        current = ct.current_to_a(ct.BY_NAME["present_current"].decode(
+            PH.read2ByteTxRx(port, 1, 126)[0].to_bytes(2, "little")))
+        assert current == pytest.approx(2.3, abs=0.01)
+        assert PH.read1ByteTxRx(port, 1, 70)[0] == 0
+        t0 = time.monotonic()
+        while not PH.read1ByteTxRx(port, 1, 70)[0]:
+            time.sleep(0.05)
+            assert time.monotonic() - t0 < OVERLOAD_S + 1.0
+        assert time.monotonic() - t0 >= OVERLOAD_S - 0.15
+        assert PH.read1ByteTxRx(port, 1, 70)[0] == 1 << 5  # Overload
+        assert PH.read1ByteTxRx(port, 1, 64)[0] == 0  # shut down
+        _, _, error = PH.read1ByteTxRx(port, 1, 64)
+        assert error & p.ERR_ALERT
+        # a servo turning freely at no load also runs at full duty, with no load current
+        s2 = bus.servo(2)
+        s2.set_raw("torque_enable", 1)
+        s2.set_present(2048, round(ct.SPEC.no_load_speed_rad_s / ct.SPEC.velocity_unit_rad_s), 0)
+        assert s2.get("present_pwm") == pytest.approx(885, abs=3)
+        s2.set_present(2048, 0, 0, now=0.0)
+        s2.set_present(2048, 0, 0, now=10.0)
+        assert s2.get("hardware_error_status") == 0

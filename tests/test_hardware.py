@@ -336,3 +336,57 @@ def test_a_sample_is_stamped_when_its_sync_read_is_sent_not_when_it_returns():
                 gripper.advance((k + 1) / 45.0)
     spacing = np.diff(stamps) - np.diff(sent[-len(stamps):])
     assert np.abs(spacing).max() < 2e-4, spacing
+
+
+def test_the_emulated_etroll_powers_up_as_servos_do():
+    """Its palm powered up with Goal Position 2048 while at 1201, so torque on alone drove the
+    pinion +74.5 deg; its Realtime Tick stayed 0. A servo powers up holding where it is, and
+    counts milliseconds."""
+    import dynamixel_sdk as sdk
+
+    with EmulatedETroll(PlantParams(), HardwareConfig()) as emu:
+        port, ph = sdk.PortHandler(emu.servo_port), sdk.PacketHandler(2.0)
+        assert port.openPort() and port.setBaudRate(DEFAULT_BAUD)
+        try:
+            for dxl_id in (1, 2, 3):
+                goal = ph.read4ByteTxRx(port, dxl_id, 116)[0]
+                present = ph.read4ByteTxRx(port, dxl_id, 132)[0]
+                assert abs(goal - present) <= 1, (dxl_id, goal, present)
+            start = ph.read4ByteTxRx(port, 3, 132)[0]
+            assert start < 1500  # the palm at about 69 mm, not at its 100 mm zero (2048)
+            tick = ph.read2ByteTxRx(port, 3, 120)[0]
+            assert ph.write1ByteTxRx(port, 3, 64, 1)[1:] == (0,)
+            time.sleep(0.3)
+            assert abs(ph.read4ByteTxRx(port, 3, 132)[0] - start) <= 3  # held, not driven
+            assert 250 <= (ph.read2ByteTxRx(port, 3, 120)[0] - tick) % 32768 <= 450
+            assert ph.write1ByteTxRx(port, 3, 64, 0)[1:] == (0,)
+        finally:
+            port.closePort()
+        assert emu.error is None
+
+
+def test_a_servo_not_set_up_is_refused_in_one_line_before_anything_moves(tmp_path):
+    """A reversed Drive Mode or a Homing Offset changes what the host reads: refused, naming
+    hw setup (which clears them)."""
+    import dynamixel_sdk as sdk
+
+    emu = Emulator()
+    try:
+        port, ph = sdk.PortHandler(emu.servo_port), sdk.PacketHandler(2.0)
+        assert port.openPort() and port.setBaudRate(DEFAULT_BAUD)
+        try:
+            assert ph.write1ByteTxRx(port, 2, 10, 1)[1:] == (0,)  # Reverse Mode on the rubber
+        finally:
+            port.closePort()
+        res = run("hw", "run", "--port", emu.servo_port, "--taxel-port", emu.taxel_port,
+                  "--latency-timer-ms", "16", "--object", "cylinder", "--out",
+                  str(tmp_path / "r.h5"), "--no-progress")
+        assert res.returncode == 1, res.stderr
+        assert "ID 2: Drive Mode is 1" in res.stderr and "etroll hw setup" in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--json").stdout)
+        assert not any(s["torque"] for s in out["servos"])
+        res = run("hw", "setup", "--port", emu.servo_port, "--from-baud", "1000000")
+        assert res.returncode == 0 and "Drive Mode (10) 1 -> 0" in res.stdout, res.stdout
+    finally:
+        emu.stop()

@@ -22,7 +22,7 @@ import numpy as np
 
 from real import control_table as ct
 from real.bus import ServoBus
-from real.hardware import HardwareConfig, HardwareGripper, gripper_state
+from real.hardware import HardwareConfig, HardwareGripper, check_setup, gripper_state
 from twin.gripper import Finger, GripperState
 
 
@@ -40,6 +40,7 @@ class PassiveGripper:
     def start(self) -> PassiveGripper:
         self.bus.open()
         self.bus.check_models()
+        check_setup(self.bus, self.config.ids)
         self._t0 = time.monotonic()
         return self
 

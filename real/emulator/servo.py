@@ -3,7 +3,9 @@
 read-only items, the Hardware Error Status alert, reboot, factory reset, clear).
 
 It does not simulate physics: a plant reads :meth:`EmulatedServo.goals` and writes
-:meth:`EmulatedServo.set_present` (control-table units, thread-safe);
+:meth:`EmulatedServo.set_present` (control-table units, thread-safe, in the motor's own frame:
+the servo applies Drive Mode's reverse bit and the Homing Offset between that frame and its
+registers, and derives Present PWM, Overload and Realtime Tick from what the plant reports);
 :meth:`EmulatedServo.step_default_plant` is a trivial plant so that a bus is usable alone. The
 protocol operations (:meth:`~EmulatedServo.read`, :meth:`~EmulatedServo.write`, ...) return the
 status packet's error field; :class:`real.emulator.servo_bus.EmulatedBus` puts them on the wire.
@@ -44,6 +46,17 @@ WATCHDOG_UNIT_S = 0.020
 WATCHDOG_ERROR_RAW = 0xFF
 #: The goal items a Bus Watchdog Error makes read only (e-Manual, XM430 "Bus Watchdog").
 WATCHDOG_GOALS = ("goal_pwm", "goal_current", "goal_velocity", "goal_position")
+#: How long a rebooting servo is silent, s (assumption: the e-Manual says a servo does not answer
+#: while it boots and gives no time; 0.3 s, well inside the 2 s ServoBus.reboot waits).
+BOOT_S = 0.3
+#: Overload (Hardware Error Status bit 5, in the default Shutdown mask) is "persistent load that
+#: exceeds maximum output" (e-Manual, Shutdown): assumption, a load current of at least this
+#: fraction of the stall current (2.3 A at 12 V, datasheet) held for :data:`OVERLOAD_S` s.
+OVERLOAD_CURRENT_FRACTION = 0.9
+OVERLOAD_S = 2.0
+#: Homing Offset's valid range in (single-turn) position mode, units; beyond it the offset is
+#: ignored (e-Manual, XM430 Homing Offset (20)).
+HOMING_POSITION_MODE_RANGE = 1024
 
 
 class EmulatedServo:
@@ -74,6 +87,8 @@ class EmulatedServo:
         self._registered: tuple[int, bytes] | None = None
         self._position_f = float(self.get("present_position"))
         self._t0 = time.monotonic()
+        self._boot_until = 0.0
+        self._loaded_since: float | None = None
         self._last_comm = self._t0  # the last instruction packet to this servo (Bus Watchdog)
 
     # raw access (no protocol rules: for plants, tests and the bus) -------------------------------
@@ -92,7 +107,7 @@ class EmulatedServo:
         with self._lock:
             self._mem[f.address:f.end] = data
             if name == "present_position":
-                self._position_f = float(raw)
+                self._position_f = self._actual_position(float(raw))
 
     @property
     def dxl_id(self) -> int:
@@ -114,40 +129,108 @@ class EmulatedServo:
     # the plant hook ------------------------------------------------------------------------------
 
     def goals(self) -> ServoGoals:
-        """The host's commands, control-table units (thread-safe snapshot)."""
+        """The host's commands, control-table units in the motor's own frame (Drive Mode's
+        reverse bit and the Homing Offset taken out), a thread-safe snapshot."""
         with self._lock:
+            sign = self._direction
             return ServoGoals(
                 mode=self.get("operating_mode"),
                 torque_enabled=bool(self.get("torque_enable")),
-                goal_position=self.get("goal_position"),
-                goal_velocity=self.get("goal_velocity"),
-                goal_current=self.get("goal_current"),
-                goal_pwm=self.get("goal_pwm"),
+                goal_position=round(self._actual_position(self.get("goal_position"))),
+                goal_velocity=sign * self.get("goal_velocity"),
+                goal_current=sign * self.get("goal_current"),
+                goal_pwm=sign * self.get("goal_pwm"),
                 profile_velocity=self.get("profile_velocity"),
                 profile_acceleration=self.get("profile_acceleration"),
             )
 
-    def set_present(self, position: int, velocity: int, current: int) -> None:
-        """Set Present Position, Velocity and Current (control-table units), and Moving from the
-        velocity against the Moving Threshold. ``ValueError`` if a value does not fit."""
+    # the motor's frame and the registers' (e-Manual, XM430 Drive Mode (10), Homing Offset (20))
+    @property
+    def _direction(self) -> int:
+        """-1 in Reverse Mode (Drive Mode bit 0): CW positive. The e-Manual's X430 page names
+        Goal and Present Position as inverted; Velocity, Current and PWM are inverted here too
+        (assumption, as the e-Manual says for the X540 and MX(2.0) series)."""
+        return -1 if self.get("drive_mode") & 1 else 1
+
+    def _homing(self) -> int:
+        h = self.get("homing_offset")
+        if self.get("operating_mode") == ct.POSITION_MODE and abs(h) > HOMING_POSITION_MODE_RANGE:
+            return 0  # "any invalid Homing Offset values will be ignored" in position mode
+        return h
+
+    def _register_position(self, actual: float) -> float:
+        """Present Position = Actual Position + Homing Offset, the actual position mirrored
+        about 180 deg in Reverse Mode (assumption: 4096 - a, which keeps position mode's 0-4095;
+        the offset's sign is not reversed, e-Manual)."""
+        mirrored = 4096.0 - actual if self._direction < 0 else actual
+        return mirrored + self._homing()
+
+    def _actual_position(self, register: float) -> float:
+        mirrored = register - self._homing()
+        return 4096.0 - mirrored if self._direction < 0 else mirrored
+
+    @property
+    def booting(self) -> bool:
+        """Whether the servo is still booting after a Reboot (silent: :data:`BOOT_S`)."""
+        return time.monotonic() < self._boot_until
+
+    def power_on(self) -> None:
+        """What the servo does as it powers up where the plant put it: Goal Position := Present
+        Position (as after its own reboot and factory reset), so torque-on alone does not move
+        it."""
         with self._lock:
-            self.set_raw("present_position", int(position))
-            self.set_raw("present_velocity", int(velocity))
-            self.set_raw("present_current", int(current))
-            self.set_raw("position_trajectory", int(position))
-            self.set_raw("velocity_trajectory", int(velocity))
+            self.set_raw("goal_position", self.get("present_position"))
+
+    def _tick(self) -> None:
+        """Realtime Tick (120): ms since power-on or reboot, wrapping at 32767."""
+        self.set_raw("realtime_tick", int((time.monotonic() - self._t0) * 1e3) % 32768)
+
+    def set_present(self, position: float, velocity: int, current: int,
+                    now: float | None = None) -> None:
+        """Set Present Position, Velocity and Current from the motor's own frame (control-table
+        units; Drive Mode's reverse bit and the Homing Offset applied), Moving from the velocity
+        against the Moving Threshold, Present PWM from the current and the speed (a DC motor at
+        the datasheet's 12 V point: duty = I / I_stall + w / w_no_load, within PWM Limit), and
+        Overload (bit 5) from a persistent stall-level current (:data:`OVERLOAD_S`). ``now``:
+        monotonic s (default: now). ``ValueError`` if a value does not fit."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            sign = self._direction
+            reg_p = round(self._register_position(float(position)))
+            self.set_raw("present_position", reg_p)
+            self._position_f = float(position)
+            self.set_raw("present_velocity", sign * int(velocity))
+            self.set_raw("present_current", sign * int(current))
+            self.set_raw("position_trajectory", reg_p)
+            self.set_raw("velocity_trajectory", sign * int(velocity))
             moving = abs(int(velocity)) > self.get("moving_threshold")
             self.set_raw("moving", int(moving))
+            amps = ct.current_to_a(int(current))
+            speed = int(velocity) * ct.SPEC.velocity_unit_rad_s
+            duty = amps / ct.SPEC.stall_current_a + speed / ct.SPEC.no_load_speed_rad_s
+            limit = self.get("pwm_limit")
+            pwm = max(-limit, min(limit, round(duty / ct.PWM_UNIT)))
+            self.set_raw("present_pwm", sign * pwm if self.get("torque_enable") else 0)
+            self._tick()
+            loaded = (self.get("torque_enable") and abs(amps)
+                      >= OVERLOAD_CURRENT_FRACTION * ct.SPEC.stall_current_a)
+            if not loaded:
+                self._loaded_since = None
+            elif self._loaded_since is None:
+                self._loaded_since = now
+            elif now - self._loaded_since >= OVERLOAD_S and not self.get(
+                    "hardware_error_status") >> 5 & 1:
+                self.inject_hardware_error(5)
 
     def step_default_plant(self, dt_s: float) -> None:
         """A trivial plant: torque off holds still; the position modes move towards Goal Position
         at the Profile Velocity (0 = the Velocity Limit); velocity mode turns at Goal Velocity;
-        current mode holds its position and reports Goal Current; PWM mode holds still."""
+        current mode holds its position (stalled) and reports Goal Current, at most the stall
+        current; PWM mode holds still."""
         if dt_s < 0:
             raise ValueError(f"dt must be >= 0, got {dt_s}")
         with self._lock:
             g = self.goals()
-            self.set_raw("realtime_tick", int((time.monotonic() - self._t0) * 1e3) % 32768)
             pos = self._position_f
             vel_units, cur = 0, 0
             if g.torque_enabled and g.mode in (ct.POSITION_MODE, ct.EXTENDED_POSITION_MODE,
@@ -164,13 +247,15 @@ class EmulatedServo:
                 vel_units = g.goal_velocity
                 pos += vel_units * ct.SPEC.velocity_unit_rad_s * dt_s / ct.SPEC.position_unit_rad
             elif g.torque_enabled and g.mode == ct.CURRENT_MODE:
-                cur = g.goal_current
+                # held still: the current the motor gives at zero speed within PWM Limit
+                cap = round(ct.SPEC.stall_current_a * self.get("pwm_limit") * ct.PWM_UNIT
+                            / ct.BY_NAME["present_current"].scale)
+                cur = max(-cap, min(cap, g.goal_current))
             lo, hi = ct.EXTENDED_POSITION_RANGE
             pos = min(max(pos, lo), hi)
-            self.set_present(round(pos), vel_units, cur)
-            self._position_f = pos
-            self.set_raw("present_pwm", g.goal_pwm if g.torque_enabled
-                         and g.mode == ct.PWM_MODE else 0)
+            self.set_present(pos, vel_units, cur)
+            if g.torque_enabled and g.mode == ct.PWM_MODE:
+                self.set_raw("present_pwm", self._direction * g.goal_pwm)
 
     # faults --------------------------------------------------------------------------------------
 
@@ -210,6 +295,7 @@ class EmulatedServo:
                 return self.status_error(p.ERR_DATA_LENGTH), b""
             if address < 0 or address + length > ct.TABLE_SIZE:
                 return self.status_error(p.ERR_ACCESS), b""
+            self._tick()
             return self.status_error(), bytes(self._mem[address:address + length])
 
     def check_write(self, address: int, data: bytes) -> int:
@@ -327,9 +413,10 @@ class EmulatedServo:
 
     def reboot(self) -> None:
         """Reboot: RAM back to its defaults (torque off, hardware errors cleared), EEPROM and the
-        present position kept, Goal Position = Present Position."""
+        present position kept, Goal Position = Present Position; silent while it boots
+        (:data:`BOOT_S`), its Realtime Tick from 0 again."""
         with self._lock:
-            keep = self.get("present_position")
+            keep = self._position_f
             for f in ct.FIELDS:
                 if f.area == "RAM" and f.writable or f.name in ("hardware_error_status",
                                                                 "registered_instruction",
@@ -337,8 +424,11 @@ class EmulatedServo:
                     self.set_raw(f.name, self._initial(f))
             self.set_raw("goal_pwm", self.get("pwm_limit"))
             self.set_raw("goal_current", self.get("current_limit"))
+            self._t0 = time.monotonic()
+            self._boot_until = self._t0 + BOOT_S
+            self._loaded_since = None
             self.set_present(keep, 0, 0)
-            self.set_raw("goal_position", keep)
+            self.power_on()
             self._registered = None
 
     def factory_reset(self, option: int) -> int:
@@ -362,7 +452,7 @@ class EmulatedServo:
             if self.get("moving"):
                 return self.status_error(p.ERR_RESULT_FAIL)
             pos = self.get("present_position") % 4096
-            self.set_present(pos, 0, 0)
+            self.set_present(self._actual_position(pos), 0, 0)
             self.set_raw("goal_position", pos)
             return self.status_error()
 

@@ -306,8 +306,9 @@ class EmulatedBus:
 
     def _targets(self, dxl_id: int) -> list[EmulatedServo]:
         """The servos an instruction to ``dxl_id`` reaches: those with that ID (all for the
-        broadcast ID, in ID order) that hear the host's line speed."""
-        found = [s for s in self._servos if dxl_id in (p.BROADCAST_ID, s.dxl_id)]
+        broadcast ID, in ID order) that hear the host's line speed and are not booting."""
+        found = [s for s in self._servos if dxl_id in (p.BROADCAST_ID, s.dxl_id)
+                 and not s.booting]
         if self.wire:
             found = [s for s in found if hears(self._host_baud, ct.BAUD_RATES[s.get("baud_rate")])]
         return sorted(found, key=lambda s: s.dxl_id)
