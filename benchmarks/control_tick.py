@@ -20,11 +20,25 @@ library is not touched):
 - the work between ticks, outside the tick: the mode switches at a phase's start (operating mode,
   goal and torque written to a servo, several round trips), timed around ``command_finger_*``;
 - the taxel samples received against those expected at the stream's nominal 45 Hz over the time
-  the reader was open, and the ticks that found no new sample.
+  the reader was open, and the ticks that found no new sample;
+- the bytes each tick put on the line and read back (``ServoBus.traffic``, the host's own count),
+  the wire time they take at the baud (10 bits a byte and each status's Return Delay Time, 0
+  here: :mod:`real.budget`) and the host time, the rest of the tick.
 
-    python benchmarks/control_tick.py [--minutes 10] [--seed 0] [--quick]
+One line per configuration: the servos' baud (the emulator's plant file sets it; Return Delay
+Time 0, as ``etroll hw setup`` leaves them) and the tick's layout, ``compact`` (a Fast Sync Read
+and one Bulk Write) or ``sync`` (a Sync Read and a Sync Write per kind of goal, the layout first
+built).
 
-Targets: tick p99 under 5 ms (a ninth of the 22.2 ms period) and no missed deadline.
+    python benchmarks/control_tick.py [--minutes 2] [--baud 57600 1000000 3000000]
+        [--layout compact sync] [--seed 0] [--quick]
+
+``--minutes`` is per configuration; ``--quick`` runs the palm study once, at 1 Mbaud compact
+unless ``--baud``/``--layout`` say otherwise.
+
+Targets, at 1 Mbaud (the E-TRoll's bus): tick p99 under 5 ms (a ninth of the 22.2 ms period) and
+no missed deadline. At 57600 the tick cannot keep time (:mod:`real.budget`): its line shows what
+that costs.
 """
 
 from __future__ import annotations
@@ -44,6 +58,7 @@ import time
 
 import numpy as np
 
+from real.budget import BITS_PER_BYTE, DEFAULT_BAUD
 from real.hardware import HardwareConfig, HardwareGripper
 from real.tactile import NOMINAL_RATE_HZ, TaxelStreamReader
 from twin.controllers import make_palm_controller
@@ -69,9 +84,11 @@ class Emulator:
 
     def command(self, seed: int) -> list[str]:
         """The emulator's command line."""
-        return [sys.executable, "-m", "etroll", "emulate", "--seed", str(seed)]
+        plant = ["--plant", self.plant] if self.plant else []
+        return [sys.executable, "-m", "etroll", "emulate", "--seed", str(seed), *plant]
 
-    def __init__(self, seed: int) -> None:
+    def __init__(self, seed: int, plant: str | None = None) -> None:
+        self.plant = plant
         self._err = tempfile.TemporaryFile(mode="w+")
         self.proc = subprocess.Popen(self.command(seed), stdin=self.STDIN,
                                      stdout=subprocess.PIPE, stderr=self._err, text=True,
@@ -135,6 +152,8 @@ class TimedGripper:
         self.read_s: list[float] = []  # state() alone (the Sync Read and its conversion)
         self.write_s: list[float] = []  # the goal writes in advance() alone
         self.switch_s: list[float] = []  # command_finger_* calls that switched a mode
+        self.bytes: list[int] = []  # per tick: bytes written and read on the line
+        self._traffic0 = 0
         self.after_switch: list[bool] = []  # per tick: a mode switch came just before it
         self._tick_start: float | None = None
         self._switched = False
@@ -151,6 +170,7 @@ class TimedGripper:
         gripper.bus.write_goals = timed_write  # this instance only
 
     def state(self):
+        self._traffic0 = sum(self.g.bus.traffic())
         self._tick_start = time.perf_counter()
         s = self.g.state()
         self.read_s.append(time.perf_counter() - self._tick_start)
@@ -179,6 +199,7 @@ class TimedGripper:
         self._writing = 0.0
         self.g.advance(until_s)
         if self._tick_start is not None:
+            self.bytes.append(sum(self.g.bus.traffic()) - self._traffic0)
             self.ticks_s.append(max(self._write_end, entered) - self._tick_start)
             self.write_s.append(self._writing)
             self.after_switch.append(self._switched)
@@ -209,12 +230,14 @@ def missed_causes(timed: TimedGripper, lateness_s: list[float], period_s: float,
     return out
 
 
-def session(seed: int, procedure, palm, end_at: float, once: bool, out: dict) -> bool:
+def session(seed: int, procedure, palm, end_at: float, once: bool, out: dict, *,
+            baud: int = DEFAULT_BAUD, compact: bool = True, plant: str | None = None) -> bool:
     """One emulator: runs until ``end_at`` (monotonic) or one run with ``once``. Returns whether
     it ended by a failed run (the caller restarts the emulator)."""
-    emu = Emulator(seed)
+    emu = Emulator(seed, plant)
     reader = TaxelStreamReader(emu.taxel_port)
-    gripper = HardwareGripper(HardwareConfig(port=emu.servo_port))
+    gripper = HardwareGripper(HardwareConfig(port=emu.servo_port, baud=baud,
+                                             fast_sync_read=compact, bulk_write=compact))
     timed = TimedGripper(gripper)
     failed = False
     new_per_tick: list[int] = []
@@ -268,6 +291,7 @@ def session(seed: int, procedure, palm, end_at: float, once: bool, out: dict) ->
         plant = emu.stop()
         out["emulators"] += 1
         out["ticks_s"] += timed.ticks_s
+        out["bytes"] += timed.bytes
         out["switch_s"] += timed.switch_s
         out["missed_by_cause"] = missed_causes(timed, gripper.timing.lateness_s,
                                                1.0 / procedure.rate_hz, out["missed_by_cause"])
@@ -291,16 +315,10 @@ def session(seed: int, procedure, palm, end_at: float, once: bool, out: dict) ->
     return failed
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--seed", type=int, default=0, help="the emulator's --seed")
-    ap.add_argument("--quick", action="store_true", help="the palm study once (~15 s)")
-    args = ap.parse_args()
-    procedure = PALM_STUDY if args.quick else TABLE_I
-    palm = make_palm_controller("dynamic")
+def measure(args, procedure, palm, baud: int, compact: bool, plant_dir: str) -> dict:
+    """One configuration's line."""
     out: dict = {k: [] for k in ("ticks_s", "switch_s", "lateness_s", "bus_s", "new_per_tick",
-                                 "failures", "run_s", "read_s", "write_s")}
+                                 "failures", "run_s", "read_s", "write_s", "bytes")}
     out.update(dict.fromkeys(("runs", "object_lost", "other_failures", "emulators", "missed",
                               "taxel_received", "taxel_expected", "taxel_expected_wall",
                               "taxel_malformed",
@@ -308,10 +326,14 @@ def main() -> None:
                               "plant_late_steps", "taxel_samples_sent"), 0))
     out["plant_max_lag_ms"] = 0.0
     out["missed_by_cause"] = {}
+    plant = os.path.join(plant_dir, f"plant_{baud}.toml")
+    with open(plant, "w") as f:  # the servos as etroll hw setup leaves them, at this baud
+        f.write(f"[plant]\nreturn_delay_us = 0\n[hardware]\nbaud = {baud}\n")
     t0 = time.monotonic()
     end_at = t0 + args.minutes * 60.0
     while True:
-        failed = session(args.seed + out["emulators"], procedure, palm, end_at, args.quick, out)
+        failed = session(args.seed + out["emulators"], procedure, palm, end_at, args.quick, out,
+                         baud=baud, compact=compact, plant=plant)
         if args.quick and not failed:
             break
         if time.monotonic() >= end_at or (args.quick and out["emulators"] >= 3):
@@ -320,13 +342,24 @@ def main() -> None:
     ticks = np.asarray(out["ticks_s"]) * 1e3
     lateness = np.asarray(out["lateness_s"]) * 1e3
     new = np.asarray(out["new_per_tick"], dtype=int)
+    nbytes = np.asarray(out["bytes"], dtype=float)
+    bus_ms = (np.asarray(out["read_s"]) * 1e3, np.asarray(out["write_s"]) * 1e3)
+    wire = nbytes * BITS_PER_BYTE / baud * 1e3  # Return Delay Time 0
     counts, _ = np.histogram(ticks, bins=np.asarray(BINS_MS))
     labels = [f"{lo:g}-{hi:.3g}" if math.isfinite(hi) else f">={lo:.3g}"
               for lo, hi in zip(BINS_MS[:-1], BINS_MS[1:], strict=True)]
     p99 = float(np.percentile(ticks, 99)) if ticks.size else math.nan
     missed = int(out["missed"])
     r = lambda x: round(float(x), 3)  # noqa: E731
-    print(json.dumps({
+
+    def spread(a: np.ndarray) -> dict:
+        return {"p50": r(np.percentile(a, 50)), "p99": r(np.percentile(a, 99)),
+                "max": r(a.max())} if a.size else {}
+
+    applies = baud == DEFAULT_BAUD and compact
+    quick = " --quick" if args.quick else f" --minutes {args.minutes:g}"
+    return {
+        "baud": baud, "layout": "compact" if compact else "sync",
         "procedure": "palm_study" if args.quick else "table1", "palm": "dynamic",
         "minutes": round(wall_s / 60.0, 2), "runs_completed": out["runs"],
         "run_s_median": r(np.median(out["run_s"])) if out["run_s"] else None,
@@ -339,15 +372,16 @@ def main() -> None:
         "tick_p99_ms": r(p99), "tick_max_ms": r(ticks.max()) if ticks.size else None,
         "tick_mean_ms": r(ticks.mean()) if ticks.size else None,
         "tick_histogram_ms": dict(zip(labels, counts.tolist(), strict=True)),
-        # where the tick goes: the Sync Read (state()), the goal writes, and the rest (taxel
-        # drain, palm controller, commands: host Python)
-        **{f"{name}_ms": {"p50": r(np.percentile(a, 50)), "p99": r(np.percentile(a, 99)),
-                          "max": r(a.max())}
-           for name, a in (("read", np.asarray(out["read_s"]) * 1e3),
-                           ("write", np.asarray(out["write_s"]) * 1e3),
-                           ("host", ticks - (np.asarray(out["read_s"])
-                                             + np.asarray(out["write_s"])) * 1e3))
-           if a.size},
+        # what the line carried a tick and its time at the baud; the host's own work (taxel
+        # drain, palm controller, commands: Python outside the bus calls); and the rest of the
+        # bus calls' time, the transport: the SDK, the pseudo-terminal and the emulator's own
+        # latency (a real bus puts the USB adapter's latency there instead)
+        "bytes_per_tick": spread(nbytes), "wire_ms": spread(wire),
+        **{f"{name}_ms": spread(a)
+           for name, a in (("read", bus_ms[0]), ("write", bus_ms[1]),
+                           ("host", ticks - bus_ms[0] - bus_ms[1]),
+                           ("transport", bus_ms[0] + bus_ms[1] - wire))
+           if a.size and a.size == ticks.size},
         "missed_deadlines": missed, "missed_by_cause": out["missed_by_cause"],
         "late_ticks": int((lateness > 0).sum()),
         "lateness_max_ms": r(lateness.max()) if lateness.size else 0.0,
@@ -367,10 +401,34 @@ def main() -> None:
         "plant_max_lag_ms": r(out["plant_max_lag_ms"]),
         "load_avg_1_5_15_at_end": [round(x, 2) for x in os.getloadavg()],
         "target_p99_ms": TARGET_P99_MS, "target_missed_deadlines": TARGET_MISSED,
-        "target_met": bool(ticks.size > 0 and p99 < TARGET_P99_MS and missed <= TARGET_MISSED),
-        "command": "python benchmarks/control_tick.py" + (" --quick" if args.quick else
-                                                           f" --minutes {args.minutes:g}"),
-    }))
+        "target_applies": applies,  # the targets are the 1 Mbaud compact tick's
+        "target_met": bool(applies and ticks.size > 0 and p99 < TARGET_P99_MS
+                           and missed <= TARGET_MISSED),
+        "command": f"python benchmarks/control_tick.py --baud {baud} --layout "
+                   f"{'compact' if compact else 'sync'}{quick}",
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--minutes", type=float, default=2.0, help="per configuration")
+    ap.add_argument("--baud", type=int, nargs="+", default=None,
+                    help="the servos' rates (default 57600 1000000 3000000; --quick: 1000000)")
+    ap.add_argument("--layout", nargs="+", choices=("compact", "sync"), default=None,
+                    help="the tick's packets (default both; --quick: compact)")
+    ap.add_argument("--seed", type=int, default=0, help="the emulator's --seed")
+    ap.add_argument("--quick", action="store_true", help="the palm study once (~15 s)")
+    args = ap.parse_args()
+    bauds = args.baud or ([DEFAULT_BAUD] if args.quick else [57600, DEFAULT_BAUD, 3_000_000])
+    layouts = args.layout or (["compact"] if args.quick else ["compact", "sync"])
+    procedure = PALM_STUDY if args.quick else TABLE_I
+    palm = make_palm_controller("dynamic")
+    with tempfile.TemporaryDirectory() as plant_dir:
+        # the 1 Mbaud compact line first: the table's figure (docs/performance_table.py)
+        for baud in sorted(bauds, key=lambda b: b != DEFAULT_BAUD):
+            for layout in layouts:
+                print(json.dumps(measure(args, procedure, palm, baud, layout == "compact",
+                                         plant_dir)), flush=True)
 
 
 if __name__ == "__main__":

@@ -304,11 +304,23 @@ def collect_emulated_rolls(lines: Lines) -> tuple[str, str]:
 
 
 def control_tick(lines: Lines) -> tuple[str, str]:
-    x = lines[0]
-    return (f"{x['ticks']:,} ticks: p50 {x['tick_p50_ms']:.2f} ms, p99 {x['tick_p99_ms']:.2f} "
-            f"ms, {x['missed_deadlines']} missed deadlines; taxels {x['taxel_received']:,} of "
-            f"{x['taxel_expected']:,}; {plural(x['object_lost'], 'object')} lost",
-            f"p99 < {x['target_p99_ms']:g} ms, {x['target_missed_deadlines']} missed deadlines")
+    x = lines[0]  # 1 Mbaud, the compact tick: the one the targets are for
+    if "baud" not in x:  # a record from before the per-baud lines
+        head = ""
+        others = ""
+    else:
+        head = (f"at {x['baud']:,} baud, {x['layout']} tick ({x['bytes_per_tick']['p50']:.0f} "
+                f"bytes, wire {x['wire_ms']['p50']:.2f} ms, host {x['host_ms']['p99']:.2f} ms "
+                f"p99): ")
+        others = "".join(
+            f"; {y['baud']:,} {y['layout']}: p99 {y['tick_p99_ms']:.2f} ms, "
+            f"{y['missed_deadlines']} missed" for y in lines[1:])
+    return (f"{head}{x['ticks']:,} ticks: p50 {x['tick_p50_ms']:.2f} ms, p99 "
+            f"{x['tick_p99_ms']:.2f} ms, {x['missed_deadlines']} missed deadlines; taxels "
+            f"{x['taxel_received']:,} of {x['taxel_expected']:,}; "
+            f"{plural(x['object_lost'], 'object')} lost{others}",
+            f"at 1 Mbaud: p99 < {x['target_p99_ms']:g} ms, {x['target_missed_deadlines']} "
+            "missed deadlines")
 
 
 #: every benchmark's row, in the table's order
@@ -326,7 +338,8 @@ ROWS: dict[str, Row] = {
         twin_loop, "python benchmarks/twin_loop.py --minutes 10"),
     "control_tick.py": Row(
         "hardware control tick at 45 Hz on `HardwareGripper` and dynamixel-sdk against "
-        "`etroll emulate`", control_tick, "python benchmarks/control_tick.py --minutes 10"),
+        "`etroll emulate`", control_tick, "python benchmarks/control_tick.py --minutes 2",
+        counts=lambda x: x.get("target_applies", True)),
     "mirror_drive.py": Row(
         "twin mode's drive: the pushing finger torque-driven against both fingers "
         "position-driven with a compliant rubber", mirror_drive,

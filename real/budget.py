@@ -9,12 +9,17 @@ CRC: 10 bytes and the parameters; a status packet adds the error byte: 11 and th
 Time (control table address 9, 2 us a unit, 250 = 0.5 ms from the factory); a Sync Read's
 servos answer one after another, each after its own delay.
 
-A tick of :class:`real.hardware.HardwareGripper` is one Sync Read of the state block of the
-three servos and one Sync Write per goal kind (:meth:`real.bus.ServoBus.write_goals`): at its
-largest, Profile Velocity and Goal Position for the pulling finger and the palm, Goal Current
-for the pushing finger (:func:`table_i_tick`). At 57600 baud, the XM430's factory setting, its
-145 bytes and three return delays take 26.7 ms, more than the 22.2 ms of a 45 Hz tick; at
-1 Mbaud with Return Delay Time 0, 1.45 ms.
+A tick of :class:`real.hardware.HardwareGripper` reads the state block of the three servos and
+writes its goals (:meth:`real.bus.ServoBus.read_states`, :meth:`~real.bus.ServoBus.write_goals`):
+at its largest, Profile Velocity and Goal Position for the pulling finger and the palm, Goal
+Current for the pushing finger (:func:`table_i_tick`). As first built, one Sync Read (three
+status packets) and one Sync Write per goal kind: 145 bytes and three return delays, 26.7 ms at
+the factory 57600 baud with its 0.5 ms Return Delay Time, more than the 22.2 ms of a 45 Hz tick.
+Now one Fast Sync Read (one status packet: per servo its error, ID, data and CRC) and one Bulk
+Write (each servo's goals as one block: Profile Velocity 112 and Goal Position 116 are
+contiguous): 110 bytes and one return delay, 19.6 ms at 57600 (still more than half the tick),
+1.10 ms at 1 Mbaud with Return Delay Time 0. An Indirect Address block would not save more: the
+state block is already contiguous and each servo's goals are one block.
 
 The wire is not the only wait: a USB serial adapter holds what it received until its latency
 timer expires or its buffer fills (an FTDI chip such as the U2D2's: 16 ms by default on Linux,
@@ -39,6 +44,12 @@ STATUS_OVERHEAD = 11
 BITS_PER_BYTE = 10
 #: Sync Read / Sync Write parameters before the per-servo data: start address 2, length 2.
 SYNC_HEADER = 4
+#: Bulk Write parameters per servo before its data: ID, start address 2, length 2.
+BULK_ENTRY = 5
+#: Fast Sync Read status bytes per servo besides its data: error, ID, CRC 2.
+FAST_READ_ENTRY = 4
+#: Fast Sync Read status bytes besides the servos' entries: header 4, ID, length 2, instruction.
+FAST_READ_OVERHEAD = 8
 #: The E-TRoll's bus rate, bit/s: what ``etroll hw setup`` gives the servos (Baud Rate 3), and
 #: the host's default. The XM430's factory 57600 cannot carry the 45 Hz tick (:func:`table_i_tick`).
 DEFAULT_BAUD = 1_000_000
@@ -55,6 +66,18 @@ def sync_write_bytes(n_servos: int, length: int) -> int:
     return INSTRUCTION_OVERHEAD + SYNC_HEADER + n_servos * (1 + length)
 
 
+def fast_sync_read_bytes(n_servos: int, length: int) -> tuple[int, int]:
+    """(instruction bytes, status bytes) of a Fast Sync Read: the instruction is a Sync Read's,
+    the answer one packet."""
+    return (INSTRUCTION_OVERHEAD + SYNC_HEADER + n_servos,
+            FAST_READ_OVERHEAD + n_servos * (FAST_READ_ENTRY + length))
+
+
+def bulk_write_bytes(lengths: list[int]) -> int:
+    """Bytes of a Bulk Write of one block of each length (no status)."""
+    return INSTRUCTION_OVERHEAD + sum(BULK_ENTRY + n for n in lengths)
+
+
 @dataclass(frozen=True)
 class TickBudget:
     """A tick's packets on the wire: bytes out and in, status packets, and the time they take
@@ -66,6 +89,7 @@ class TickBudget:
     rx_bytes: int
     statuses: int
     period_s: float
+    fast_sync_read: bool = True
 
     @property
     def wire_s(self) -> float:
@@ -93,26 +117,35 @@ class TickBudget:
             return head
         fast = table_i_tick(1_000_000, 0.0, self.period_s)
         return (f"{head}, which does not fit (at most half the tick is left to the bus); at "
-                f"1000000 baud with Return Delay Time 0 it takes {fast.bus_s * 1e3:.1f} ms: set "
-                "the servos' Baud Rate (address 8) to 3 and Return Delay Time (address 9) to 0, "
-                "then give --baud 1000000")
+                f"1000000 baud with Return Delay Time 0 it takes {fast.bus_s * 1e3:.1f} ms: "
+                "`etroll hw setup` sets the servos so (Baud Rate, address 8, to 3; Return Delay "
+                "Time, address 9, to 0), then give --baud 1000000")
 
 
-def table_i_tick(baud: int, return_delay_s: float, period_s: float,
-                 n_servos: int = 3) -> TickBudget:
-    """The largest tick of :class:`real.hardware.HardwareGripper`: the Sync Read of the state
-    block (:data:`real.control_table.STATE_BLOCK_SIZE` bytes a servo) and Sync Writes of
-    Profile Velocity (2 servos), Goal Current (1) and Goal Position (2)."""
+def table_i_tick(baud: int, return_delay_s: float, period_s: float, n_servos: int = 3, *,
+                 fast_sync_read: bool = True, bulk_write: bool = True) -> TickBudget:
+    """The largest tick of :class:`real.hardware.HardwareGripper`: the read of the state block
+    (:data:`real.control_table.STATE_BLOCK_SIZE` bytes a servo; a Fast Sync Read, one status, or
+    a Sync Read, one a servo) and the goals: Profile Velocity and Goal Position to the pulling
+    finger and the palm, Goal Current to the pushing finger (one Bulk Write, or a Sync Write
+    per kind)."""
     if not (isinstance(baud, int) and baud > 0):
         raise ValueError(f"baud must be a positive integer, got {baud!r}")
     if not (return_delay_s >= 0 and period_s > 0):
         raise ValueError("return_delay_s must be >= 0 and period_s > 0")
-    tx, rx = sync_read_bytes(n_servos, ct.STATE_BLOCK_SIZE)
+    block = ct.STATE_BLOCK_SIZE
+    tx, rx = (fast_sync_read_bytes if fast_sync_read else sync_read_bytes)(n_servos, block)
+    statuses = 1 if fast_sync_read else n_servos
     size = {name: ct.BY_NAME[name].size for name in ("profile_velocity", "goal_current",
                                                      "goal_position")}
-    tx += (sync_write_bytes(2, size["profile_velocity"]) + sync_write_bytes(1, size["goal_current"])
-           + sync_write_bytes(2, size["goal_position"]))
-    return TickBudget(baud, return_delay_s, tx, rx, n_servos, period_s)
+    if bulk_write:
+        moving = size["profile_velocity"] + size["goal_position"]  # 112..119, one block
+        tx += bulk_write_bytes([moving, size["goal_current"], moving])
+    else:
+        tx += (sync_write_bytes(2, size["profile_velocity"])
+               + sync_write_bytes(1, size["goal_current"])
+               + sync_write_bytes(2, size["goal_position"]))
+    return TickBudget(baud, return_delay_s, tx, rx, statuses, period_s, fast_sync_read)
 
 
 def usb_latency_timer_ms(port: str) -> int | None:

@@ -5,9 +5,11 @@
 on every configured servo, then closes the port. Every failure is a typed
 :class:`real.errors.DynamixelError` naming the ID and the address.
 
-The control cycle is two calls: :meth:`ServoBus.read_states` (one Sync Read of the 10-byte block
-Present Current .. Present Position for all servos) and :meth:`ServoBus.write_goals` (one Sync
-Write per kind of goal). Positions are joint angles, rad: ``q = sign * (motor - zero)`` with the
+The control cycle is two calls: :meth:`ServoBus.read_states` (one Fast Sync Read of the 10-byte
+block Present Current .. Present Position for all servos, one status packet, when the servos
+answer it, :meth:`ServoBus.probe_fast_sync_read`; else one Sync Read) and
+:meth:`ServoBus.write_goals` (one Bulk Write: each servo's goals as one contiguous block).
+Positions are joint angles, rad: ``q = sign * (motor - zero)`` with the
 motor angle ``raw * 2 pi / 4096`` and ``sign``/``zero`` from :class:`JointCalibration`; velocity
 (rad/s) and current (A) carry the same sign. The palm servo reports its pinion angle; turning it
 into a palm width is the caller's (``urdf.spec.GripperSpec.pinion_radius_m``).
@@ -94,7 +96,10 @@ class ServoBusConfig:
     ``latency_timer_ms``: the SDK's LATENCY_TIMER, ms (1 with a low-latency adapter or a pty;
     16, the SDK's default, for an FTDI adapter left at its default latency). ``retries``: how
     many times a read (ping, read, sync read) is repeated after no reply or a corrupt reply.
-    ``model_number``: what :meth:`ServoBus.check_models` expects (1020, XM430-W350-R)."""
+    ``model_number``: what :meth:`ServoBus.check_models` expects (1020, XM430-W350-R).
+    ``fast_sync_read``: read the state block with Fast Sync Read when the servos answer it
+    (:meth:`ServoBus.probe_fast_sync_read`); ``bulk_write``: send a tick's goals as one Bulk
+    Write (False: one Sync Write per kind of goal, the layout before)."""
 
     port: str
     baud: int = DEFAULT_BAUD
@@ -103,6 +108,8 @@ class ServoBusConfig:
     latency_timer_ms: int = 1
     retries: int = 0
     model_number: int = ct.MODEL_NUMBER
+    fast_sync_read: bool = True
+    bulk_write: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.port, str) or not self.port:
@@ -189,6 +196,14 @@ class _WaitingPortHandler(sdk.PortHandler):
 
     #: Longest wait per readPort call, s (the SDK's timeouts may overshoot by this much).
     WAIT_S = 5e-4
+    #: Bytes written to and read from the line since the port opened (ServoBus.traffic).
+    bytes_out = 0
+    bytes_in = 0
+
+    def writePort(self, packet):  # noqa: N802 - the SDK's name
+        n = super().writePort(packet)
+        self.bytes_out += n or 0
+        return n
 
     def drop_input(self) -> None:
         """Discard what is waiting on the line before an instruction goes out: a status that
@@ -207,7 +222,9 @@ class _WaitingPortHandler(sdk.PortHandler):
                 select.select([ser.fileno()], [], [], self.WAIT_S)
             except (AttributeError, ValueError, io.UnsupportedOperation):
                 pass  # no file descriptor (not POSIX): the SDK's own polling
-        return ser.read(length)
+        data = ser.read(length)
+        self.bytes_in += len(data)
+        return data
 
 
 _F = ct.BY_NAME
@@ -223,11 +240,15 @@ class ServoBus:
     def __init__(self, port: str, baud: int = DEFAULT_BAUD, ids: Iterable[int] = (1, 2, 3), *,
                  calibration: Mapping[int, JointCalibration] | None = None,
                  latency_timer_ms: int = 1, retries: int = 0,
-                 model_number: int = ct.MODEL_NUMBER) -> None:
+                 model_number: int = ct.MODEL_NUMBER, fast_sync_read: bool = True,
+                 bulk_write: bool = True) -> None:
         self.config = ServoBusConfig(port=port, baud=baud, ids=tuple(ids),
                                      calibration=dict(calibration or {}),
                                      latency_timer_ms=latency_timer_ms, retries=retries,
-                                     model_number=model_number)
+                                     model_number=model_number, fast_sync_read=fast_sync_read,
+                                     bulk_write=bulk_write)
+        #: whether read_states uses Fast Sync Read: None until probed (then Sync Read)
+        self.fast: bool | None = None
         self._lock = threading.RLock()
         self._port: Any = None
         self._ph: Any = sdk.PacketHandler(PROTOCOL_VERSION)
@@ -239,7 +260,8 @@ class ServoBus:
     def from_config(cls, config: ServoBusConfig) -> ServoBus:
         return cls(config.port, config.baud, config.ids, calibration=config.calibration,
                    latency_timer_ms=config.latency_timer_ms, retries=config.retries,
-                   model_number=config.model_number)
+                   model_number=config.model_number, fast_sync_read=config.fast_sync_read,
+                   bulk_write=config.bulk_write)
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -605,8 +627,50 @@ class ServoBus:
         with self._lock:
             return self._retrying(lambda: self._read_states_once(ids))
 
+    def traffic(self) -> tuple[int, int]:
+        """(bytes written, bytes read) on the line since the port opened (0, 0 when closed): the
+        host's own count of what its instructions and the servos' statuses took."""
+        port = self._port
+        return (0, 0) if port is None else (port.bytes_out, port.bytes_in)
+
+    def probe_fast_sync_read(self, ids: Iterable[int] | None = None) -> bool:
+        """Whether the servos answer Fast Sync Read (0x8A: every servo's block in one status
+        packet), tried once on the state block; :meth:`read_states` uses it from then on when
+        they do and ``config.fast_sync_read`` allows. Firmware that does not know it gets no
+        answer (an Instruction error or silence), so this is asked, not assumed. Reads only."""
+        ids = self.ids if ids is None else tuple(ids)
+        with self._lock:
+            self._require_open()
+            self.fast = bool(self.config.fast_sync_read and self._read_fast(ids) is not None)
+            if self.config.fast_sync_read and not self.fast:
+                log.info("%s: the servos do not answer Fast Sync Read; using Sync Read",
+                         self.config.port)
+            return self.fast
+
+    def _read_fast(self, ids: tuple[int, ...]) -> dict[int, tuple[int, bytes]] | None:
+        """One Fast Sync Read of the state block: ``{id: (error, block)}``, or None when it
+        failed in any way (the caller then reads with a Sync Read, which names what failed)."""
+        grp = self._sync_read(ids)
+        self._drop_input()
+        if self._sdk(grp.fastSyncReadTxPacket, None, _STATE_ADDR) != sdk.COMM_SUCCESS:
+            return None
+        size = _STATE_LEN + 4  # per servo: error, ID, the block, its CRC
+        raw, result, _ = self._sdk(lambda: self._ph.fastSyncReadRx(
+            self._port, BROADCAST_ID, size * len(ids)), None, _STATE_ADDR)
+        if result != sdk.COMM_SUCCESS or len(raw) < size * len(ids):
+            return None
+        got = {}
+        for k in range(len(ids)):
+            at = k * size
+            got[raw[at + 1]] = (raw[at], bytes(raw[at + 2:at + 2 + _STATE_LEN]))
+        return got if set(got) == set(ids) else None
+
     def _read_states_once(self, ids: tuple[int, ...]) -> dict[int, ServoState]:
         self._require_open()
+        if self.fast:
+            fast = self._read_fast(ids)
+            if fast is not None:
+                return self._states(ids, fast)
         grp = self._sync_read(ids)
         self._drop_input()
         result = self._sdk(grp.txPacket, None, _STATE_ADDR)
@@ -633,6 +697,12 @@ class ServoBus:
             if corrupt:
                 raise CrcError(missing[0], _STATE_ADDR)
             raise MissingServoError(missing, _STATE_ADDR, tuple(i for i in ids if i in got))
+        return self._states(ids, got)
+
+    def _states(self, ids: tuple[int, ...],
+                got: Mapping[int, tuple[int, bytes]]) -> dict[int, ServoState]:
+        """The states from each servo's (error field, state block), or the typed error of the
+        first servo whose reply says one."""
         for dxl_id in ids:
             error, _ = got[dxl_id]
             if error & ERR_ALERT:
@@ -689,12 +759,18 @@ class ServoBus:
         return out
 
     def write_goals(self, goals: Mapping[int, Goal]) -> None:
-        """Send goals in SI units: ONE Sync Write per kind present, in the order profile velocity
-        (112), goal current (102), goal position (116), so that a move starts with its new
-        profile and current. Everything is validated before anything is sent."""
+        """Send goals in SI units. With ``config.bulk_write``: ONE Bulk Write, each servo's
+        items as one block in address order (Profile Velocity 112 and Goal Position 116 are
+        contiguous, so a move's new profile lands with its goal; a servo given Goal Current
+        (102) and a position as well gets its current in a first Bulk Write). Else one Sync
+        Write per kind present, in the order profile velocity, goal current, goal position.
+        Everything is validated before anything is sent."""
         raws = {dxl_id: self.goal_to_raw(dxl_id, g) for dxl_id, g in goals.items()}
         with self._lock:
             self._require_open()
+            if self.config.bulk_write:
+                self._bulk_write_goals(raws)
+                return
             for name in ("profile_velocity", "goal_current", "goal_position"):
                 entries = {i: r[name] for i, r in raws.items() if name in r}
                 if not entries:
@@ -707,3 +783,26 @@ class ServoBus:
                 if result != sdk.COMM_SUCCESS:
                     raise DynamixelError(f"sync write not sent: "
                                          f"{self._ph.getTxRxResult(result)}", None, f.address)
+
+    def _bulk_write_goals(self, raws: Mapping[int, Mapping[str, int]]) -> None:
+        blocks: dict[int, list[tuple[int, bytes]]] = {}  # per servo: contiguous (address, data)
+        for dxl_id, items in raws.items():
+            out: list[tuple[int, bytes]] = []
+            for f in sorted((_F[name] for name in items), key=lambda f: f.address):
+                data = f.encode(items[f.name])
+                if out and out[-1][0] + len(out[-1][1]) == f.address:
+                    out[-1] = (out[-1][0], out[-1][1] + data)
+                else:
+                    out.append((f.address, data))
+            if out:
+                blocks[dxl_id] = out
+        while blocks:  # one block per servo and Bulk Write (the e-Manual's rule)
+            grp = sdk.GroupBulkWrite(self._port, self._ph)
+            for dxl_id in list(blocks):
+                address, data = blocks[dxl_id].pop(0)
+                grp.addParam(dxl_id, address, len(data), list(data))
+                if not blocks[dxl_id]:
+                    del blocks[dxl_id]
+            result = self._sdk(grp.txPacket, None, None)
+            if result != sdk.COMM_SUCCESS:
+                raise DynamixelError(f"bulk write not sent: {self._ph.getTxRxResult(result)}")

@@ -169,6 +169,7 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
                          "model_number": info.model_number, "firmware": info.firmware_version,
                          "mode": modes.get(mode, str(mode)), "torque": bool(torque),
                          "position_deg": round(math.degrees(ct.position_to_rad(pos)), 2)})
+        fast = bus.probe_fast_sync_read(sorted(found))  # reads only
     except DynamixelError as e:
         raise CliError(str(e)) from None
     finally:
@@ -184,7 +185,8 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
         finally:
             quiet.setLevel(level)
     missing = [i for i in config.ids if i not in found]
-    budget, timer_ms = bus_budget(args.port, args.baud, max(delays.values(), default=0.0))
+    budget, timer_ms = bus_budget(args.port, args.baud, max(delays.values(), default=0.0),
+                                  fast_sync_read=fast)
     if args.json:
         print(json.dumps({"port": args.port, "baud": args.baud, "servos": rows,
                           "missing": missing,
@@ -192,14 +194,16 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
                                          "return_delay_s": budget.return_delay_s,
                                          "bus_ms": round(budget.bus_s * 1e3, 2),
                                          "tick_ms": round(budget.period_s * 1e3, 2),
-                                         "fits": budget.fits},
+                                         "fits": budget.fits,
+                                         "fast_sync_read": fast},
                           "usb_latency_timer_ms": timer_ms}, indent=2))
         return 0
     for r in rows:
         print(f"ID {r['id']:>3}  {r['role']:<15} {r['model']:<13} firmware {r['firmware']:<3} "
               f"{r['mode']:<9} torque {'on ' if r['torque'] else 'off'}  "
               f"position {r['position_deg']:8.2f} deg")
-    print(f"bus: {budget.advice()}")
+    print(f"bus: {budget.advice()}" + ("" if fast else " (the servos do not answer Fast "
+                                                    "Sync Read: one status packet each)"))
     if missing:
         sys.stderr.write(f"etroll hw ping: missing IDs: {', '.join(map(str, missing))}\n")
     if timer_ms is not None and timer_ms > 1:
@@ -244,14 +248,17 @@ def cmd_hw_setup(args: argparse.Namespace) -> int:
     return 0
 
 
-def bus_budget(port: str, baud: int, return_delay_s: float, rate_hz: float | None = None):
+def bus_budget(port: str, baud: int, return_delay_s: float, rate_hz: float | None = None,
+               fast_sync_read: bool = True):
     """The procedure tick's bus budget at ``baud`` with the servos' Return Delay Time
-    (:func:`real.budget.table_i_tick`; ``rate_hz``: the tick rate, default Table I's 45 Hz),
-    and the port's USB latency timer (ms; None: none)."""
+    (:func:`real.budget.table_i_tick`; ``rate_hz``: the tick rate, default Table I's 45 Hz;
+    ``fast_sync_read``: whether the servos answer it), and the port's USB latency timer (ms;
+    None: none)."""
     from real.budget import table_i_tick, usb_latency_timer_ms
     from twin.procedure import TABLE_I
 
-    return (table_i_tick(baud, return_delay_s, 1.0 / (rate_hz or TABLE_I.rate_hz)),
+    return (table_i_tick(baud, return_delay_s, 1.0 / (rate_hz or TABLE_I.rate_hz),
+                         fast_sync_read=fast_sync_read),
             usb_latency_timer_ms(port))
 
 
@@ -271,9 +278,11 @@ def check_bus_before_moving(prog: str, config, *, slow_ok: bool = False,
         with ServoBus.from_config(config.bus_config()) as bus:
             delays = [bus.read_raw(i, "return_delay_time") * ct.RETURN_DELAY_UNIT_S
                       for i in config.ids]
+            fast = bus.probe_fast_sync_read(config.ids)
     except DynamixelError:
         return  # the run opens the bus again and says what is wrong
-    budget, timer_ms = bus_budget(config.port, config.baud, max(delays, default=0.0), rate_hz)
+    budget, timer_ms = bus_budget(config.port, config.baud, max(delays, default=0.0), rate_hz,
+                                  fast)
     if not budget.fits and not slow_ok:
         raise CliError(f"the bus is too slow for the tick: {budget.advice()} (or give "
                        "--slow-bus to run anyway, not keeping the procedure's rate)")

@@ -63,6 +63,9 @@ class HardwareConfig:
     max_push_current_a: float = 1.0
     latency_timer_ms: int = 1
     retries: int = 2  # a read that gets no or a corrupt reply is tried twice more
+    # the tick's packets (real.budget): Fast Sync Read when the servos answer it, one Bulk Write
+    fast_sync_read: bool = True
+    bulk_write: bool = True
     spec: GripperSpec = DEFAULT_GRIPPER
 
     def __post_init__(self) -> None:
@@ -90,7 +93,8 @@ class HardwareConfig:
                               calibration={self.sensing_id: self.sensing,
                                            self.rubber_id: self.rubber,
                                            self.palm_id: self.palm},
-                              latency_timer_ms=self.latency_timer_ms, retries=self.retries)
+                              latency_timer_ms=self.latency_timer_ms, retries=self.retries,
+                              fast_sync_read=self.fast_sync_read, bulk_write=self.bulk_write)
 
     # joint conventions, shared with the emulated plant (real.plant) ---------------------------
     def width_from_pinion(self, q_rad: float) -> float:
@@ -190,6 +194,7 @@ class HardwareGripper:
         try:
             self.bus.check_models()
             check_setup(self.bus, c.ids)
+            self.bus.probe_fast_sync_read(c.ids)
             self.bus.load_limits()
             for dxl_id in c.ids:
                 self.bus.set_operating_mode(dxl_id, ct.POSITION_MODE, enable_torque=False)

@@ -5,6 +5,7 @@ layout and the tick's period."""
 from __future__ import annotations
 
 import json
+import math
 import time
 
 import pytest
@@ -12,6 +13,8 @@ from test_dynamixel import hand  # tests/ is on the path (pytest prepend mode)
 
 from real import control_table as ct
 from real.budget import (
+    bulk_write_bytes,
+    fast_sync_read_bytes,
     latency_advice,
     sync_read_bytes,
     sync_write_bytes,
@@ -30,41 +33,66 @@ def test_packet_sizes_follow_the_e_manual():
     assert sync_read_bytes(2, 4) == (16, 2 * 15)
     # the Sync Write example (address 116, 4 bytes, IDs 1 and 2): 10 + 4 + 2 x 5 = 24 bytes
     assert sync_write_bytes(2, 4) == 24
+    # the Bulk Write example (ID 1: 2 bytes at 32, ID 2: 1 byte at 31): LEN 0x10, 23 bytes
+    assert bulk_write_bytes([2, 1]) == 7 + 0x10
+    # Fast Sync Read: the SDK waits for (data + 4) x servos parameters in one status packet
+    # (GroupSyncRead.fastSyncReadRxPacket) after the 8 bytes up to the instruction
+    assert fast_sync_read_bytes(3, 10) == (17, 8 + 3 * 14)
 
 
 def test_the_table_i_tick_does_not_fit_at_the_factory_baud():
-    """At 57600 baud with the factory Return Delay Time (250 = 0.5 ms) the largest tick is
-    145 bytes, 25.2 ms of wire and 1.5 ms of return delays: more than the 22.2 ms tick."""
+    """At 57600 baud with the factory Return Delay Time (250 = 0.5 ms) the largest tick as
+    first built (a Sync Read, a Sync Write per goal kind) is 145 bytes, 25.2 ms of wire and
+    1.5 ms of return delays: more than the 22.2 ms tick. A Fast Sync Read and one Bulk Write
+    make it 110 bytes and one delay, 19.6 ms: still more than half the tick."""
+    before = table_i_tick(57600, 250 * ct.RETURN_DELAY_UNIT_S, TICK_S, fast_sync_read=False,
+                          bulk_write=False)
+    assert before.tx_bytes + before.rx_bytes == 17 + 3 * 21 + 24 + 17 + 24 == 145
+    assert before.bus_s == pytest.approx(145 * 10 / 57600 + 3 * 0.5e-3)
+    assert before.bus_s > TICK_S and not before.fits
     slow = table_i_tick(57600, 250 * ct.RETURN_DELAY_UNIT_S, TICK_S)
-    assert slow.tx_bytes + slow.rx_bytes == 17 + 3 * 21 + 24 + 17 + 24 == 145
-    assert slow.bus_s == pytest.approx(145 * 10 / 57600 + 3 * 0.5e-3)
-    assert slow.bus_s > TICK_S and not slow.fits
+    assert (slow.tx_bytes, slow.rx_bytes, slow.statuses) == (17 + 43, 50, 1)
+    assert slow.bus_s == pytest.approx(110 * 10 / 57600 + 0.5e-3) and not slow.fits
     advice = slow.advice()
-    assert "does not fit" in advice and "--baud 1000000" in advice and "address 9" in advice
+    assert "does not fit" in advice and "--baud 1000000" in advice and "etroll hw setup" in advice
     fast = table_i_tick(1_000_000, 0.0, TICK_S)
-    assert fast.bus_s == pytest.approx(1.45e-3) and fast.fits
+    assert fast.bus_s == pytest.approx(1.10e-3) and fast.fits
     assert "does not fit" not in fast.advice()
     with pytest.raises(ValueError):
         table_i_tick(0, 0.0, TICK_S)
 
 
-def test_a_tick_puts_on_the_wire_the_bytes_the_budget_counts():
-    """A second count: the instruction packets the official SDK sent for one tick (the Sync
-    Read, and the Sync Writes of the largest tick), as the emulated bus received them."""
-    with hand() as (bus, sb):
+GOALS = {1: Goal(position_rad=0.1, profile_velocity_rad_s=1.0), 2: Goal(current_a=0.1),
+         3: Goal(position_rad=0.0, profile_velocity_rad_s=1.0)}
+
+
+@pytest.mark.parametrize("compact", [True, False])
+def test_a_tick_puts_on_the_wire_the_bytes_the_budget_counts(compact):
+    """A second count: the packets the official SDK sent for the largest tick and the bytes the
+    servos answered, as the emulated bus saw them, with the compact tick (a Fast Sync Read, one
+    Bulk Write) and as first built (a Sync Read, three Sync Writes)."""
+    with hand(fast_sync_read=compact, bulk_write=compact) as (bus, sb):
+        assert sb.probe_fast_sync_read() is compact
         sb.read_states()
         time.sleep(0.05)
         bus.history.clear()
+        answered = bus.bytes_sent
         sb.read_states()
-        sb.write_goals({1: Goal(position_rad=0.1, profile_velocity_rad_s=1.0),
-                        2: Goal(current_a=0.1),
-                        3: Goal(position_rad=0.0, profile_velocity_rad_s=1.0)})
+        answered = bus.bytes_sent - answered
+        sb.write_goals(GOALS)
+        n = 2 if compact else 4
         deadline = time.monotonic() + 2.0
-        while len(bus.history) < 4 and time.monotonic() < deadline:
+        while len(bus.history) < n and time.monotonic() < deadline:
             time.sleep(0.01)
         sent = [len(pkt) for pkt in bus.history]
-    assert len(sent) == 4  # one Sync Read, three Sync Writes
-    assert sum(sent) == table_i_tick(57600, 0.0, TICK_S).tx_bytes
+        goals = {(i, name): bus.servo(i).get(name) for i, name in (
+            (1, "goal_position"), (1, "profile_velocity"), (2, "goal_current"))}
+    budget = table_i_tick(1_000_000, 0.0, TICK_S, fast_sync_read=compact, bulk_write=compact)
+    assert len(sent) == n and sum(sent) == budget.tx_bytes
+    assert answered == budget.rx_bytes
+    assert goals[(1, "goal_position")] == round(0.1 * 4096 / (2 * math.pi))  # zero at raw 0
+    assert goals[(1, "profile_velocity")] == ct.rad_s_to_profile_velocity(1.0)
+    assert goals[(2, "goal_current")] == round(0.1 / ct.BY_NAME["goal_current"].scale)
 
 
 def test_no_usb_latency_timer_on_a_pseudo_terminal(tmp_path):
@@ -95,10 +123,11 @@ def test_hw_ping_says_the_budget(tmp_path):
         res = run("hw", "ping", "--port", emu.servo_port, "--baud", "57600")
         assert res.returncode == 0, res.stderr
         line = next(x for x in res.stdout.splitlines() if x.startswith("bus: "))
-        assert "145 bytes" in line and "does not fit" in line, line
+        assert "110 bytes" in line and "does not fit" in line, line
         out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--baud", "57600",
                              "--json").stdout)
-        assert out["bus_budget"]["tick_bytes"] == 145 and not out["bus_budget"]["fits"]
+        assert out["bus_budget"]["tick_bytes"] == 110 and not out["bus_budget"]["fits"]
+        assert out["bus_budget"]["fast_sync_read"]
         assert out["bus_budget"]["return_delay_s"] == pytest.approx(0.5e-3)
         assert out["usb_latency_timer_ms"] is None
         before = {s["id"]: s["position_deg"] for s in out["servos"]}

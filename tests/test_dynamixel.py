@@ -359,9 +359,14 @@ def test_mode_switch_resets_and_servo_bus_restores():
             sb.set_operating_mode(2, 2)
 
 
-def test_sync_read_and_write_of_three_servos_in_si():
+@pytest.mark.parametrize("compact", [True, False])
+def test_sync_read_and_write_of_three_servos_in_si(compact):
+    """The state read and the goal writes, in SI units, with the compact tick (Fast Sync Read,
+    Bulk Write: each servo's goals one block) and as first built (Sync Read, Sync Writes)."""
     cal = {2: JointCalibration(sign=-1, zero_rad=math.pi), 3: JointCalibration(zero_rad=1.0)}
-    with hand(calibration=cal) as (bus, sb):
+    read = "fast_sync_read" if compact else "sync_read"
+    with hand(calibration=cal, fast_sync_read=compact, bulk_write=compact) as (bus, sb):
+        assert sb.probe_fast_sync_read() is compact
         states = sb.read_states()
         assert states[1].position_rad == pytest.approx(math.pi)  # raw 2048
         assert states[2].position_rad == pytest.approx(0.0)
@@ -372,8 +377,12 @@ def test_sync_read_and_write_of_three_servos_in_si():
                  2: Goal(position_rad=0.5, profile_velocity_rad_s=20.0),
                  3: Goal(position_rad=1.5, profile_velocity_rad_s=20.0, current_a=0.2)}
         sb.write_goals(goals)
-        wait_for(lambda: bus.counts.get("sync_write") == 3)
-        assert bus.counts == {"sync_write": 3}  # profile, current, position: one each
+        if compact:  # ID 3's current (102) and its profile + position (112-119): two blocks
+            wait_for(lambda: bus.counts.get("bulk_write") == 2)
+            assert bus.counts == {"bulk_write": 2}
+        else:
+            wait_for(lambda: bus.counts.get("sync_write") == 3)
+            assert bus.counts == {"sync_write": 3}  # profile, current, position: one each
         assert bus.servo(2).get("goal_position") == ct.rad_to_position(math.pi - 0.5)
         assert bus.servo(3).get("goal_current") == ct.a_to_current(0.2)
         deadline = time.monotonic() + 3.0
@@ -386,8 +395,8 @@ def test_sync_read_and_write_of_three_servos_in_si():
             time.sleep(0.01)
         for i in goals:
             assert states[i].position_rad == pytest.approx(goals[i].position_rad, abs=2e-3)
-        assert bus.counts["sync_read"] == n  # one Sync Read per call
-        assert bus.writes_received == 3
+        assert bus.counts[read] == n  # one read per call
+        assert bus.writes_received == (2 if compact else 3)
         cur = ct.current_to_a(200)
         bus.default_plant = False
         bus.servo(2).set_present(bus.servo(2).get("present_position"), 10, 200)
@@ -498,10 +507,16 @@ def test_noise_before_replies_is_tolerated():
         assert bus.injected["noise"] >= 60
 
 
-def test_muted_servo_is_missing_from_sync_read():
-    with hand(faults="mute=3@0.05") as (_, sb):
+@pytest.mark.parametrize("fast", [True, False])
+def test_muted_servo_is_missing_from_sync_read(fast):
+    """A servo that stops answering is named, also when the states come by Fast Sync Read (its
+    one packet then stops short; a Sync Read then says who is missing)."""
+    with hand(faults="mute=3@0.3") as (bus, sb):
+        assert sb.probe_fast_sync_read() is True
+        sb.fast = fast
         assert set(sb.read_states()) == {1, 2, 3}
-        time.sleep(0.1)
+        assert bus.counts.get("fast_sync_read", 0) == (2 if fast else 1)  # the probe, a read
+        time.sleep(0.35)
         with pytest.raises(MissingServoError) as info:
             sb.read_states()
         assert info.value.missing == (3,) and info.value.answered == (1, 2)

@@ -41,6 +41,7 @@ class PassiveGripper:
         self.bus.open()
         self.bus.check_models()
         check_setup(self.bus, self.config.ids)
+        self.bus.probe_fast_sync_read(self.config.ids)
         self._t0 = time.monotonic()
         return self
 

@@ -104,6 +104,8 @@ class EmulatedBus:
         self.error: BaseException | None = None
         #: The last received packets as sent (raw bytes, CRC failures included), oldest first.
         self.history: collections.deque[bytes] = collections.deque(maxlen=256)
+        #: Bytes the servos have put on the line (status packets, as written)
+        self.bytes_sent = 0
 
     # public --------------------------------------------------------------------------------------
 
@@ -284,6 +286,7 @@ class EmulatedBus:
         if master is None:
             return
         view = memoryview(data)
+        self.bytes_sent += len(data)
         deadline = time.monotonic() + 0.1
         while view:
             try:
