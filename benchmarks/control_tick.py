@@ -153,6 +153,7 @@ class TimedGripper:
         self.write_s: list[float] = []  # the goal writes in advance() alone
         self.switch_s: list[float] = []  # command_finger_* calls that switched a mode
         self.bytes: list[int] = []  # per tick: bytes written and read on the line
+        self.stamps: list[float] = []  # per tick: the state's time (the run's clock), s
         self._traffic0 = 0
         self.after_switch: list[bool] = []  # per tick: a mode switch came just before it
         self._tick_start: float | None = None
@@ -174,6 +175,7 @@ class TimedGripper:
         self._tick_start = time.perf_counter()
         s = self.g.state()
         self.read_s.append(time.perf_counter() - self._tick_start)
+        self.stamps.append(s.time_s)
         return s
 
     def _command(self, fn, *args) -> None:
@@ -292,6 +294,8 @@ def session(seed: int, procedure, palm, end_at: float, once: bool, out: dict, *,
         out["emulators"] += 1
         out["ticks_s"] += timed.ticks_s
         out["bytes"] += timed.bytes
+        gaps = np.diff(timed.stamps)  # within a session; a run's restart is one long gap
+        out["stamp_gaps"] += gaps[gaps < 2.0 / procedure.rate_hz].tolist()
         out["switch_s"] += timed.switch_s
         out["missed_by_cause"] = missed_causes(timed, gripper.timing.lateness_s,
                                                1.0 / procedure.rate_hz, out["missed_by_cause"])
@@ -318,7 +322,8 @@ def session(seed: int, procedure, palm, end_at: float, once: bool, out: dict, *,
 def measure(args, procedure, palm, baud: int, compact: bool, plant_dir: str) -> dict:
     """One configuration's line."""
     out: dict = {k: [] for k in ("ticks_s", "switch_s", "lateness_s", "bus_s", "new_per_tick",
-                                 "failures", "run_s", "read_s", "write_s", "bytes")}
+                                 "failures", "run_s", "read_s", "write_s", "bytes",
+                                 "stamp_gaps")}
     out.update(dict.fromkeys(("runs", "object_lost", "other_failures", "emulators", "missed",
                               "taxel_received", "taxel_expected", "taxel_expected_wall",
                               "taxel_malformed",
@@ -382,6 +387,11 @@ def measure(args, procedure, palm, baud: int, compact: bool, plant_dir: str) -> 
                            ("host", ticks - bus_ms[0] - bus_ms[1]),
                            ("transport", bus_ms[0] + bus_ms[1] - wire))
            if a.size and a.size == ticks.size},
+        # the samples' spacing: the share within 1 ms of the period (the stamp is when the
+        # state read was sent, a fixed point of the tick)
+        "stamps_within_1ms_of_period": r(np.mean(np.abs(np.asarray(out["stamp_gaps"])
+                                                        - 1.0 / procedure.rate_hz) < 1e-3))
+        if out["stamp_gaps"] else None,
         "missed_deadlines": missed, "missed_by_cause": out["missed_by_cause"],
         "late_ticks": int((lateness > 0).sum()),
         "lateness_max_ms": r(lateness.max()) if lateness.size else 0.0,

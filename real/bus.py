@@ -39,6 +39,7 @@ from typing import Any, TypeVar
 import dynamixel_sdk as sdk
 import serial
 from dynamixel_sdk import port_handler as sdk_port_handler
+from dynamixel_sdk import protocol2_packet_handler as sdk_p2
 
 from real import control_table as ct
 from real.budget import DEFAULT_BAUD
@@ -398,6 +399,7 @@ class ServoBus:
             except (NoReplyError, CrcError):
                 if attempt == self.config.retries:
                     raise
+                self._settle()
         raise AssertionError("unreachable")
 
     def _hardware_status(self, dxl_id: int) -> int | None:
@@ -409,26 +411,64 @@ class ServoBus:
             return None
         return f.decode(data)
 
+    def _settle(self) -> None:
+        """After an instruction got no answer or a corrupt one: wait out the window in which its
+        answer may still come (twice the SDK's latency allowance and 5 ms), then drop what
+        arrived, so that the retry does not take a late answer for its own."""
+        time.sleep((2 * self.config.latency_timer_ms + 5) * 1e-3)
+        self._drop_input()
+
+    def _transact(self, dxl_id: int, instruction: int, params: bytes,
+                  answer_len: int) -> tuple[int, int, bytes]:
+        """One instruction to ``dxl_id`` and its status: (the SDK's result, the error field, the
+        status's parameters). The SDK's own ``txRxPacket`` takes any status from the ID; here a
+        status whose length is neither the answer's nor an error's (no parameters) is a late
+        answer to an earlier instruction and is skipped while this one's window lasts (a
+        write's status read as a 1-byte read gave its CRC byte as the value)."""
+        port = self._port
+        tx = [0] * (len(params) + 10)
+        n = len(params) + 3
+        tx[sdk_p2.PKT_ID] = dxl_id
+        tx[sdk_p2.PKT_LENGTH_L], tx[sdk_p2.PKT_LENGTH_H] = n & 0xFF, n >> 8
+        tx[sdk_p2.PKT_INSTRUCTION] = instruction
+        tx[sdk_p2.PKT_PARAMETER0:sdk_p2.PKT_PARAMETER0 + len(params)] = list(params)
+        result = self._ph.txPacket(port, tx)
+        if result != sdk.COMM_SUCCESS:
+            return result, 0, b""
+        port.setPacketTimeout(answer_len + 11)
+        first = sdk_p2.PKT_PARAMETER0 + 1
+        while True:
+            rx, result = self._ph.rxPacket(port, False)
+            if result != sdk.COMM_SUCCESS:
+                return result, 0, b""
+            got = (rx[sdk_p2.PKT_LENGTH_L] | rx[sdk_p2.PKT_LENGTH_H] << 8) - 4
+            error = rx[sdk_p2.PKT_ERROR]
+            if rx[sdk_p2.PKT_ID] == dxl_id and (got == answer_len or (got == 0 and error & 0x7F)):
+                return result, error, bytes(rx[first:first + got])
+
     def _read_bytes(self, dxl_id: int, address: int, length: int, *,
                     alert_ok: bool = False) -> bytes:
+        params = bytes([address & 0xFF, address >> 8, length & 0xFF, length >> 8])
+
         def once() -> bytes:
             self._drop_input()
-            data, result, error = self._sdk(
-                lambda: self._ph.readTxRx(self._port, dxl_id, address, length), dxl_id, address)
+            result, error, data = self._sdk(
+                lambda: self._transact(dxl_id, sdk.INST_READ, params, length), dxl_id, address)
             self._check(result, error, dxl_id, address, alert_ok=alert_ok)
             if len(data) != length:
                 raise CrcError(dxl_id, address)
-            return bytes(data)
+            return data
 
         with self._lock:
             return self._retrying(once)
 
     def _write_bytes(self, dxl_id: int, address: int, data: bytes, *,
                      alert_ok: bool = False) -> None:
+        params = bytes([address & 0xFF, address >> 8]) + bytes(data)
         with self._lock:
             self._drop_input()
-            result, error = self._sdk(lambda: self._ph.writeTxRx(
-                self._port, dxl_id, address, len(data), list(data)), dxl_id, address)
+            result, error, _ = self._sdk(lambda: self._transact(
+                dxl_id, sdk.INST_WRITE, params, 0), dxl_id, address)
             self._check(result, error, dxl_id, address, alert_ok=alert_ok)
 
     def _write(self, dxl_id: int, name: str, raw: int, *, alert_ok: bool = False) -> None:
@@ -469,10 +509,11 @@ class ServoBus:
             raise ValueError(f"ID must be 0-{MAX_ID}, got {dxl_id}")
 
         def once() -> int:
-            model, result, error = self._sdk(lambda: self._ph.ping(self._port, dxl_id),
-                                             dxl_id, None)
+            self._drop_input()
+            result, error, info = self._sdk(lambda: self._transact(dxl_id, sdk.INST_PING, b"", 3),
+                                            dxl_id, None)
             self._check(result, error, dxl_id, None, alert_ok=True)
-            return int(model)
+            return info[0] | info[1] << 8
 
         with self._lock:
             return self._retrying(once)

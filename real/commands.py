@@ -169,6 +169,9 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
                          "model_number": info.model_number, "firmware": info.firmware_version,
                          "mode": modes.get(mode, str(mode)), "torque": bool(torque),
                          "position_deg": round(math.degrees(ct.position_to_rad(pos)), 2)})
+            if dxl_id == config.palm_id:  # the palm width by the configuration's pinion zero
+                q = config.palm.sign * (ct.position_to_rad(pos) - config.palm.zero_rad)
+                rows[-1]["palm_width_mm"] = round(config.width_from_pinion(q) * 1e3, 1)
         fast = bus.probe_fast_sync_read(sorted(found))  # reads only
     except DynamixelError as e:
         raise CliError(str(e)) from None
@@ -201,7 +204,8 @@ def cmd_hw_ping(args: argparse.Namespace) -> int:
     for r in rows:
         print(f"ID {r['id']:>3}  {r['role']:<15} {r['model']:<13} firmware {r['firmware']:<3} "
               f"{r['mode']:<9} torque {'on ' if r['torque'] else 'off'}  "
-              f"position {r['position_deg']:8.2f} deg")
+              f"position {r['position_deg']:8.2f} deg"
+              + (f"  palm width {r['palm_width_mm']:.1f} mm" if "palm_width_mm" in r else ""))
     print(f"bus: {budget.advice()}" + ("" if fast else " (the servos do not answer Fast "
                                                     "Sync Read: one status packet each)"))
     if missing:

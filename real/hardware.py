@@ -166,7 +166,8 @@ class HardwareGripper:
 
     Position mode with Profile Velocity for the pulling finger, current mode for the pushing
     finger, position mode for the palm pinion. Commands are collected and sent by
-    :meth:`advance` as one Sync Write per kind of goal; :meth:`state` is one Sync Read.
+    :meth:`advance` as one Bulk Write (:meth:`real.bus.ServoBus.write_goals`); :meth:`state` is
+    one Fast Sync Read (a Sync Read when the servos do not answer it).
     :meth:`advance` sleeps on the monotonic clock (no busy loop) and records late ticks.
 
     Use as a context manager, or call :meth:`start` and :meth:`close` (always)."""
@@ -228,7 +229,7 @@ class HardwareGripper:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def state(self) -> GripperState:
-        """The joints now: one Sync Read (its time is added to the tick's bus time). The
+        """The joints now: one state read (its time is added to the tick's bus time). The
         state's time is when the Sync Read was sent, the tick's first bus action: a fixed
         point of the tick, whatever the read then takes (its length varies with the bus, the
         retries and the adapter's latency; the servos sample their present values when the
@@ -272,7 +273,7 @@ class HardwareGripper:
                                     profile_velocity_rad_s=rack_speed / c.pinion_radius_m))
 
     def advance(self, until_s: float) -> None:
-        """Send the collected goals (one Sync Write per kind), then sleep until ``until_s`` on
+        """Send the collected goals (one Bulk Write), then sleep until ``until_s`` on
         the monotonic clock since :meth:`start`."""
         if self._t0 is None:
             raise RuntimeError("HardwareGripper.start() first")

@@ -789,3 +789,28 @@ def test_a_stalled_servo_reports_its_pwm_and_raises_overload():
         s2.set_present(2048, 0, 0, now=0.0)
         s2.set_present(2048, 0, 0, now=10.0)
         assert s2.get("hardware_error_status") == 0
+
+
+def test_a_late_status_is_never_taken_for_the_next_instructions_answer():
+    """A status that comes after the host gave up on it (a loaded bus, a slow servo) was taken
+    for the next instruction's answer: a write's status read back as a 1-byte read gave its CRC
+    byte (an Operating Mode of 161). Every answer is now checked against its instruction (the
+    ID and the length); a late one is skipped. Each read returns what was written, or a typed
+    error."""
+    rng = np.random.default_rng(11)
+    wrong = []
+    with hand(faults="late=0.15", retries=2) as (bus, sb):
+        for _ in range(200):
+            value = int(rng.integers(0, 4096))
+            try:
+                sb.write_raw(1, "goal_position", value)
+                got = sb.read_raw(1, "goal_position")
+                mode = sb.read_raw(2, "operating_mode")  # 1 byte: a stray status's CRC fits
+            except (NoReplyError, CrcError):
+                continue
+            if got != value:
+                wrong.append((value, got))
+            if mode != 3:
+                wrong.append(("mode", mode))
+        assert bus.injected.get("late", 0) > 10
+    assert wrong == []

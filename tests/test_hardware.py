@@ -362,6 +362,10 @@ def test_the_emulated_etroll_powers_up_as_servos_do():
             assert ph.write1ByteTxRx(port, 3, 64, 0)[1:] == (0,)
         finally:
             port.closePort()
+        out = json.loads(run("hw", "ping", "--port", emu.servo_port, "--json").stdout)
+        palm = next(s for s in out["servos"] if s["id"] == 3)
+        assert palm["palm_width_mm"] == pytest.approx(emu.world.state().palm_width_m * 1e3,
+                                                      abs=0.5)
         assert emu.error is None
 
 

@@ -53,7 +53,7 @@ class PassiveGripper:
         return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def state(self) -> GripperState:
-        """The joints now: one Sync Read (reads only), stamped when it was sent (as
+        """The joints now: one state read (reads only), stamped when it was sent (as
         :meth:`real.hardware.HardwareGripper.state`)."""
         t = self.time_s
         return gripper_state(self.config, self.bus.read_states(self.config.ids), t)

@@ -13,6 +13,10 @@ import numpy as np
 
 from real import protocol as p
 
+#: How late a "late" status goes out, s: beyond the SDK's reply window even at the 16 ms
+#: LATENCY_TIMER (about 34 ms for a short read), so the host has given up on it.
+LATE_S = 0.040
+
 
 @dataclass(frozen=True)
 class HardwareErrorAt:
@@ -32,6 +36,10 @@ class FaultSpec:
         item  := "drop=" P            each status packet is not sent, probability P
                | "crc=" P             each status packet goes out with a wrong CRC, probability P
                | "noise=" P           1-8 random bytes precede a status packet, probability P
+               | "late=" P            a status packet goes out LATE_S (40 ms) late, after the
+                                      host's window, probability P (a servo or a bus that
+                                      answers late: the host must not take it for the next
+                                      instruction's answer)
                | "hw_error=" [ID ":"] BIT "@" T
                                       Hardware Error Status bit BIT (0-7) set at T s on servo ID
                                       (every servo without ID)
@@ -46,12 +54,13 @@ class FaultSpec:
     drop: float = 0.0
     crc: float = 0.0
     noise: float = 0.0
+    late: float = 0.0
     hw_errors: tuple[HardwareErrorAt, ...] = ()
     mute: tuple[tuple[int, float], ...] = ()
     vanish_at_s: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("drop", "crc", "noise"):
+        for name in ("drop", "crc", "noise", "late"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
                 raise ValueError(f"fault {name}={v!r}: a probability must be in [0, 1]")
@@ -71,7 +80,7 @@ class FaultSpec:
     @property
     def random(self) -> bool:
         """Whether the faults need a random generator."""
-        return self.drop > 0 or self.crc > 0 or self.noise > 0
+        return self.drop > 0 or self.crc > 0 or self.noise > 0 or self.late > 0
 
     @classmethod
     def parse(cls, text: str) -> FaultSpec:
@@ -84,7 +93,7 @@ class FaultSpec:
                     raise ValueError(f"fault spec {text!r}: empty item")
                 continue
             try:
-                if m := re.fullmatch(r"(drop|crc|noise)=([0-9.eE+-]+)", item):
+                if m := re.fullmatch(r"(drop|crc|noise|late)=([0-9.eE+-]+)", item):
                     if m[1] in kw:
                         raise ValueError("given twice")
                     kw[m[1]] = float(m[2])
@@ -99,8 +108,8 @@ class FaultSpec:
                         raise ValueError("given twice")
                     kw["vanish_at_s"] = float(m[1])
                 else:
-                    raise ValueError("expected drop=P, crc=P, noise=P, hw_error=[ID:]BIT@T, "
-                                     "mute=ID@T or vanish@T")
+                    raise ValueError("expected drop=P, crc=P, noise=P, late=P, "
+                                     "hw_error=[ID:]BIT@T, mute=ID@T or vanish@T")
             except ValueError as exc:
                 raise ValueError(f"fault spec item {item!r}: {exc}") from None
         kw["hw_errors"] = tuple(kw["hw_errors"])
@@ -108,7 +117,8 @@ class FaultSpec:
         return cls(**kw)
 
     def __str__(self) -> str:
-        items = [f"{n}={getattr(self, n):g}" for n in ("drop", "crc", "noise") if getattr(self, n)]
+        items = [f"{n}={getattr(self, n):g}" for n in ("drop", "crc", "noise", "late")
+                 if getattr(self, n)]
         items += [f"hw_error={'' if h.dxl_id is None else f'{h.dxl_id}:'}{h.bit}@{h.at_s:g}"
                   for h in self.hw_errors]
         items += [f"mute={i}@{t:g}" for i, t in self.mute]
@@ -170,6 +180,14 @@ class FaultInjector:
                 if n:
                     self._injected[kind] += int(n)
         return hw, mute, vanish
+
+    def late(self) -> bool:
+        """Whether the next status goes out :data:`LATE_S` late (probability ``spec.late``)."""
+        rng, spec = self._rng, self.spec
+        if rng is None or not spec.late or rng.random() >= spec.late:
+            return False
+        self.count("late")
+        return True
 
     def mangle(self, packet: bytes) -> bytes | None:
         """``packet`` as the random faults leave it: ``None`` when dropped, else with a wrong CRC

@@ -26,7 +26,7 @@ import numpy as np
 
 from real import control_table as ct
 from real import protocol as p
-from real.emulator.faults import FaultInjector, FaultSpec
+from real.emulator.faults import LATE_S, FaultInjector, FaultSpec
 from real.emulator.instructions import bulk_write_entries, choose_params, u16
 from real.emulator.servo import EmulatedServo
 from real.emulator.terminal import Pty
@@ -106,6 +106,7 @@ class EmulatedBus:
         self.history: collections.deque[bytes] = collections.deque(maxlen=256)
         #: Bytes the servos have put on the line (status packets, as written)
         self.bytes_sent = 0
+        self._late: list[tuple[float, bytes]] = []  # statuses held back by the late fault
 
     # public --------------------------------------------------------------------------------------
 
@@ -252,6 +253,8 @@ class EmulatedBus:
                         for s in self._targets(pkt.dxl_id):
                             s.note_communication(now)
                     self._handle(pkt)
+                while self._late and self._late[0][0] <= now:
+                    self._write(self._late.pop(0)[1])
                 for s in self._servos:
                     s.check_watchdog(now)
                 with self._plant_lock:
@@ -279,6 +282,9 @@ class EmulatedBus:
             if mangled is None:
                 return
             packet = mangled
+            if self._injector.late():
+                self._late.append((time.monotonic() + LATE_S, packet))
+                return
         self._write(packet)
 
     def _write(self, data: bytes) -> None:
