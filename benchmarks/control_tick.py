@@ -153,6 +153,7 @@ class TimedGripper:
         self.write_s: list[float] = []  # the goal writes in advance() alone
         self.switch_s: list[float] = []  # command_finger_* calls that switched a mode
         self.bytes: list[int] = []  # per tick: bytes written and read on the line
+        self.read_bytes: list[int] = []  # per tick: those of the state read
         self.stamps: list[float] = []  # per tick: the state's time (the run's clock), s
         self._traffic0 = 0
         self.after_switch: list[bool] = []  # per tick: a mode switch came just before it
@@ -175,6 +176,7 @@ class TimedGripper:
         self._tick_start = time.perf_counter()
         s = self.g.state()
         self.read_s.append(time.perf_counter() - self._tick_start)
+        self.read_bytes.append(sum(self.g.bus.traffic()) - self._traffic0)
         self.stamps.append(s.time_s)
         return s
 
@@ -294,6 +296,7 @@ def session(seed: int, procedure, palm, end_at: float, once: bool, out: dict, *,
         out["emulators"] += 1
         out["ticks_s"] += timed.ticks_s
         out["bytes"] += timed.bytes
+        out["read_bytes"] += timed.read_bytes
         gaps = np.diff(timed.stamps)  # within a session; a run's restart is one long gap
         out["stamp_gaps"] += gaps[gaps < 2.0 / procedure.rate_hz].tolist()
         out["switch_s"] += timed.switch_s
@@ -323,7 +326,7 @@ def measure(args, procedure, palm, baud: int, compact: bool, plant_dir: str) -> 
     """One configuration's line."""
     out: dict = {k: [] for k in ("ticks_s", "switch_s", "lateness_s", "bus_s", "new_per_tick",
                                  "failures", "run_s", "read_s", "write_s", "bytes",
-                                 "stamp_gaps")}
+                                 "stamp_gaps", "read_bytes")}
     out.update(dict.fromkeys(("runs", "object_lost", "other_failures", "emulators", "missed",
                               "taxel_received", "taxel_expected", "taxel_expected_wall",
                               "taxel_malformed",
@@ -349,7 +352,10 @@ def measure(args, procedure, palm, baud: int, compact: bool, plant_dir: str) -> 
     new = np.asarray(out["new_per_tick"], dtype=int)
     nbytes = np.asarray(out["bytes"], dtype=float)
     bus_ms = (np.asarray(out["read_s"]) * 1e3, np.asarray(out["write_s"]) * 1e3)
-    wire = nbytes * BITS_PER_BYTE / baud * 1e3  # Return Delay Time 0
+    wire = nbytes * BITS_PER_BYTE / baud * 1e3  # the line busy a tick (Return Delay Time 0)
+    # the state read waits for its own bytes on the wire; a Bulk Write has no answer, so the
+    # host does not wait for its bytes (they are still on the line when the tick ends)
+    read_wire = np.asarray(out["read_bytes"], dtype=float) * BITS_PER_BYTE / baud * 1e3
     counts, _ = np.histogram(ticks, bins=np.asarray(BINS_MS))
     labels = [f"{lo:g}-{hi:.3g}" if math.isfinite(hi) else f">={lo:.3g}"
               for lo, hi in zip(BINS_MS[:-1], BINS_MS[1:], strict=True)]
@@ -377,16 +383,17 @@ def measure(args, procedure, palm, baud: int, compact: bool, plant_dir: str) -> 
         "tick_p99_ms": r(p99), "tick_max_ms": r(ticks.max()) if ticks.size else None,
         "tick_mean_ms": r(ticks.mean()) if ticks.size else None,
         "tick_histogram_ms": dict(zip(labels, counts.tolist(), strict=True)),
-        # what the line carried a tick and its time at the baud; the host's own work (taxel
-        # drain, palm controller, commands: Python outside the bus calls); and the rest of the
-        # bus calls' time, the transport: the SDK, the pseudo-terminal and the emulator's own
-        # latency (a real bus puts the USB adapter's latency there instead)
+        # what the line carried a tick and the time it kept the line busy at the baud; the
+        # host's own work (taxel drain, palm controller, commands: Python outside the bus
+        # calls); and what the state read took beyond its wire time, the transport: the SDK,
+        # the pseudo-terminal and the emulator's own latency (a real bus puts the USB
+        # adapter's latency there instead)
         "bytes_per_tick": spread(nbytes), "wire_ms": spread(wire),
         **{f"{name}_ms": spread(a)
            for name, a in (("read", bus_ms[0]), ("write", bus_ms[1]),
                            ("host", ticks - bus_ms[0] - bus_ms[1]),
-                           ("transport", bus_ms[0] + bus_ms[1] - wire))
-           if a.size and a.size == ticks.size},
+                           ("transport", bus_ms[0] - read_wire))
+           if a.size and a.size == ticks.size == read_wire.size},
         # the samples' spacing: the share within 1 ms of the period (the stamp is when the
         # state read was sent, a fixed point of the tick)
         "stamps_within_1ms_of_period": r(np.mean(np.abs(np.asarray(out["stamp_gaps"])

@@ -435,7 +435,10 @@ class ServoBus:
         result = self._ph.txPacket(port, tx)
         if result != sdk.COMM_SUCCESS:
             return result, 0, b""
-        port.setPacketTimeout(answer_len + 11)
+        # the window: the SDK's (the answer's bytes, twice LATENCY_TIMER, 2 ms) and the
+        # instruction's own bytes, which are still on the wire when txPacket returns (at
+        # 57600 baud a write's 12 bytes take 2.1 ms, as much as the SDK's margin at 1 ms)
+        port.setPacketTimeout(answer_len + 11 + len(params) + 10)
         first = sdk_p2.PKT_PARAMETER0 + 1
         while True:
             rx, result = self._ph.rxPacket(port, False)
@@ -696,6 +699,8 @@ class ServoBus:
         if self._sdk(grp.fastSyncReadTxPacket, None, _STATE_ADDR) != sdk.COMM_SUCCESS:
             return None
         size = _STATE_LEN + 4  # per servo: error, ID, the block, its CRC
+        # the window for the answer and the instruction still on the wire (see _transact)
+        self._port.setPacketTimeout(8 + size * len(ids) + 14 + len(ids))
         raw, result, _ = self._sdk(lambda: self._ph.fastSyncReadRx(
             self._port, BROADCAST_ID, size * len(ids)), None, _STATE_ADDR)
         if result != sdk.COMM_SUCCESS or len(raw) < size * len(ids):
@@ -718,6 +723,8 @@ class ServoBus:
         if result != sdk.COMM_SUCCESS:
             raise DynamixelError(f"sync read not sent: {self._ph.getTxRxResult(result)}", None,
                                  _STATE_ADDR)
+        # the window for every status and the instruction still on the wire (see _transact)
+        self._port.setPacketTimeout((11 + _STATE_LEN) * len(ids) + 14 + len(ids))
         got: dict[int, tuple[int, bytes]] = {}
         corrupt = 0
         wanted = set(ids)
