@@ -96,7 +96,8 @@ class ServoBusConfig:
 
     ``latency_timer_ms``: the SDK's LATENCY_TIMER, ms (1 with a low-latency adapter or a pty;
     16, the SDK's default, for an FTDI adapter left at its default latency). ``retries``: how
-    many times a read (ping, read, sync read) is repeated after no reply or a corrupt reply.
+    many times a read (ping, read, sync read) or a write is repeated after no reply or a corrupt
+    reply (after waiting out the late answer: the same value written twice is harmless).
     ``model_number``: what :meth:`ServoBus.check_models` expects (1020, XM430-W350-R).
     ``fast_sync_read``: read the state block with Fast Sync Read when the servos answer it
     (:meth:`ServoBus.probe_fast_sync_read`); ``bulk_write``: send a tick's goals as one Bulk
@@ -468,11 +469,17 @@ class ServoBus:
     def _write_bytes(self, dxl_id: int, address: int, data: bytes, *,
                      alert_ok: bool = False) -> None:
         params = bytes([address & 0xFF, address >> 8]) + bytes(data)
-        with self._lock:
+
+        def once() -> None:
             self._drop_input()
             result, error, _ = self._sdk(lambda: self._transact(
                 dxl_id, sdk.INST_WRITE, params, 0), dxl_id, address)
             self._check(result, error, dxl_id, address, alert_ok=alert_ok)
+
+        # a write whose answer did not come (or came corrupt) is made again, as a read is:
+        # writing the same value twice is harmless for every item the host writes
+        with self._lock:
+            self._retrying(once)
 
     def _write(self, dxl_id: int, name: str, raw: int, *, alert_ok: bool = False) -> None:
         f = ct.field(name)

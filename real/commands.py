@@ -428,6 +428,12 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     old_int = signal.signal(signal.SIGINT, on_signal)
     try:
         servo_port, taxel_port = emu.start()
+        # the start-up heap (pybullet, numpy, scipy, the plant) out of the collector's scans: a
+        # full collection of it stops the servo thread with the plant (benchmarks/control_tick.py:
+        # the read's transport p99 14.5 -> 8.6 ms at 1 Mbaud)
+        import gc
+
+        gc.freeze()
         print(servo_port, flush=True)
         print(taxel_port, flush=True)
         sys.stderr.write(f"etroll emulate: servos on {servo_port} (IDs "
