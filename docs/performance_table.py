@@ -310,8 +310,8 @@ def control_tick(lines: Lines) -> tuple[str, str]:
         others = ""
     else:
         head = (f"at {x['baud']:,} baud, {x['layout']} tick ({x['bytes_per_tick']['p50']:.0f} "
-                f"bytes, wire {x['wire_ms']['p50']:.2f} ms, host {x['host_ms']['p99']:.2f} ms "
-                f"p99): ")
+                f"bytes, wire {x['wire_ms']['p50']:.2f} ms; p99 host {x['host_ms']['p99']:.2f} "
+                f"ms, transport {x['transport_ms']['p99']:.2f} ms): ")
         others = "".join(
             f"; {y['baud']:,} {y['layout']}: p99 {y['tick_p99_ms']:.2f} ms, "
             f"{y['missed_deadlines']} missed" for y in lines[1:])

@@ -429,8 +429,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     try:
         servo_port, taxel_port = emu.start()
         # the start-up heap (pybullet, numpy, scipy, the plant) out of the collector's scans: a
-        # full collection of it stops the servo thread with the plant (benchmarks/control_tick.py:
-        # the read's transport p99 14.5 -> 8.6 ms at 1 Mbaud)
+        # full collection of it stops the servo thread with the plant (the servos and the plant
+        # share this interpreter; docs/dynamixel.md, "The emulated wire")
         import gc
 
         gc.freeze()
