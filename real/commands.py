@@ -87,8 +87,9 @@ def _add_hw(sub: argparse._SubParsersAction) -> None:
     pp.set_defaults(func=cmd_hw_ping)
     ps = hsub.add_parser("setup", help="bring new XM430-W350-Rs to the E-TRoll's configuration",
                          description="Find the servos at any XM430 rate and give each its "
-                         "role's ID, --baud (1 Mbaud), Return Delay Time 0, Drive Mode 0, "
-                         "position mode and position limits around its joint's travel; every "
+                         "role's ID, --baud (1 Mbaud), Return Delay Time 0, Drive Mode 0, no "
+                         "Homing Offset, position mode and position limits around its joint's "
+                         "travel; every "
                          "write with the torque off and read back. New servos all answer as "
                          "ID 1: connect one at a time and give --role. Servos that already "
                          "have their role's IDs are set up together without --role.")

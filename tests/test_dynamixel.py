@@ -799,7 +799,8 @@ def test_a_late_status_is_never_taken_for_the_next_instructions_answer():
     error."""
     rng = np.random.default_rng(11)
     wrong = []
-    with hand(faults="late=0.15", retries=2) as (bus, sb):
+    # a 4 ms LATENCY_TIMER: each late answer costs a ~10 ms window and its settling, not 70 ms
+    with hand(faults="late=0.15", retries=2, latency_timer_ms=4) as (bus, sb):
         for _ in range(200):
             value = int(rng.integers(0, 4096))
             try:
