@@ -229,6 +229,11 @@ class _WaitingPortHandler(sdk.PortHandler):
         return data
 
 
+#: How long a late answer may still come after its instruction timed out, s (assumption: three
+#: times an FTDI adapter's default 16 ms latency timer; a later one to a read of the same
+#: length can still be taken for that read's answer: Protocol 2.0's statuses carry no address).
+SETTLE_S = 0.050
+
 _F = ct.BY_NAME
 _STATE_ADDR = ct.STATE_BLOCK_ADDRESS
 _STATE_LEN = ct.STATE_BLOCK_SIZE
@@ -413,10 +418,11 @@ class ServoBus:
         return f.decode(data)
 
     def _settle(self) -> None:
-        """After an instruction got no answer or a corrupt one: wait out the window in which its
-        answer may still come (twice the SDK's latency allowance and 5 ms), then drop what
-        arrived, so that the retry does not take a late answer for its own."""
-        time.sleep((2 * self.config.latency_timer_ms + 5) * 1e-3)
+        """After an instruction got no answer or a corrupt one: wait out the time in which its
+        answer may still come (:data:`SETTLE_S`, or twice the SDK's latency allowance and 5 ms
+        when longer), then drop what arrived, so that neither the retry nor a later read of the
+        same length takes the late answer for its own (a status does not name its address)."""
+        time.sleep(max(SETTLE_S, (2 * self.config.latency_timer_ms + 5) * 1e-3))
         self._drop_input()
 
     def _transact(self, dxl_id: int, instruction: int, params: bytes,

@@ -799,7 +799,8 @@ def test_a_late_status_is_never_taken_for_the_next_instructions_answer():
     error."""
     rng = np.random.default_rng(11)
     wrong = []
-    # a 4 ms LATENCY_TIMER: each late answer costs a ~10 ms window and its settling, not 70 ms
+    # a 4 ms LATENCY_TIMER: the window (~10 ms) closes long before the 40 ms late answer comes;
+    # the settling after a timeout must outlast it whatever the latency timer
     with hand(faults="late=0.15", retries=2, latency_timer_ms=4) as (bus, sb):
         for _ in range(200):
             value = int(rng.integers(0, 4096))
