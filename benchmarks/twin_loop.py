@@ -532,7 +532,8 @@ def main() -> None:
         "failures": out["failures"][:10],
         "failures_by_kind": dict(collections.Counter(f.split(":")[0] for f in out["failures"])),
         "bus": "dynamixel-sdk, LATENCY_TIMER 16 ms, 2 retries (an emulator on the same "
-        "machine), on a pseudo-terminal: no baud-rate limit",
+        "machine), on a pseudo-terminal whose emulated servos keep the wire's time at 1 Mbaud; "
+        "one Fast Sync Read and one Bulk Write a tick",
         "plant_steps": plant["plant_steps"],
         "plant_late_steps": plant["plant_late_steps"],
         "plant_max_lag_ms": round(plant["plant_max_lag_ms"], 1),
