@@ -210,10 +210,11 @@ class EmulatedServo:
             duty = amps / ct.SPEC.stall_current_a + speed / ct.SPEC.no_load_speed_rad_s
             limit = self.get("pwm_limit")
             pwm = max(-limit, min(limit, round(duty / ct.PWM_UNIT)))
-            self.set_raw("present_pwm", sign * pwm if self.get("torque_enable") else 0)
-            self._tick()
-            loaded = (self.get("torque_enable") and abs(amps)
-                      >= OVERLOAD_CURRENT_FRACTION * ct.SPEC.stall_current_a)
+            torque = self.get("torque_enable")
+            self.set_raw("present_pwm", sign * pwm if torque else 0)
+            # (Realtime Tick is refreshed by the reads, the only way it is seen: not here, at
+            # the plant's 240 Hz)
+            loaded = torque and abs(amps) >= OVERLOAD_CURRENT_FRACTION * ct.SPEC.stall_current_a
             if not loaded:
                 self._loaded_since = None
             elif self._loaded_since is None:
