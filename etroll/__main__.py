@@ -1,3 +1,4 @@
 from etroll.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":  # not when a spawned process imports the parent's main module
+    raise SystemExit(main())

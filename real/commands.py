@@ -416,10 +416,10 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not (math.isfinite(args.duration_s) and
                                             args.duration_s > 0):
         raise CliError("--duration-s must be > 0")
-    # the plant thread holds the GIL while it steps the physics; a short switch interval lets
-    # the servo thread answer within the host's reply window (CPython's default is 5 ms)
+    # the servos answer from a process of their own, as real ones answer from their own
+    # microcontrollers: the plant's physics steps hold this interpreter, not theirs
     emu = EmulatedETroll(params, hardware, faults=args.faults, seed=args.seed,
-                         switch_interval_s=5e-5)
+                         switch_interval_s=None, bus_process=True)
     stop = {"now": False}
 
     def on_signal(signum, frame) -> None:  # noqa: ARG001
@@ -430,8 +430,7 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     try:
         servo_port, taxel_port = emu.start()
         # the start-up heap (pybullet, numpy, scipy, the plant) out of the collector's scans: a
-        # full collection of it stops the servo thread with the plant (the servos and the plant
-        # share this interpreter; docs/dynamixel.md, "The emulated wire")
+        # full collection of it would pause the plant (and the taxel stream) mid-step
         import gc
 
         gc.freeze()
@@ -453,7 +452,13 @@ def cmd_emulate(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, old_term)
         signal.signal(signal.SIGINT, old_int)
     s = emu.stats
+    bus = emu.bus_report
+    served = "" if bus is None else (f", {sum(bus.counts.values())} instructions answered "
+                                     f"({bus.bytes_sent} bytes)")
     sys.stderr.write(f"etroll emulate: stopped after {s.steps} physics steps "
                      f"({s.late_steps} late, max lag {s.max_lag_s * 1e3:.1f} ms), "
-                     f"{s.taxel_samples} taxel samples\n")
+                     f"{s.taxel_samples} taxel samples{served}\n")
+    if bus is not None and bus.error is not None:
+        sys.stderr.write(f"etroll emulate: the servo bus stopped: {bus.error}\n")
+        return 1
     return 0

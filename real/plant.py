@@ -136,20 +136,36 @@ class EmulatedETroll:
     """Three emulated XM430s and the emulated taxel stream, with a simulated plant behind them.
 
     ``start()`` opens both pseudo-terminals and returns (servo port, taxel port); the plant runs
-    in a background thread in real time until ``stop()``. Everything is stopped by its handle."""
+    in a background thread in real time until ``stop()``. Everything is stopped by its handle.
+
+    ``bus_process``: the servos answer from a process of their own
+    (:class:`real.emulator.bus_process.BusProcess`, joined to the plant by shared memory), as a
+    real servo answers from its own microcontroller whatever the plant's load; :attr:`bus` and
+    :meth:`servo` are then not available (the servos' memory is in the other process) and
+    :attr:`bus_report` says what the bus did once stopped. Otherwise the bus is a thread of this
+    process (``switch_interval_s`` then shortens the interpreter's switch interval so that it
+    gets the GIL from the plant's thread soon enough)."""
 
     def __init__(self, params: PlantParams | None = None, hardware: HardwareConfig | None = None,
                  faults: str | None = None, seed: int = 0, taxel_rate_hz: float | None = None,
-                 switch_interval_s: float | None = 5e-5) -> None:
+                 switch_interval_s: float | None = 5e-5, bus_process: bool = False) -> None:
         self.params = params or PlantParams()
         self.hardware = hardware or HardwareConfig()
         self.servo_faults, self.taxel_faults = parse_faults(faults)
         self.rng = np.random.default_rng([seed, 99])
+        self._seed = int(seed)
         self._switch = switch_interval_s
         self.stats = PlantStats()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.bus: EmulatedBus | None = None
+        self.bus_process = bool(bus_process)
+        self._bus_proc = None  # real.emulator.bus_process.BusProcess, in that mode
+        self._link = None  # its PlantLink
+        #: the bus process's report once stopped (bus_process mode)
+        self.bus_report = None
+        self.servo_port: str | None = None
+        self.taxel_port: str | None = None
         self.taxels: EmulatedTaxelPort | None = None
         self.world = None
         self._taxel_rate = taxel_rate_hz
@@ -175,25 +191,45 @@ class EmulatedETroll:
         self.sensor = StreamingSensor(p.prism(), array, calibration,
                                       np.random.default_rng([p.seed, 3]),
                                       rate_hz=self._taxel_rate)
-        servos = {i: EmulatedServo(i) for i in hw.ids}
+        registers = []
         for role, dxl_id in zip(setup.ROLES, hw.ids, strict=True):
             # as etroll hw setup leaves them, at the plant's baud and Return Delay Time
-            for name, raw in setup.target_registers(hw, role).items():
-                if name != "id":
-                    servos[dxl_id].set_raw(name, raw)
-            servos[dxl_id].set_raw("return_delay_time", p.return_delay_time)
-        # the servo wired to each joint, by the ID it had at power-up: writing its ID register
-        # renames it on the bus (as a real XM430 does, at once) but it drives the same joint
-        self._joint_servo = dict(servos)
-        self.bus = EmulatedBus(servos, faults=self.servo_faults, rng=self.rng,
-                               default_plant=False, switch_interval_s=self._switch)
-        self._publish()  # the servos report where the simulated joints are before the host asks
-        for servo in servos.values():
-            servo.power_on()  # Goal Position := Present Position, as a servo powering up
-        servo_port = self.bus.start()
-        self.taxels = EmulatedTaxelPort()
-        self._thread = threading.Thread(target=self._run, name="etroll-plant", daemon=True)
-        self._thread.start()
+            regs = dict(setup.target_registers(hw, role))
+            regs["id"] = dxl_id
+            regs["return_delay_time"] = p.return_delay_time
+            registers.append(regs)
+        self._joint = {dxl_id: j for j, dxl_id in enumerate(hw.ids)}
+        if self.bus_process:
+            from real.emulator.bus_process import BusProcess
+
+            self._bus_proc = BusProcess(registers, faults=self.servo_faults, seed=self._seed)
+            # the servos start where the simulated joints are, and power on there
+            servo_port = self._bus_proc.start(self._present_rows(), time.monotonic())
+            self._link = self._bus_proc.link
+        else:
+            servos = {}
+            for regs in registers:
+                servos[regs["id"]] = servo = EmulatedServo()
+                for name, raw in regs.items():
+                    servo.set_raw(name, raw)
+            # the servo wired to each joint, by the ID it had at power-up: writing its ID
+            # register renames it on the bus (as a real XM430 does, at once) but it drives the
+            # same joint
+            self._joint_servo = dict(servos)
+            self.bus = EmulatedBus(servos, faults=self.servo_faults, rng=self.rng,
+                                   default_plant=False, switch_interval_s=self._switch)
+            self._publish()  # the servos report where the simulated joints are before any read
+            for servo in servos.values():
+                servo.power_on()  # Goal Position := Present Position, as a servo powering up
+            servo_port = self.bus.start()
+        try:
+            self.taxels = EmulatedTaxelPort()
+            self._thread = threading.Thread(target=self._run, name="etroll-plant", daemon=True)
+            self._thread.start()
+        except BaseException:
+            self.stop()
+            raise
+        self.servo_port, self.taxel_port = servo_port, self.taxels.port
         return servo_port, self.taxels.port
 
     def stop(self) -> None:
@@ -203,6 +239,9 @@ class EmulatedETroll:
             self._thread = None
         if self.bus is not None:
             self.bus.stop()
+        if self._bus_proc is not None:
+            self.bus_report = self._bus_proc.stop()
+            self._bus_proc = None
         if self.taxels is not None:
             self.taxels.close()
         if self.world is not None:
@@ -210,7 +249,7 @@ class EmulatedETroll:
             self.world = None
 
     def __enter__(self) -> EmulatedETroll:
-        self.servo_port, self.taxel_port = self.start()
+        self.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -234,7 +273,7 @@ class EmulatedETroll:
         machine (and, in process, its interpreter) answers late under load; the 1 ms window of
         a low-latency adapter then loses replies that a real bus would deliver."""
         hw = self.hardware
-        base = {"port": (self.bus.port or "") if self.bus is not None else "", "baud": hw.baud,
+        base = {"port": self.servo_port or "", "baud": hw.baud,
                 "sensing_id": hw.sensing_id, "rubber_id": hw.rubber_id, "palm_id": hw.palm_id,
                 "sensing": hw.sensing, "rubber": hw.rubber, "palm": hw.palm,
                 "palm_zero_width_m": hw.palm_zero_width_m, "latency_timer_ms": 16, "retries": 2}
@@ -244,8 +283,23 @@ class EmulatedETroll:
     def servo(self, finger_or_palm: Finger | str) -> EmulatedServo:
         hw = self.hardware
         dxl_id = hw.palm_id if finger_or_palm == "palm" else hw.finger_id(finger_or_palm)
-        assert self.bus is not None
+        if self.bus_process:
+            raise RuntimeError("the servos live in the bus process: no EmulatedServo here")
+        if self.bus is None:
+            raise RuntimeError("the emulator is not started")
         return self._joint_servo[dxl_id]
+
+    def _goals(self) -> dict:
+        """Each joint's servo goals, by the servo's power-up ID."""
+        if self._link is not None:
+            out = {}
+            for dxl_id, j in self._joint.items():
+                g = self._link.goals(j)
+                if g is None:
+                    raise RuntimeError("the servo bus process stored no goals")
+                out[dxl_id] = g
+            return out
+        return {i: self._joint_servo[i].goals() for i in self.hardware.ids}
 
     # --- the plant loop -------------------------------------------------------------------------
     def _run(self) -> None:
@@ -256,7 +310,7 @@ class EmulatedETroll:
             self.stats.errors.append(f"{type(exc).__name__}: {exc}")
 
     def _loop(self) -> None:
-        assert self.world is not None and self.bus is not None
+        assert self.world is not None and (self.bus is not None or self._bus_proc is not None)
         p = self.params
         dt = 1.0 / p.physics_hz
         taxel_dt = 1.0 / self.sensor.rate_hz
@@ -279,7 +333,11 @@ class EmulatedETroll:
                 if lag > dt:
                     self.stats.late_steps += 1
             sim_t = k * dt
-            goals = {i: self._joint_servo[i].goals() for i in self.hardware.ids}
+            if self._bus_proc is not None and k % 60 == 0:  # 4 Hz
+                why = self._bus_proc.error()
+                if why is not None:
+                    raise RuntimeError(f"servo bus: {why}")
+            goals = self._goals()
             powered = any(g.torque_enabled for g in goals.values())
             if was_powered and not powered:
                 # a run ended (every torque off): the operator takes the object out, sets the
@@ -356,28 +414,33 @@ class EmulatedETroll:
                 or max(w.surface_contacts(f).total_n for f in pushing) > 0.05):
             w.release_object()
 
-    def _publish(self) -> None:
-        """The simulated joints' state into the servos' Present registers."""
+    def _present_rows(self) -> list[tuple[int, int, int]]:
+        """Each joint's present state for its servo, in :attr:`hardware`'s ID order: (position,
+        velocity, current) in control-table units of the motor's own frame."""
         w, hw = self.world, self.hardware
         st = w.state()
+        rows = {}
         for finger in Finger:
             cal = hw.sensing if finger == Finger.SENSING else hw.rubber
             q = float(st.theta_rad[finger]) - HALF_PI
             amps = ct.torque_to_current_a(float(st.torque_nm[finger]))
-            self._set(hw.finger_id(finger), cal, q, float(st.theta_dot_rad_s[finger]), amps)
+            rows[hw.finger_id(finger)] = _raw(cal, q, float(st.theta_dot_rad_s[finger]), amps)
         q_palm = hw.pinion_from_width(st.palm_width_m)
         v_palm = st.palm_width_rate_m_s / (2.0 * hw.pinion_radius_m)
-        self._set(hw.palm_id, hw.palm, q_palm, v_palm, 0.0)
+        rows[hw.palm_id] = _raw(hw.palm, q_palm, v_palm, 0.0)
+        return [rows[i] for i in hw.ids]
 
-    def _set(self, dxl_id: int, cal, q: float, v: float, amps: float) -> None:
-        pos = ct.BY_NAME["present_position"]
-        vel = ct.BY_NAME["present_velocity"]
-        cur = ct.BY_NAME["present_current"]
-        raw_p = int(round((cal.zero_rad + cal.sign * q) / pos.scale))
-        raw_v = int(round(cal.sign * v / vel.scale))
-        lo, hi = cur.raw_range
-        raw_c = int(min(max(round(cal.sign * amps / cur.scale), lo), hi))
-        self._joint_servo[dxl_id].set_present(raw_p, raw_v, raw_c)
+    def _publish(self) -> None:
+        """The simulated joints' state into the servos' Present registers."""
+        rows = self._present_rows()
+        if self._link is not None:
+            try:
+                self._link.publish(time.monotonic(), rows)
+            except OSError as e:
+                raise RuntimeError(f"servo bus: {self._bus_proc.error() or e}") from None
+        else:
+            for dxl_id, row in zip(self.hardware.ids, rows, strict=True):
+                self._joint_servo[dxl_id].set_present(*row)
 
     def _taxel_sample(self, sim_t: float, device_s: float) -> None:
         """The strip's sample due at ``device_s`` on the device's own clock (one a sampling
@@ -398,6 +461,19 @@ class EmulatedETroll:
             self.stats.taxel_dropped += 1
         self.stats.taxel_samples += 1
         self.taxel_sent = (self.stats.taxel_samples, device_us)
+
+
+def _raw(cal, q: float, v: float, amps: float) -> tuple[int, int, int]:
+    """A joint's angle ``q`` (rad), speed ``v`` (rad/s) and current (A) as its servo's Present
+    Position, Velocity and Current (units, motor frame) through the host's calibration ``cal``
+    (zero and sign), the current within the register's range."""
+    pos = ct.BY_NAME["present_position"]
+    vel = ct.BY_NAME["present_velocity"]
+    cur = ct.BY_NAME["present_current"]
+    lo, hi = cur.raw_range
+    return (int(round((cal.zero_rad + cal.sign * q) / pos.scale)),
+            int(round(cal.sign * v / vel.scale)),
+            int(min(max(round(cal.sign * amps / cur.scale), lo), hi)))
 
 
 def lockstep_run(params: PlantParams, procedure=None, *, seed: int = 0, index: int = 0,

@@ -20,7 +20,7 @@ import select
 import sys
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -51,6 +51,11 @@ class EmulatedBus:
     long for the GIL, longer than the SDK's 4 ms reply window at LATENCY_TIMER = 1. ``None``
     leaves the interval alone (an emulator in another process does not need it).
 
+    ``sync``: (before, after), called by the bus thread before it handles what the host sent
+    and after, at least every ``period_s``: the plant link of a bus in its own process
+    (:mod:`real.emulator.bus_process`), which applies the plant's present state to the servos
+    and stores their goals for it.
+
     ``counts``: instructions received by name (``"read"``, ``"sync_write"``, ...; ``"bad_crc"``
     for packets whose CRC failed). ``injected``: faults applied by kind.
     """
@@ -58,7 +63,8 @@ class EmulatedBus:
     def __init__(self, servos: Mapping[int, EmulatedServo] | Iterable[EmulatedServo], *,
                  faults: FaultSpec | str | None = None, rng: np.random.Generator | None = None,
                  default_plant: bool = True, wire: bool = True,
-                 period_s: float = 0.002, switch_interval_s: float | None = 5e-5) -> None:
+                 period_s: float = 0.002, switch_interval_s: float | None = 5e-5,
+                 sync: tuple[Callable[[], None], Callable[[], None]] | None = None) -> None:
         if isinstance(servos, Mapping):
             items = list(servos.items())
             for dxl_id, servo in items:
@@ -92,6 +98,7 @@ class EmulatedBus:
         self._host_baud: int | None = None
         self._rx_end = 0.0
         self.period_s = period_s
+        self._sync = sync
         self._lock = threading.Lock()
         self._counts: collections.Counter[str] = collections.Counter()
         self._thread: threading.Thread | None = None
@@ -245,6 +252,8 @@ class EmulatedBus:
                 if vanish:
                     self.vanish()
                     return
+                if self._sync is not None:
+                    self._sync[0]()
                 for pkt in parser.feed(data, now):
                     self._rx_end = now
                     if self.wire and self._host_baud:
@@ -257,6 +266,8 @@ class EmulatedBus:
                     self._write(self._late.pop(0)[1])
                 for s in self._servos:
                     s.check_watchdog(now)
+                if self._sync is not None:
+                    self._sync[1]()
                 with self._plant_lock:
                     if self._default_plant:
                         for s in self._servos:
