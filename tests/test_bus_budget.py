@@ -150,3 +150,19 @@ def test_hw_ping_says_the_budget(tmp_path):
         assert out["bus_budget"]["fits"] and out["bus_budget"]["return_delay_s"] == 0.0
     finally:
         emu.stop()
+
+
+@pytest.mark.parametrize(("firmware", "fast"), [(44, False), (45, True)])
+def test_fast_sync_read_is_used_only_on_firmware_that_has_it(firmware, fast):
+    """The e-Manual (Protocol 2.0, "Fast Sync Read (0x8A)"): X430 servos answer it from firmware
+    v45. Older servos do not know the instruction (a broadcast: no status), so the host's probe
+    finds out and its tick reads the same states with a Sync Read."""
+    from test_dynamixel import configured
+
+    servos = {i: configured(firmware_version=firmware) for i in (1, 2, 3)}
+    with hand(servos, fast_sync_read=True, bulk_write=True) as (bus, sb):
+        assert sb.probe_fast_sync_read() is fast
+        states = sb.read_states()
+        counts = bus.counts
+    assert sorted(states) == [1, 2, 3]
+    assert counts.get("sync_read", 0) == (0 if fast else 1)

@@ -33,6 +33,12 @@ from real.emulator.terminal import Pty
 from real.emulator.wire import Wire, hears
 
 
+#: The firmware from which an X430 answers Fast Sync Read and Fast Bulk Read (e-Manual,
+#: Protocol 2.0, "Fast Sync Read (0x8A)": X430/540 series firmware v45 or above). An older
+#: servo does not know the instruction, and a broadcast gets no status from it.
+FAST_READ_MIN_FIRMWARE = 45
+
+
 class EmulatedBus:
     """Servos answering Protocol 2.0 on a pseudo-terminal, in a background thread.
 
@@ -439,13 +445,15 @@ class EmulatedBus:
     def _fast_read(self, entries: list[tuple[int, int, int]]) -> None:
         """Fast Sync/Bulk Read: one packet from ID 0xFE, per servo ERR ID DATA CRC, where each CRC
         is the running CRC from the header to that servo's data (the last one is the packet's
-        CRC). A missing or muted servo truncates the packet. Not stuffed (the SDK does not
+        CRC). A missing or muted servo, or one whose firmware does not know the instruction
+        (:data:`FAST_READ_MIN_FIRMWARE`), truncates the packet. Not stuffed (the SDK does not
         unstuff fast replies; see docs/dynamixel.md)."""
         length = 1 + sum(n + 4 for _, _, n in entries)
         out = bytearray(p.HEADER + bytes([p.BROADCAST_ID, length & 0xFF, length >> 8, p.STATUS]))
         complete = True
         for dxl_id, addr, n in entries:
-            found = self._targets(dxl_id)
+            found = [s for s in self._targets(dxl_id)
+                     if s.firmware_version >= FAST_READ_MIN_FIRMWARE]
             if not found or dxl_id in self._muted:
                 complete = False
                 break
@@ -456,6 +464,8 @@ class EmulatedBus:
             out += bytes([err, dxl_id]) + data
             crc = p.crc16(out)
             out += bytes([crc & 0xFF, crc >> 8])
+        if not complete and len(out) == len(p.HEADER) + 4:
+            return  # the first servo, which starts the packet, did not: nothing on the line
         self._send(found[0] if complete and entries else None, bytes(out), faults=complete)
 
 
