@@ -201,11 +201,27 @@ class _WaitingPortHandler(sdk.PortHandler):
     #: Bytes written to and read from the line since the port opened (ServoBus.traffic).
     bytes_out = 0
     bytes_in = 0
+    #: When the bytes written so far will have left the adapter (monotonic s), and how long the
+    #: last packet written waits behind earlier ones (s): a write that gets no status (a Sync
+    #: or Bulk Write) returns before its bytes are on the wire, and a read sent right after it
+    #: goes out only when they have (10 bits a byte at the port's baud rate).
+    line_free_at = 0.0
+    queued_s = 0.0
 
     def writePort(self, packet):  # noqa: N802 - the SDK's name
+        now = time.monotonic()
         n = super().writePort(packet)
         self.bytes_out += n or 0
+        start = max(now, self.line_free_at)
+        self.queued_s = start - now
+        self.line_free_at = start + (n or 0) * 10.0 / self.baudrate
         return n
+
+    def setPacketTimeout(self, packet_length):  # noqa: N802 - the SDK's name
+        """The SDK's reply window, which starts when the instruction is written, plus the time
+        that instruction waits behind earlier bytes still on the wire."""
+        super().setPacketTimeout(packet_length)
+        self.packet_timeout += self.queued_s * 1e3  # the SDK's window is in ms
 
     def drop_input(self) -> None:
         """Discard what is waiting on the line before an instruction goes out: a status that

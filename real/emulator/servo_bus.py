@@ -32,7 +32,6 @@ from real.emulator.servo import EmulatedServo
 from real.emulator.terminal import Pty
 from real.emulator.wire import Wire, hears
 
-
 #: The firmware from which an X430 answers Fast Sync Read and Fast Bulk Read (e-Manual,
 #: Protocol 2.0, "Fast Sync Read (0x8A)": X430/540 series firmware v45 or above). An older
 #: servo does not know the instruction, and a broadcast gets no status from it.
