@@ -454,7 +454,8 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     s = emu.stats
     bus = emu.bus_report
     served = "" if bus is None else (f", {sum(bus.counts.values())} instructions answered "
-                                     f"({bus.bytes_sent} bytes)")
+                                     f"({bus.bytes_sent} bytes; servos at {bus.priority} "
+                                     f"priority)")
     sys.stderr.write(f"etroll emulate: stopped after {s.steps} physics steps "
                      f"({s.late_steps} late, max lag {s.max_lag_s * 1e3:.1f} ms), "
                      f"{s.taxel_samples} taxel samples{served}\n")

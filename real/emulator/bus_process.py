@@ -134,12 +134,15 @@ class PlantLink:
 @dataclasses.dataclass(frozen=True)
 class BusReport:
     """What the bus process says when it stops: instructions received by name, faults applied
-    by kind, the bytes the servos put on the line, and the error that stopped it (or None)."""
+    by kind, the bytes the servos put on the line, the error that stopped it (or None) and the
+    priority it ran at."""
 
     counts: dict[str, int]
     injected: dict[str, int]
     bytes_sent: int
     error: str | None
+    #: the scheduling the process got: "real-time (SCHED_FIFO n)", "nice n" or "normal"
+    priority: str = "normal"
 
 
 class BusProcess:
@@ -264,6 +267,28 @@ class BusProcess:
         self._proc = None
 
 
+#: The bus process's real-time priority when the system grants it (SCHED_FIFO, 1-99; a servo's
+#: microcontroller answers whatever else runs, and so should its stand-in: a low one, above
+#: every normal process and below the kernel's own threads). Else a nice of
+#: :data:`NICE`, else the normal priority; :class:`BusReport` says which it got.
+RT_PRIORITY = 10
+NICE = -10
+
+
+def _raise_priority() -> str:
+    """Ask for the priority a servo's stand-in should have (its threads inherit it)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+        return f"real-time (SCHED_FIFO {RT_PRIORITY})"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, NICE)
+        return f"nice {NICE}"
+    except (AttributeError, OSError):
+        return "normal"
+
+
 def _serve(conn: Connection) -> int:
     """The bus process: servos and their bus until the parent says stop or goes away."""
     import gc
@@ -289,6 +314,7 @@ def _serve(conn: Connection) -> int:
     bus = EmulatedBus(servos, faults=cfg["faults"], rng=np.random.default_rng([cfg["seed"], 99, 1]),
                       default_plant=False, wire=cfg["wire"], switch_interval_s=None,
                       sync=(lambda: link.apply_present(servos), lambda: link.send_goals(servos)))
+    priority = _raise_priority()
     port = bus.start()
     gc.freeze()  # the start-up heap out of the collector's scans (no pause mid-answer)
     link.send(("port", port))
@@ -304,7 +330,8 @@ def _serve(conn: Connection) -> int:
     with contextlib.suppress(OSError):
         # plain values: this module is __main__ here, its classes do not unpickle as such there
         link.send(("report", {"counts": bus.counts, "injected": bus.injected,
-                              "bytes_sent": bus.bytes_sent, "error": err}))
+                              "bytes_sent": bus.bytes_sent, "error": err,
+                              "priority": priority}))
     if err is not None:
         print(f"servo bus: {err}", file=sys.stderr)
         return 1
