@@ -133,5 +133,9 @@ def test_the_readme_headlines_are_their_records():
     assert f"square within {square:.2f} mm" in readme
     soft = (calibrated("hexagon", "soft"), calibrated("square", "soft"))
     assert f"({soft[0]:.2f} and {soft[1]:.2f} mm)" in readme
+    tick = next(x for x in rec["control_tick"] if x["baud"] == 1_000_000
+                and x["layout"] == "compact")
+    assert (f"takes p99 {tick['tick_p99_ms']:.2f} ms on the official dynamixel-sdk, with "
+            f"{tick['missed_deadlines']} missed deadlines in {tick['ticks']:,} ticks") in readme
     loop = next(x for x in rec["twin_loop"] if x["figure"] == "tick_twin_ms")
     assert f"compute is p99 {loop['p99']:.2f} ms with the observer" in readme
