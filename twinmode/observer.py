@@ -259,6 +259,15 @@ class ObjectObserver:
                                      + 10.0 * float(np.median(calibration.slope_pa_per_n))
                                      * 1e-3)
         self._vertices = None if self.obj.is_cylinder else self.obj.polygon_xz()
+        if self._vertices is not None:
+            from scipy.spatial.transform import Rotation
+
+            v = self._vertices
+            #: the polygon's corners in the object's frame (V, 3), and the belief's turns about
+            #: the prism axis as matrices (Na, 3, 3): a candidate's orientation is
+            #: R_y(angle) R(twin), so one rotation a tick serves every candidate
+            self._local = np.stack([v[:, 0], np.zeros(len(v)), v[:, 1]], axis=1)
+            self._turns = Rotation.from_euler("y", self.angles[:, None]).as_matrix()
         # stage 0's grid along the strip (twin.taxels.line_loads'), and the same grid padded by
         # the belief's range each side: a candidate's load pattern is its angle's, moved
         g = DEFAULT_GRIPPER
@@ -287,16 +296,12 @@ class ObjectObserver:
         return float(b @ (self.alongs - m) ** 2)
 
     # ------------------------------------------------------------------ the object's width
-    def _width(self, quat: np.ndarray, normal: np.ndarray) -> np.ndarray:
-        """The object's extent along ``normal`` (3,) for orientations ``quat`` (K, 4), m."""
+    def _width(self, mats: np.ndarray, normal: np.ndarray) -> np.ndarray:
+        """The object's extent along ``normal`` (3,) for orientations ``mats`` (K, 3, 3)
+        (rotation matrices, object to world), m."""
         if self._vertices is None:
-            return np.full(len(quat), self.obj.inscribed_diameter_m)
-        from scipy.spatial.transform import Rotation
-
-        v = self._vertices
-        local = np.stack([v[:, 0], np.zeros(len(v)), v[:, 1]], axis=1)
-        world = np.einsum("kij,vj->kvi", Rotation.from_quat(quat).as_matrix(), local)
-        d = world @ normal
+            return np.full(len(mats), self.obj.inscribed_diameter_m)
+        d = np.einsum("kij,vj->kvi", mats, self._local) @ normal
         return d.max(axis=1) - d.min(axis=1)
 
     def _candidate_loads(self, ii: np.ndarray, jj: np.ndarray, pos: np.ndarray,
@@ -323,18 +328,13 @@ class ObjectObserver:
         cols = (self._pad - shift)[:, None] + np.arange(self._grid.size)[None, :]
         return q_ext[inv.reshape(-1)[:, None], cols]
 
-    def _contact_along(self, pos: np.ndarray, quat: np.ndarray, origin: np.ndarray,
+    def _contact_along(self, pos: np.ndarray, mats: np.ndarray, origin: np.ndarray,
                        normal: np.ndarray, along: np.ndarray) -> np.ndarray:
         """Where a finger surface (frame ``origin`` (3,), ``normal`` (3,) out of the gap,
-        ``along`` (3,) base to tip) touches the object at poses ``pos`` (K, 3), ``quat``
-        (K, 4): its vertex farthest along ``normal`` (a face: the middle of its corners), as
+        ``along`` (3,) base to tip) touches the object at poses ``pos`` (K, 3), ``mats``
+        (K, 3, 3): its vertex farthest along ``normal`` (a face: the middle of its corners), as
         (K,) m along the finger from the surface frame's origin (the array midpoint's level)."""
-        from scipy.spatial.transform import Rotation
-
-        v = self._vertices
-        local = np.stack([v[:, 0], np.zeros(len(v)), v[:, 1]], axis=1)
-        world = np.einsum("kij,vj->kvi", Rotation.from_quat(quat).as_matrix(), local) \
-            + pos[:, None, :]
+        world = np.einsum("kij,vj->kvi", mats, self._local) + pos[:, None, :]
         d = world @ normal
         near = d >= d.max(axis=1, keepdims=True) - 0.2e-3  # a face: both its corners
         a = (world - origin) @ along
@@ -354,16 +354,21 @@ class ObjectObserver:
         self._normalise()
 
     def _moved(self, along_m: float, angle_rad: float) -> None:
-        """The twin's object was moved by (along, angle): its error is that much smaller."""
+        """The twin's object was moved by (along, angle): its error is that much smaller. One
+        linear shift of the grid, zero beyond its ends along and periodic in angle (the angle
+        axis padded with its own wrapped columns, then cropped)."""
         from scipy import ndimage
 
-        if along_m:
-            self.belief = ndimage.shift(self.belief, (-along_m / self.params.grid_step_along_m,
-                                                      0.0), order=1, mode="constant")
-        if angle_rad and len(self.angles) > 1:
-            self.belief = ndimage.shift(self.belief, (0.0, -angle_rad / (self.angles[1]
-                                                                        - self.angles[0])),
-                                        order=1, mode="grid-wrap")
+        ds = -along_m / self.params.grid_step_along_m
+        da = -angle_rad / (self.angles[1] - self.angles[0]) if len(self.angles) > 1 else 0.0
+        if not (ds or da):
+            return
+        pad = int(math.ceil(abs(da))) if da else 0  # a linear shift reads one cell beyond
+        b = self.belief
+        if pad:
+            b = np.concatenate([b[:, -pad:], b, b[:, :pad]], axis=1)
+        b = ndimage.shift(b, (ds, da), order=1, mode="constant")
+        self.belief = b[:, pad:b.shape[1] - pad] if pad else b
         self._normalise()
 
     def _normalise(self) -> None:
@@ -418,18 +423,23 @@ class ObjectObserver:
             return Correction(sd_along_m=sd_s, sd_angle_rad=sd_a)
         pos = np.asarray(pos, dtype=float)
         quat = np.asarray(quat, dtype=float)
-        _, rot = surface_frames(np.array([twin.theta_rad[Finger.SENSING]]),
-                                np.array([twin.palm_width_m]), Finger.SENSING)
+        o_s, rot = surface_frames(np.array([twin.theta_rad[Finger.SENSING]]),
+                                  np.array([twin.palm_width_m]), Finger.SENSING)
+        o_s = o_s[0]
         along_axis, normal = rot[0][:, 2], rot[0][:, 0]
         n_s, n_a = self.belief.shape
         cost = np.zeros((n_s, n_a))  # the measurements' chi^2 on every cell
         quats_a = _quat_mul(_rot_y(self.angles), quat[None, :])  # (Na, 4)
+        m0 = mats_a = None
+        if self._vertices is not None:
+            from scipy.spatial.transform import Rotation
+
+            m0 = Rotation.from_quat(quat).as_matrix()  # the twin object's orientation
+            mats_a = self._turns @ m0  # every candidate angle's: R(quats_a)
         used = 0
         if gap:
-            widths = self._width(quats_a, normal)
-            w0 = self._width(quat[None, :], normal)[0]
-            o_s = surface_frames(np.array([twin.theta_rad[Finger.SENSING]]),
-                                 np.array([twin.palm_width_m]), Finger.SENSING)[0][0]
+            widths = self._width(mats_a, normal)
+            w0 = self._width(m0[None], normal)[0]
             along0 = float((pos - o_s) @ along_axis)
             meas = strip_gap_m(measured, along0) - strip_gap_m(twin, along0)
             if math.isfinite(meas):
@@ -440,12 +450,12 @@ class ObjectObserver:
                                         np.array([twin.palm_width_m]), Finger.RUBBER)
             frame = (o_p[0], rot_p[0][:, 0], rot_p[0][:, 2])
             l_mid = DEFAULT_GRIPPER.taxels.midpoint_along_finger_m
-            lever0 = self._contact_along(pos[None, :], quat[None, :], *frame)[0] + l_mid
+            lever0 = self._contact_along(pos[None, :], m0[None], *frame)[0] + l_mid
             tau_twin = float(twin.torque_nm[Finger.RUBBER])
             tau_meas = float(measured.torque_nm[Finger.RUBBER])
             if lever0 > 0 and math.isfinite(tau_meas):
                 # the lever at (s, a): the angle's contact point, moved along with s
-                lever_a = self._contact_along(np.repeat(pos[None, :], n_a, axis=0), quats_a,
+                lever_a = self._contact_along(np.repeat(pos[None, :], n_a, axis=0), mats_a,
                                               *frame) + l_mid
                 pad_along = float(frame[2] @ along_axis)  # ~ +-1 with parallel fingers
                 lever = lever_a[None, :] + pad_along * self.alongs[:, None]
@@ -512,9 +522,11 @@ class ObjectObserver:
         c_s = float(np.clip(m_s, -p.max_step_along_m, p.max_step_along_m))
         c_a = float(np.clip(m_a, -p.max_step_angle_rad, p.max_step_angle_rad))
         if c_a and gap:  # squeezed: never press the object into the fingers
-            q0 = quat[None, :]
-            w_now = self._width(q0, normal)[0]
-            w_new = self._width(_quat_mul(_rot_y(np.array([c_a])), q0), normal)[0]
+            from scipy.spatial.transform import Rotation
+
+            w_now = self._width(m0[None], normal)[0]
+            turn = Rotation.from_euler("y", c_a).as_matrix()
+            w_new = self._width((turn @ m0)[None], normal)[0]
             grow = abs(w_new - w_now)
             if grow > p.max_width_step_m:
                 c_a *= p.max_width_step_m / grow

@@ -273,6 +273,10 @@ class BusProcess:
 #: :data:`NICE`, else the normal priority; :class:`BusReport` says which it got.
 RT_PRIORITY = 10
 NICE = -10
+#: At real-time priority a sleeping thread wakes within tens of microseconds (no timer slack),
+#: so the bus spins only the last 0.1 ms of a wait for the wire, s (assumption; it spins 1 ms
+#: at normal priority).
+RT_SPIN_S = 1e-4
 
 
 def _raise_priority() -> str:
@@ -315,6 +319,8 @@ def _serve(conn: Connection) -> int:
                       default_plant=False, wire=cfg["wire"], switch_interval_s=None,
                       sync=(lambda: link.apply_present(servos), lambda: link.send_goals(servos)))
     priority = _raise_priority()
+    if priority.startswith("real-time"):
+        bus.spin_s = RT_SPIN_S
     port = bus.start()
     gc.freeze()  # the start-up heap out of the collector's scans (no pause mid-answer)
     link.send(("port", port))

@@ -103,6 +103,10 @@ class EmulatedBus:
         self._host_baud: int | None = None
         self._rx_end = 0.0
         self.period_s = period_s
+        #: how much of a wait for the wire the bus thread spins rather than sleeps, s (1 ms: a
+        #: thread at normal priority; a bus at real-time priority sets less, and leaves the
+        #: core to the plant and the host)
+        self.spin_s = 1e-3
         self._sync = sync
         self._lock = threading.Lock()
         self._counts: collections.Counter[str] = collections.Counter()
@@ -292,7 +296,8 @@ class EmulatedBus:
         if self.wire and self._host_baud:  # at the rate the servo heard the instruction at
             delay = (0.0 if servo is None
                      else servo.get("return_delay_time") * ct.RETURN_DELAY_UNIT_S)
-            _wait_until(self._wire.transmit(len(packet), self._rx_end, delay, self._host_baud))
+            _wait_until(self._wire.transmit(len(packet), self._rx_end, delay, self._host_baud),
+                        self.spin_s)
         if faults:
             mangled = self._injector.mangle(packet)
             if mangled is None:
@@ -469,11 +474,12 @@ class EmulatedBus:
 
 
 
-def _wait_until(t: float) -> None:
-    """Return at monotonic time ``t``: sleep while it is far, then spin (a sleeping thread can
-    wake a millisecond late on a busy host, longer than a status takes at 1 Mbaud)."""
+def _wait_until(t: float, spin_s: float = 1e-3) -> None:
+    """Return at monotonic time ``t``: sleep while it is far, then spin the last ``spin_s`` (a
+    sleeping thread at normal priority can wake a millisecond late on a busy host, longer than a
+    status takes at 1 Mbaud; a real-time one wakes within tens of microseconds)."""
     remaining = t - time.monotonic()
-    if remaining > 2e-3:
-        time.sleep(remaining - 1e-3)
+    if remaining > 2.0 * spin_s:
+        time.sleep(remaining - spin_s)
     while time.monotonic() < t:
         pass
