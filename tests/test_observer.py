@@ -221,3 +221,33 @@ def _write_record(rec: dict, path) -> None:
         f["object_pos"] = rec["truth"]["object_pos"]
         f["object_quat"] = rec["truth"]["object_quat"]
         f.create_group("taxels")["raw"] = rec["taxels"]["raw"]
+
+
+@pytest.mark.parametrize("obj", ["hexagon", "square"])
+def test_the_observers_candidate_loads_are_stage_0s(obj):
+    """The observer puts every candidate in the strip frame with one rotation a tick; the
+    second implementation is twin.taxels.boundary_from_pose, per candidate quaternion."""
+    from scipy.spatial.transform import Rotation
+
+    from twin.geometry import surface_frames
+    from twin.gripper import Finger
+    from twinmode.observer import ObjectObserver, _quat_mul, _rot_y
+
+    array, calibration = unit()
+    obs = ObjectObserver(obj, array, calibration)
+    rng = np.random.default_rng(4)
+    theta = np.array([1.62, 1.52])
+    twin = GripperState(time_s=0.0, theta_rad=theta, theta_dot_rad_s=np.zeros(2),
+                        torque_nm=np.zeros(2), palm_width_m=0.085, palm_width_rate_m_s=0.0)
+    quat = Rotation.from_euler("y", 0.3).as_quat()
+    pos = np.array([0.0, 0.025, 0.07])
+    ii = rng.integers(0, len(obs.alongs), 40)
+    jj = rng.integers(0, len(obs.angles), 40)
+    quats_a = _quat_mul(_rot_y(obs.angles), quat[None, :])
+    origin, rot = surface_frames(theta[[Finger.SENSING]], np.array([0.085]), Finger.SENSING)
+    mats_a = obs._turns @ Rotation.from_quat(quat).as_matrix()
+    slow = obs._candidate_loads(ii, jj, pos, quats_a, twin, 1.0, 0.02)
+    fast = obs._candidate_loads(ii, jj, pos, None, twin, 1.0, 0.02, frame=(origin[0], rot[0]),
+                                mats_a=mats_a)
+    assert slow.max() > 0  # the candidates press on the strip
+    np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-9 * slow.max())

@@ -305,18 +305,29 @@ class ObjectObserver:
         return d.max(axis=1) - d.min(axis=1)
 
     def _candidate_loads(self, ii: np.ndarray, jj: np.ndarray, pos: np.ndarray,
-                         quats_a: np.ndarray, twin: GripperState, force_n: float,
-                         width_m: float) -> np.ndarray:
+                         quats_a: np.ndarray | None, twin: GripperState, force_n: float,
+                         width_m: float, frame: tuple[np.ndarray, np.ndarray] | None = None,
+                         mats_a: np.ndarray | None = None) -> np.ndarray:
         """Stage 0 (twin.taxels.line_loads) for the candidates (alongs[ii], angles[jj]): (K, J)
         N/m on the strip's grid. Moving the object along the strip moves its load pattern with
         it, so the pattern is computed once per angle, on the padded grid, and shifted by the
-        candidate's offset in whole grid steps (0.25 mm: half the belief's cells)."""
+        candidate's offset in whole grid steps (0.25 mm: half the belief's cells).
+
+        ``frame`` (the strip's surface frame: origin (3,), rotation (3, 3)) and ``mats_a`` (the
+        candidates' orientations as matrices) given, the polygon is put in the strip frame as
+        :func:`twin.taxels.boundary_from_pose` puts it, without recomputing either per angle."""
         uj, inv = np.unique(jj, return_inverse=True)
         n_u = uj.size
-        along, normal = boundary_from_pose(
-            self.obj, np.full(n_u, float(twin.theta_rad[Finger.SENSING])),
-            np.full(n_u, float(twin.palm_width_m)), np.repeat(pos[None, :], n_u, axis=0),
-            quats_a[uj])
+        if frame is not None and mats_a is not None and self._vertices is not None:
+            origin, rot = frame
+            world = np.einsum("kij,vj->kvi", mats_a[uj], self._local) + pos
+            strip = (world - origin) @ rot
+            along, normal = strip[..., 2], strip[..., 0]
+        else:
+            along, normal = boundary_from_pose(
+                self.obj, np.full(n_u, float(twin.theta_rad[Finger.SENSING])),
+                np.full(n_u, float(twin.palm_width_m)), np.repeat(pos[None, :], n_u, axis=0),
+                quats_a[uj])
         if self.obj.is_cylinder:
             gap = circle_gap_profile(along[:, 0], self.obj.inscribed_diameter_m / 2,
                                      self._ext_grid)
@@ -429,13 +440,14 @@ class ObjectObserver:
         along_axis, normal = rot[0][:, 2], rot[0][:, 0]
         n_s, n_a = self.belief.shape
         cost = np.zeros((n_s, n_a))  # the measurements' chi^2 on every cell
-        quats_a = _quat_mul(_rot_y(self.angles), quat[None, :])  # (Na, 4)
-        m0 = mats_a = None
-        if self._vertices is not None:
+        m0 = mats_a = quats_a = None
+        if self._vertices is None:  # a cylinder: its one angle, as a quaternion
+            quats_a = _quat_mul(_rot_y(self.angles), quat[None, :])  # (Na, 4)
+        else:
             from scipy.spatial.transform import Rotation
 
             m0 = Rotation.from_quat(quat).as_matrix()  # the twin object's orientation
-            mats_a = self._turns @ m0  # every candidate angle's: R(quats_a)
+            mats_a = self._turns @ m0  # every candidate angle's orientation
         used = 0
         if gap:
             widths = self._width(mats_a, normal)
@@ -486,7 +498,7 @@ class ObjectObserver:
             # the pattern's shape: a twin object off the strip still has one (its amplitude:
             # below)
             q = self._candidate_loads(ii, jj, pos, quats_a, twin, max(float(strip_force_n), 1.0),
-                                      hi - lo)
+                                      hi - lo, frame=(o_s, rot[0]), mats_a=mats_a)
             pred = self.array.pressure_profile(self._grid, q, lo, hi)[:, self.used] \
                 / self.calibration.slope_pa_per_n[self.used]  # (K, n) N
             r = real_n
