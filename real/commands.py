@@ -428,7 +428,10 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     old_term = signal.signal(signal.SIGTERM, on_signal)
     old_int = signal.signal(signal.SIGINT, on_signal)
     try:
-        servo_port, taxel_port = emu.start()
+        try:
+            servo_port, taxel_port = emu.start()
+        except (RuntimeError, OSError) as e:  # the bus process or a pty could not start
+            raise CliError(f"the emulator did not start: {e}") from None
         # the start-up heap (pybullet, numpy, scipy, the plant) out of the collector's scans: a
         # full collection of it would pause the plant (and the taxel stream) mid-step
         import gc

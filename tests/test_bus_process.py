@@ -221,3 +221,20 @@ def test_faults_act_in_the_bus_process_and_a_vanished_port_stays_gone():
         port.closePort()
         report = bus.stop()
     assert report is not None and report.error is None and report.counts["ping"] == 1
+
+
+def test_a_bus_process_that_cannot_start_is_one_line(monkeypatch, tmp_path):
+    """An interpreter that cannot run the bus (here: one that fails as a Python without this
+    package does) is said with the child's own last line, and nothing is left running."""
+    import real.emulator.bus_process as bp
+
+    fake = tmp_path / "python"
+    fake.write_text("#!/bin/sh\necho 'Traceback (most recent call last):' >&2\n"
+                    "echo \"ModuleNotFoundError: No module named 'real'\" >&2\nexit 1\n")
+    fake.chmod(0o755)
+    monkeypatch.setattr(bp.sys, "executable", str(fake))
+    bus = BusProcess(registers(1))
+    with pytest.raises(RuntimeError, match="stopped while starting: ModuleNotFoundError: No "
+                                           "module named 'real'"):
+        bus.start([(0.0, 0, 0)], time.monotonic())
+    assert not bus.running

@@ -30,6 +30,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -170,6 +171,7 @@ class BusProcess:
         self.report: BusReport | None = None
         self.link: PlantLink | None = None
         self._proc: subprocess.Popen | None = None
+        self._err = None  # the process's stderr, a temporary file
 
     @property
     def pid(self) -> int | None:
@@ -187,11 +189,16 @@ class BusProcess:
         # the child finds this package where the parent did (an editable install or a path)
         root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+        # its stderr in a file, not a pipe: a pipe nobody reads would stop the bus once full
+        self._err = tempfile.TemporaryFile()
         try:
             self._proc = subprocess.Popen(
                 [sys.executable, "-m", "real.emulator.bus_process", "--fd",
                  str(theirs.fileno())], pass_fds=(theirs.fileno(),), env=env,
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self._err)
+        except BaseException:
+            self._err.close()
+            raise
         finally:
             theirs.close()
         conn = Connection(ours.detach())
@@ -212,9 +219,11 @@ class BusProcess:
                     raise RuntimeError(f"the servo bus process failed to start: {value}")
                 self.link.take(kind, value)
         except (EOFError, OSError):
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self._proc.wait(STOP_TIMEOUT_S)
+            why = self._stderr()
             self._kill()
-            raise RuntimeError(f"the servo bus process stopped while starting: "
-                               f"{self._stderr()}") from None
+            raise RuntimeError(f"the servo bus process stopped while starting: {why}") from None
         except BaseException:
             self._kill()
             raise
@@ -222,10 +231,12 @@ class BusProcess:
         return value
 
     def _stderr(self) -> str:
-        proc = self._proc
-        if proc is None or proc.stderr is None or proc.poll() is None:
+        """The process's last line on stderr once it has exited."""
+        proc, err = self._proc, self._err
+        if proc is None or err is None or err.closed or proc.poll() is None:
             return "(no message)"
-        text = proc.stderr.read().decode(errors="replace").strip()
+        err.seek(0)
+        text = err.read().decode(errors="replace").strip()
         return text.splitlines()[-1] if text else f"exit code {proc.returncode}"
 
     def error(self) -> str | None:
@@ -260,8 +271,8 @@ class BusProcess:
         if proc is not None and proc.poll() is None:
             proc.kill()
             proc.wait(STOP_TIMEOUT_S)
-        if proc is not None and proc.stderr is not None:
-            proc.stderr.close()
+        if self._err is not None:
+            self._err.close()
         if link is not None:
             link.conn.close()
         self._proc = None
