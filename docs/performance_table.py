@@ -323,12 +323,38 @@ def control_tick(lines: Lines) -> tuple[str, str]:
             "missed deadlines")
 
 
+def edge_radius(lines: Lines) -> tuple[str, str]:
+    parts = []
+    for obj in dict.fromkeys(x["object"] for x in lines):
+        mine = [x for x in lines if x["object"] == obj]
+        sharp = [x for x in mine if x["observer_edge_mm"] == 0]
+        told = [x for x in mine if x["observer_edge_mm"] > 0]
+
+        def span(xs, key):
+            v = [x[key] for x in xs]
+            if key == "pos_p95_mm" and max(v) > 100.0:  # the twin's object left the hand
+                return f"{min(v):.2f} mm-lost ({sum(y > 100.0 for y in v)} of {len(v)})"
+            return f"{min(v):.2f}-{max(v):.2f}" + (" mm" if key == "pos_p95_mm" else "")
+
+        parts.append(f"{obj} (edges {mine[0]['plant_edge_mm']:g} mm, {len(sharp)} sessions): "
+                     f"p95 {span(sharp, 'pos_p95_mm')} / {span(sharp, 'angle_p95_deg')} deg "
+                     f"taken for sharp, {span(told, 'pos_p95_mm')} / "
+                     f"{span(told, 'angle_p95_deg')} deg told the radius")
+    x = lines[0]
+    return "; ".join(parts), (f"p95 <= {x['target_pos_p95_mm']:g} mm and "
+                              f"{x['target_angle_p95_deg']:g} deg")
+
+
 #: every benchmark's row, in the table's order
 ROWS: dict[str, Row] = {
     "twin_accuracy.py": Row(
         "twin mode's observer against the lockstep plant's ground truth (objects x plants, "
         "Table I sessions)", twin_accuracy, "python benchmarks/twin_accuracy.py",
         counts=lambda x: x.get("figure") == "twin object error"),
+    "edge_radius.py": Row(
+        "twin mode's observer on a prism with rounded edges, taken for the twin's sharp one or "
+        "told the radius (`etroll twin --object-edge-mm`)", edge_radius,
+        "python benchmarks/edge_radius.py", counts=lambda x: x["observer_edge_mm"] > 0),
     "calibration_payoff.py": Row(
         "the calibration payoff: Table III trained on default, calibrated and randomised data, "
         "tested on lockstep Table I rolls of each emulated plant", calibration_payoff,

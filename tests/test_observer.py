@@ -170,7 +170,9 @@ def test_a_start_far_from_the_midpoint_is_said():
 
 @pytest.mark.parametrize("bad", [{"gap_sd_m": 0.0}, {"taxel_candidates": 0},
                                  {"prior_along_sd_m": math.nan}, {"lost_ticks": 0},
-                                 {"taxel_sd_rel": -1.0}, {"contact_n": 0.0}])
+                                 {"taxel_sd_rel": -1.0}, {"contact_n": 0.0},
+                                 {"edge_radius_m": -1e-3}, {"edge_radius_m": 0.01},
+                                 {"edge_radius_m": math.nan}])
 def test_observer_params_are_checked(bad):
     with pytest.raises(ValueError):
         ObserverParams(**bad)
@@ -251,3 +253,41 @@ def test_the_observers_candidate_loads_are_stage_0s(obj):
                                 mats_a=mats_a)
     assert slow.max() > 0  # the candidates press on the strip
     np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-9 * slow.max())
+
+
+def test_a_rounded_prism_is_followed_once_the_observer_knows_its_edge():
+    """A plant whose hexagon has 1.5 mm rounded edges (a worn or coarsely printed prism): the
+    observer that takes it for the twin's sharp prism reads the narrower corners as another
+    angle and loses it; told the radius, it keeps the angle within the 3 deg target."""
+    from twin_accuracy import plant_params
+
+    p = dataclasses.replace(plant_params("hexagon", "default", 301, 300), edge_radius_m=1.5e-3)
+    rec = lockstep_run(p, seed=301)
+    pos, ang = {}, {}
+    for r in (0.0, 1.5e-3):
+        out = replay(rec, observer=ObserverParams(edge_radius_m=r))
+        pos[r], ang[r] = (np.percentile(x, 95) for x in errors(out, rec["truth"], "hexagon"))
+        assert out["edge_radius_m"] == r
+    assert ang[0.0] > 3.0  # the control: the rounding matters
+    assert ang[1.5e-3] <= 3.0
+    assert pos[1.5e-3] < pos[0.0]
+
+
+def test_etroll_twin_takes_the_objects_edge_radius(tmp_path):
+    from twin.procedure import PALM_STUDY
+    from twinmode.session import read_session
+
+    rec = lockstep_run(PlantParams(object="hexagon"), PALM_STUDY, seed=7)
+    run = tmp_path / "run.h5"
+    _write_record(rec, run)
+    out = tmp_path / "s.h5"
+    bad = subprocess.run([*ETROLL, "twin", "--replay", str(run), "--out", str(out),
+                          "--object-edge-mm", "9", "--no-object-check"], capture_output=True,
+                         text=True, timeout=180)
+    assert bad.returncode != 0 and "--object-edge-mm 9 must be 0-5 mm" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not out.exists()
+    res = subprocess.run([*ETROLL, "twin", "--replay", str(run), "--out", str(out),
+                          "--object-edge-mm", "1.5", "--no-object-check"],
+                         capture_output=True, text=True, timeout=180)
+    assert res.returncode == 0, res.stderr
+    assert read_session(out)["observer_info"]["edge_radius_m"] == pytest.approx(1.5e-3)

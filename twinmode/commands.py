@@ -99,6 +99,10 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    help="let the twin's object move by the twin's physics alone (default: the "
                    "observer pulls it towards where the joints and the taxels say the real "
                    "object is; docs/twin.md)")
+    p.add_argument("--object-edge-mm", type=finite_float, default=0.0, metavar="MM",
+                   help="the real object's edges are rounded by this radius, mm (measured on "
+                   "it; default 0: as sharp as the twin's prism). The observer then predicts "
+                   "the rounded prism's width between the fingers (docs/twin.md)")
     p.add_argument("--x0-mm", type=finite_float, default=None, metavar="MM",
                    help="the object's known placement along the strip from the array midpoint, "
                    "mm (a jig put it there): the twin's object starts there. With --no-observer "
@@ -128,6 +132,12 @@ def _twin(args: argparse.Namespace) -> int:
         raise CliError(f"--x0-mm {args.x0_mm:g} is off the strip (the array spans about "
                        "+-45 mm from its midpoint): give the placement within 50 mm")
     args.x0_m = None if args.x0_mm is None else args.x0_mm * 1e-3
+    if not 0.0 <= args.object_edge_mm <= 5.0:
+        raise CliError(f"--object-edge-mm {args.object_edge_mm:g} must be 0-5 mm (a prism's "
+                       "rounded edge)")
+    from twinmode.observer import ObserverParams
+
+    args.observer = ObserverParams(edge_radius_m=args.object_edge_mm * 1e-3)
     args.sensor_unit = args.physics = None
     if args.params:
         from twin.params import apply_params_to_unit, load_contact
@@ -213,7 +223,7 @@ def _twin_replay(args: argparse.Namespace) -> int:
             sensor = StreamingSensor(obj, *args.sensor_unit, None, with_drift=False,
                                      rate_hz=float(record["rate_hz"]))
         session = replay(record, sensor=sensor, params=args.physics,
-                         observe=not args.no_observer, x0_m=args.x0_m)
+                         observe=not args.no_observer, x0_m=args.x0_m, observer=args.observer)
     except (ValueError, KeyError, OSError) as e:
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise CliError(f"{args.replay}: not a recorded run or session ({first})") from None
@@ -226,7 +236,8 @@ def _twin_replay(args: argparse.Namespace) -> int:
     if not args.no_object_check:
         named = record["config"]["object_name"]
         fit = _object_check(record, known={named: session}, sensor_unit=args.sensor_unit,
-                            params=args.physics, observe=not args.no_observer)
+                            params=args.physics, observe=not args.no_observer,
+                            observer=args.observer)
         if fit is not None and fit.mismatch:
             problems.append(fit.message())
     ended = "diverged: " + "; ".join(problems) if problems else "complete"
@@ -310,7 +321,8 @@ def _twin_live(args: argparse.Namespace) -> int:
                                duration_s=args.duration_s, taxel_baud=args.taxel_baud,
                                on_tick=on_tick, sensor_unit=args.sensor_unit,
                                rate_hz=args.rate_hz, physics=args.physics,
-                               observe=not args.no_observer, x0_m=args.x0_m)
+                               observe=not args.no_observer, x0_m=args.x0_m,
+                               observer=args.observer)
     finally:
         if bar is not None:
             bar.close()
@@ -325,7 +337,8 @@ def _twin_live(args: argparse.Namespace) -> int:
     ended, fit = session["ended"], None
     if not args.no_object_check and args.mode == "active":
         fit = _object_check(as_record(session), sensor_unit=args.sensor_unit,
-                            params=args.physics, observe=not args.no_observer)
+                            params=args.physics, observe=not args.no_observer,
+                            observer=args.observer)
         if fit is not None:
             if fit.mismatch:
                 ended = ("diverged: " + ended.removeprefix("diverged: ") + "; "

@@ -75,14 +75,15 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
              duration_s: float | None = None, taxel_baud: int = 115200,
              on_tick: Callable[[int, dict], None] | None = None, sensor_unit=None,
              physics=None, rate_hz: float | None = None, x0_m: float | None = None,
-             observe: bool = True) -> tuple[object, BaseException | None]:
+             observe: bool = True, observer=None) -> tuple[object, BaseException | None]:
     """Mirror the hardware into a session. ``writer_factory(x0_m)`` returns a
     :class:`twinmode.session.SessionWriter`. ``rate_hz``: the loop's rate, Hz (active: the
     procedure is run at it; passive: the polling rate; default: the procedure's, or the taxel
     rate passively, both 45 Hz). ``sensor_unit``: (BarometerArray, Calibration) of the strip
     to predict with (default the project's unit); ``physics``: the mirror's
     :class:`twin.world.PhysicsParams` (e.g. a params file's calibrated friction); ``observe``:
-    the observer pulls the twin's object towards the real one (twinmode.observer); ``x0_m``:
+    the observer pulls the twin's object towards the real one (twinmode.observer; ``observer``:
+    its twinmode.observer.ObserverParams, such as the object's edge radius); ``x0_m``:
     the object's known placement along the strip, m (default: placed by the observer, or by
     twinmode.mirror.estimate_initial_x0 without it). A session
     whose twin object left the strip, or started far from the midpoint, ends
@@ -156,7 +157,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
                     real, array, baselines_known=sensor_unit is not None)
                 mirror = Mirror(object_name, state, x0_m=x0, sensor=sensor, params=physics,
                                 events=gripper.drive_events if mode == "active" else None,
-                                observe=observe)
+                                observe=observe, observer=observer)
                 writer = writer_factory(x0)
             hand_over()
             predicted = mirror.step(state, pull, real, fresh=fresh or k == 0)
@@ -204,6 +205,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
         if mirror is not None:
             if mirror.observer is not None:
                 info["reacquired"] = mirror.observer.reacquired
+                info["edge_radius_m"] = mirror.observer.params.edge_radius_m
             mirror.close()
         if ended == "complete" and health["t"]:
             from twinmode.observer import session_problems

@@ -383,6 +383,7 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,
             "observer": corrections if observe else None, "reacquired": reacquired,
+            "edge_radius_m": (observer or ObserverParams()).edge_radius_m if observe else 0.0,
             # the object's track along the strip is known (a known placement, the twin's
             # physics from there) rather than placed by the taxels (the observer, or
             # estimate_initial_x0): only then can a calibration tell a hole offset from it

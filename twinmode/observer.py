@@ -98,6 +98,11 @@ class ObserverParams:
     #: against 0.5 mm it took a calibrated cylinder's p50 from 0.27 to 0.18 mm and its NRMSE
     #: from 0.013 to 0.009, measured on the twin_accuracy plant, seed 301), and the angle at
     #: 2 deg over one period of the object's symmetry.
+    #: The real object's edges rounded by this radius, m (0: as sharp as the twin's prism). The
+    #: gap a candidate angle predicts is the rounded prism's extent, (1 - r / a) w + 2 r for a
+    #: sharp extent w and inradius a (the inset polygon grown back by r); a worn or coarsely
+    #: printed prism is up to 1.2 mm narrower across its corners than the twin's.
+    edge_radius_m: float = 0.0
     grid_half_range_along_m: float = 20e-3
     grid_step_along_m: float = 0.25e-3
     grid_step_angle_rad: float = math.radians(2.0)
@@ -129,6 +134,8 @@ class ObserverParams:
                 raise ValueError(f"observer {name} must be a finite number > 0, got {v!r}")
         if not (math.isfinite(self.taxel_sd_rel) and self.taxel_sd_rel >= 0):
             raise ValueError(f"observer taxel_sd_rel must be >= 0, got {self.taxel_sd_rel!r}")
+        if not (isinstance(self.edge_radius_m, int | float) and 0 <= self.edge_radius_m <= 5e-3):
+            raise ValueError(f"observer edge_radius_m must be 0-5 mm, got {self.edge_radius_m!r}")
         if not (math.isfinite(self.contact_n) and self.contact_n > 0):
             raise ValueError(f"observer contact_n must be > 0, got {self.contact_n!r}")
         if not (isinstance(self.taxel_candidates, int) and self.taxel_candidates >= 1):
@@ -451,6 +458,10 @@ class ObjectObserver:
         used = 0
         if gap:
             widths = self._width(mats_a, normal)
+            r = p.edge_radius_m
+            if r > 0:  # the real object's rounded corners (the twin's own object is sharp)
+                a = self.obj.inscribed_diameter_m / 2
+                widths = (1.0 - r / a) * widths + 2.0 * r
             w0 = self._width(m0[None], normal)[0]
             along0 = float((pos - o_s) @ along_axis)
             meas = strip_gap_m(measured, along0) - strip_gap_m(twin, along0)

@@ -22,7 +22,8 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
                                  4 torque) and whether the tick brought a new taxel sample
                                  (a replay follows it); zeros and NaN sd with the observer off.
                                  attrs: fields, enabled, reacquired (times the object was
-                                 searched for again)
+                                 searched for again), edge_radius_m (the real object's edge
+                                 radius the observer was told, m)
     /tick_s            (T,)   s   the tick's own compute time (taxel drain + mirror step; the
                                   session write that follows it is not in it)
     /taxels/used_channels, calibration_slope, calibration_intercept
@@ -289,4 +290,5 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
               correction=None if corr is None else corr[k])
     return w.close(ended, drive_events=session.get("drive_events"),
                    observer={"enabled": corr is not None,
-                             "reacquired": int(session.get("reacquired", 0))})
+                             "reacquired": int(session.get("reacquired", 0)),
+                             "edge_radius_m": float(session.get("edge_radius_m", 0.0))})
