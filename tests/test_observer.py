@@ -263,10 +263,17 @@ def test_a_rounded_prism_is_followed_once_the_observer_knows_its_edge():
 
     p = dataclasses.replace(plant_params("hexagon", "default", 301, 300), edge_radius_m=1.5e-3)
     rec = lockstep_run(p, seed=301)
+    # the control, on the session's first 600 ticks (13 s: the sharp observer has lost the
+    # angle by then; the whole session costs as much again)
+    n = 600
+    first = {**rec, **{k: rec[k][:n] for k in ("phase", "t", "theta", "theta_dot", "torque",
+                                                  "palm_width", "palm_width_rate")},
+             "taxels": {"raw": rec["taxels"]["raw"][:n]},
+             "truth": {k: v[:n] for k, v in rec["truth"].items()}}
     pos, ang = {}, {}
-    for r in (0.0, 1.5e-3):
-        out = replay(rec, observer=ObserverParams(edge_radius_m=r))
-        pos[r], ang[r] = (np.percentile(x, 95) for x in errors(out, rec["truth"], "hexagon"))
+    for r, run in ((0.0, first), (1.5e-3, rec)):  # the told observer: over the whole session
+        out = replay(run, observer=ObserverParams(edge_radius_m=r))
+        pos[r], ang[r] = (np.percentile(x, 95) for x in errors(out, run["truth"], "hexagon"))
         assert out["edge_radius_m"] == r
     assert ang[0.0] > 3.0  # the control: the rounding matters
     assert ang[1.5e-3] <= 3.0
