@@ -44,9 +44,20 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.0 < args.edge_mm <= 5.0:
         print("edge_radius.py: --edge-mm must be in (0, 5]", file=sys.stderr)
         return 2
+    objects = args.objects.split(",")
+    if not objects or any(o not in ("hexagon", "square") for o in objects):
+        print(f"edge_radius.py: --objects {args.objects!r}: prisms only, hexagon and/or square",
+              file=sys.stderr)
+        return 2
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+    except ValueError:
+        print(f"edge_radius.py: --seeds {args.seeds!r}: whole numbers, comma-separated",
+              file=sys.stderr)
+        return 2
     r = args.edge_mm * 1e-3
-    for obj in args.objects.split(","):
-        for seed in (int(s) for s in args.seeds.split(",")):
+    for obj in objects:
+        for seed in seeds:
             params = dataclasses.replace(plant_params(obj, "default", seed, 300),
                                          edge_radius_m=r)
             rec = lockstep_run(params, seed=seed)

@@ -292,13 +292,10 @@ class EmulatedETroll:
     def _goals(self) -> dict:
         """Each joint's servo goals, by the servo's power-up ID."""
         if self._link is not None:
-            out = {}
-            for dxl_id, j in self._joint.items():
-                g = self._link.goals(j)
-                if g is None:
-                    raise RuntimeError("the servo bus process stored no goals")
-                out[dxl_id] = g
-            return out
+            goals = self._link.goals()
+            if any(g is None for g in goals):
+                raise RuntimeError("the servo bus process stored no goals")
+            return {dxl_id: goals[j] for dxl_id, j in self._joint.items()}
         return {i: self._joint_servo[i].goals() for i in self.hardware.ids}
 
     # --- the plant loop -------------------------------------------------------------------------

@@ -48,16 +48,16 @@ def test_goals_reach_the_plant_and_present_state_the_host():
     try:
         link = bus.link
         # powered on where the plant put them: Goal Position = Present Position
-        assert [link.goals(j).goal_position for j in range(3)] == [1000, 2000, 3000]
+        assert [g.goal_position for g in link.goals()] == [1000, 2000, 3000]
         pos, result, err = PH.read4ByteTxRx(port, 2, ADDR["present_position"])
         assert (pos, result, err) == (2000, sdk.COMM_SUCCESS, 0)
         # the host's write reaches the plant as the servo's goals
         assert PH.write1ByteTxRx(port, 2, ADDR["torque_enable"], 1)[0] == sdk.COMM_SUCCESS
         assert PH.write4ByteTxRx(port, 2, ADDR["goal_position"], 2100)[0] == sdk.COMM_SUCCESS
         deadline = time.monotonic() + 2.0
-        while link.goals(1).goal_position != 2100 and time.monotonic() < deadline:
+        while link.goals()[1].goal_position != 2100 and time.monotonic() < deadline:
             time.sleep(0.002)
-        g = link.goals(1)
+        g = link.goals()[1]
         assert (g.goal_position, g.torque_enabled) == (2100, True)
         # the plant's state reaches the host's read, through the servo's own rules (Present
         # Position = actual + Homing Offset, e-Manual; current as sent)

@@ -97,12 +97,11 @@ class PlantLink:
         self.send(("present", (float(stamp_s),
                                [(float(p), int(v), int(c)) for p, v, c in joints])))
 
-    def goals(self, joint: int) -> ServoGoals | None:
-        """The servo's goals as the bus last sent them (None before the first)."""
-        if not 0 <= joint < self.n:
-            raise ValueError(f"joint {joint} out of range 0-{self.n - 1}")
+    def goals(self) -> list[ServoGoals | None]:
+        """Every servo's goals as the bus last sent them, by joint (None before the first):
+        one look at the link a physics step."""
         self.drain()
-        return self._goals[joint]
+        return list(self._goals)
 
     # bus side -----------------------------------------------------------------------------------
     def apply_present(self, servos: Sequence[EmulatedServo]) -> None:
