@@ -27,7 +27,7 @@ from twinmode.observer import (
     session_problems,
     strip_gap_m,
 )
-from urdf.spec import DEFAULT_GRIPPER
+from urdf.spec import DEFAULT_GRIPPER, resolve_object
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks"))
 from twin_accuracy import errors  # noqa: E402
@@ -43,9 +43,10 @@ def tracked(request):
     without)."""
     obj = request.param
     rec = lockstep_run(dataclasses.replace(PlantParams(), object=obj), seed=201)
-    with_obs = errors(replay(rec), rec["truth"], obj)
+    out = replay(rec)
+    with_obs = errors(out, rec["truth"], obj)
     without = errors(replay(rec, observe=False), rec["truth"], obj)
-    return obj, rec, with_obs, without
+    return obj, {**rec, "twin_angle0_rad": out["angle0_rad"]}, with_obs, without
 
 
 def test_the_observer_keeps_the_twins_object_on_the_real_one(tracked):
@@ -95,6 +96,55 @@ def test_the_calibrated_twin_follows_the_cylinder_within_the_target():
         nrmse = [compared(out, Path(tmp) / f"{i}.h5")["nrmse"]
                  for i, out in enumerate((calibrated, default))]
     assert nrmse[0] <= nrmse[1], nrmse
+
+
+def test_the_twins_prism_starts_at_the_angle_the_first_width_says(tracked):
+    """Table I step 1: both fingers perpendicular, the object between them at a random angle,
+    the palm closed on it. The first measured palm width is the prism's extent across the
+    fingers, so the twin's prism starts at the real one's angle or its mirror image (the same
+    width; the taxels tell them apart), not at 0 (which left a square 20-35 deg off for the
+    first seconds, then its angle turned at the 0.1 mm a tick the squeeze allows)."""
+    obj, rec, _, _ = tracked
+    if obj == "cylinder":
+        pytest.skip("a cylinder's angle is not measured")
+    sym = 2 * math.pi / resolve_object(obj).sides
+    real = rec["config"]["angle0_rad"] % sym
+    start = rec["twin_angle0_rad"]
+    err = min(abs(start - real), abs(start - (sym - real)))  # the angle or its mirror image
+    assert math.degrees(err) <= 0.5, (obj, math.degrees(start), math.degrees(real))
+
+
+def test_the_first_width_gives_the_square_its_angle():
+    """A 30 mm square turned by theta (0-45 deg) is a (cos theta + sin theta) across parallel
+    fingers (a = 30 mm); the hexagon's extent runs from its 30 mm across the faces to
+    30 / cos 30 deg = 34.6 mm across the corners (paper: 30 mm objects)."""
+    from twin.world import PhysicsParams
+    from twinmode.mirror import initial_angle_from_width
+
+    gap = 2 * DEFAULT_GRIPPER.surface_offset_m + 2 * PhysicsParams().contact_gap_m
+
+    def state(width: float, theta=(math.pi / 2, math.pi / 2)) -> GripperState:
+        return GripperState(time_s=0.0, theta_rad=np.array(theta), theta_dot_rad_s=np.zeros(2),
+                            torque_nm=np.zeros(2), palm_width_m=width, palm_width_rate_m_s=0.0)
+
+    a = 0.030
+    for deg in (0.0, 10.0, 27.5, 44.0):
+        th = math.radians(deg)
+        got = initial_angle_from_width("square", state(gap + a * (math.cos(th) + math.sin(th))))
+        assert math.degrees(got) == pytest.approx(deg, abs=0.25)
+    assert math.degrees(initial_angle_from_width("hexagon", state(gap + a / math.cos(
+        math.pi / 6)))) == pytest.approx(30.0, abs=0.25)
+    assert initial_angle_from_width("hexagon", state(gap + a)) == pytest.approx(0.0, abs=1e-9)
+    # a rounded square is narrower across its corners: told the radius, the same width is a
+    # larger angle
+    r = 1.5e-3
+    w45 = (1 - r / (a / 2)) * a * math.sqrt(2) + 2 * r
+    assert math.degrees(initial_angle_from_width("square", state(gap + w45), edge_radius_m=r)) \
+        == pytest.approx(45.0, abs=0.25)
+    # nothing to say: a cylinder, fingers not perpendicular, a palm not closed on the prism
+    assert initial_angle_from_width("cylinder", state(gap + a)) is None
+    assert initial_angle_from_width("square", state(gap + a, (math.radians(80),) * 2)) is None
+    assert initial_angle_from_width("square", state(gap + 0.050)) is None
 
 
 def test_a_lockstep_run_is_deterministic_and_quantised_like_the_servos():

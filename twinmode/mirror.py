@@ -51,6 +51,38 @@ def estimate_initial_x0(first_raw_pa: np.ndarray | None, array,
     return float(array.centers_m[int(np.nanargmax(excess))])
 
 
+def initial_angle_from_width(obj: PrismSpec | str, first: GripperState,
+                             params: PhysicsParams | None = None,
+                             edge_radius_m: float = 0.0) -> float | None:
+    """The prism's angle about its axis (rad, in [0, half its symmetry]) whose extent across
+    the fingers fills the first measured state's palm: Table I step 1 starts with both fingers
+    perpendicular and the object between them at a random angle (paper III-C), the palm closed
+    on it to within ``PhysicsParams.contact_gap_m`` each side (the world's own start). A prism
+    across its corners is wider than across its faces (a 30 mm square at 35 deg: 41.7 mm), so
+    the width says the angle, up to its mirror image (the observer's taxels tell those apart).
+    None: a cylinder, fingers not perpendicular (a session joined mid-roll), or a width
+    outside the prism's range by more than 1 mm (the hand was not closed on it).
+    ``edge_radius_m``: the real prism's edges are rounded by this much (m; the observer's
+    :attr:`~twinmode.observer.ObserverParams.edge_radius_m`): its extent is the rounded one."""
+    o = resolve_object(obj)
+    th = np.asarray(first.theta_rad, dtype=float)
+    if o.is_cylinder or not np.all(np.abs(th - math.pi / 2) < math.radians(2.0)):
+        return None
+    p = params or PhysicsParams()
+    extent = float(first.palm_width_m) - 2 * DEFAULT_GRIPPER.surface_offset_m \
+        - 2 * p.contact_gap_m
+    half = math.pi / o.sides
+    angles = np.linspace(0.0, half, 721)
+    v = o.polygon_xz()
+    x = np.cos(angles)[:, None] * v[None, :, 0] + np.sin(angles)[:, None] * v[None, :, 1]
+    widths = x.max(axis=1) - x.min(axis=1)
+    if edge_radius_m > 0:  # the inset polygon grown back by r (twinmode.observer)
+        widths = (1.0 - edge_radius_m / (o.inscribed_diameter_m / 2)) * widths + 2 * edge_radius_m
+    if not widths.min() - 1e-3 <= extent <= widths.max() + 1e-3:
+        return None
+    return float(angles[int(np.argmin(np.abs(widths - extent)))])
+
+
 class Mirror:
     """A simulated E-TRoll that mirrors measured joint states, with the object simulated.
 
@@ -66,7 +98,7 @@ class Mirror:
     DRIVES = ("current", "compliant")
 
     def __init__(self, obj: PrismSpec | str, first: GripperState, *, x0_m: float = 0.0,
-                 angle0_rad: float = 0.0, params: PhysicsParams | None = None,
+                 angle0_rad: float | None = None, params: PhysicsParams | None = None,
                  sensor: StreamingSensor | None = None, drive: str = "current",
                  resync: bool = False, events: list[DriveEvent] | None = None,
                  observe: bool = True, observer: ObserverParams | None = None) -> None:
@@ -78,7 +110,18 @@ class Mirror:
         if drive not in self.DRIVES:
             raise ValueError(f"drive must be one of {self.DRIVES}, got {drive!r}")
         self.drive = drive
-        self.world = SimWorld(self.obj, x0_m=x0_m, angle0_rad=angle0_rad, params=params)
+        palm = None
+        if angle0_rad is None:  # with the observer: the angle the first width says
+            angle0_rad = (initial_angle_from_width(
+                self.obj, first, params, (observer or ObserverParams()).edge_radius_m)
+                if observe else None)
+            if angle0_rad is not None:
+                palm = width  # the world starts as the hand stands, closed on the object
+            angle0_rad = angle0_rad or 0.0
+        #: the object's starting angle about its axis, rad
+        self.angle0_rad = float(angle0_rad)
+        self.world = SimWorld(self.obj, x0_m=x0_m, angle0_rad=angle0_rad, palm_width_m=palm,
+                              params=params)
         if drive == "compliant":
             self.world.soften_finger_surfaces(self.COMPLIANT_STIFFNESS_N_M,
                                               self.COMPLIANT_DAMPING_N_S_M)
@@ -379,6 +422,8 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
     return {"t": np.asarray(t, dtype=float), "real_raw": real, "predicted_raw": predicted,
             "inputs": inputs, "states": states, "object_pos": inputs.object_pos_m,
             "object_quat": inputs.object_quat_xyzw, "x0_m": x0, "object": obj,
+            # the twin's object's starting angle: the first width's (initial_angle_from_width)
+            "angle0_rad": m.angle0_rad,
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,

@@ -93,6 +93,12 @@ class ObserverParams:
     #: left the hand); 0.1 mm is of the order of the solver's own penetrations (0.03-0.6 mm,
     #: measured on rolls).
     max_width_step_m: float = 0.1e-3
+    #: The first fix: once the belief is this narrow (sd) on a tick with taxels, the twin's
+    #: object is moved to its estimate in one step (its placement was unknown until then;
+    #: assumption: about the sd of a settled belief, 0.5-2 mm and under 2 deg on the default
+    #: plant's sessions).
+    place_sd_along_m: float = 1.5e-3
+    place_sd_angle_rad: float = math.radians(3.0)
     #: The belief's grid: along the strip +-20 mm (the placement's 10 mm and a margin) at
     #: 0.25 mm (stage 0's own grid step, so a candidate's load pattern moves by whole steps;
     #: against 0.5 mm it took a calibrated cylinder's p50 from 0.27 to 0.18 mm and its NRMSE
@@ -126,7 +132,8 @@ class ObserverParams:
         for name in ("prior_along_sd_m", "process_along_m_per_sqrt_s",
                      "process_angle_rad_per_sqrt_s", "gap_sd_m", "taxel_sd_n",
                      "amplitude_sd", "max_step_along_m", "max_step_angle_rad",
-                     "max_width_step_m", "grid_half_range_along_m", "grid_step_along_m",
+                     "max_width_step_m", "place_sd_along_m", "place_sd_angle_rad",
+                     "grid_half_range_along_m", "grid_step_along_m",
                      "grid_step_angle_rad", "tempering", "scan_below_sd_m",
                      "scan_step_along_m"):
             v = getattr(self, name)
@@ -289,6 +296,9 @@ class ObjectObserver:
         self._lost_run = 0
         #: times the observer found the object outside its belief and searched the prior again
         self.reacquired = 0
+        #: the twin's object was placed where the first confident belief put it (see
+        #: ``place_sd_*``); until then (and again after a reacquisition) it is not
+        self.placed = False
 
     def _prior(self) -> np.ndarray:
         """The placement prior: along, the paper's range (a Gaussian of its sd); any angle."""
@@ -541,9 +551,17 @@ class ObjectObserver:
             self.belief = self._prior()
             self._lost_run = 0
             self.reacquired += 1
-        m_s, m_a, _, _ = self._estimate()
+            self.placed = False
+        m_s, m_a, sd_s, sd_a = self._estimate()
         c_s = float(np.clip(m_s, -p.max_step_along_m, p.max_step_along_m))
         c_a = float(np.clip(m_a, -p.max_step_angle_rad, p.max_step_angle_rad))
+        if not self.placed and taxels and sd_s <= p.place_sd_along_m \
+                and sd_a <= p.place_sd_angle_rad:
+            # the first confident fix: the twin's object goes there at once (its placement was
+            # never known; a prism's mirror image has the same width, so the fingers feel no
+            # jump), unless the turn would press it into the fingers (below)
+            self.placed = True
+            c_s, c_a = m_s, m_a
         if c_a and gap:  # squeezed: never press the object into the fingers
             from scipy.spatial.transform import Rotation
 

@@ -23,7 +23,9 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
                                  (a replay follows it); zeros and NaN sd with the observer off.
                                  attrs: fields, enabled, reacquired (times the object was
                                  searched for again), edge_radius_m (the real object's edge
-                                 radius the observer was told, m)
+                                 radius the observer was told, m), angle0_rad (the twin's
+                                 object's starting angle about its axis: the one whose width
+                                 the first measured palm width says, twinmode.mirror)
     /tick_s            (T,)   s   the tick's own compute time (taxel drain + mirror step; the
                                   session write that follows it is not in it)
     /taxels/used_channels, calibration_slope, calibration_intercept
@@ -291,4 +293,5 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
     return w.close(ended, drive_events=session.get("drive_events"),
                    observer={"enabled": corr is not None,
                              "reacquired": int(session.get("reacquired", 0)),
-                             "edge_radius_m": float(session.get("edge_radius_m", 0.0))})
+                             "edge_radius_m": float(session.get("edge_radius_m", 0.0)),
+                             "angle0_rad": float(session.get("angle0_rad", 0.0))})
