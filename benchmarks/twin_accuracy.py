@@ -42,7 +42,9 @@ sessions of one hand do; the plant seed moves the placement, the noise and the d
 
 Plants: ``default`` (the emulator's default plant file), ``far`` (examples/far_plant.toml:
 30 % gain spread, 2 mm hole offset) and two whose physics differ in kind from the twin's:
-``soft`` (examples/soft_plant.toml: softer rubber, a heavier object with rounded edges) and
+``soft`` (examples/soft_plant.toml: softer rubber, a heavier object with rounded edges; the
+observer is told the edges' radius, as docs/twin.md tells a researcher to measure and give it:
+``etroll twin --object-edge-mm``; the rubber, mass and friction it is not told) and
 ``sloppy`` (examples/sloppy_plant.toml: servo backlash and compliance). Plant seeds 301,
 302, 303 by default: the observer's noise model was set looking at seeds 11-14, 101-103 and
 201-203, never at these.
@@ -125,16 +127,28 @@ def plant_params(object_name: str, plant_name: str, seed: int, strip_seed: int):
     return dataclasses.replace(params, object=object_name, seed=seed, taxel_gains=gains)
 
 
+def observer_params(plant_name: str):
+    """The observer as a researcher runs it on the plant's object: told the prism's edge
+    radius when the object's edges are rounded (measured with calipers; ``etroll twin
+    --object-edge-mm``, docs/twin.md), the twin's defaults otherwise."""
+    from twinmode.observer import ObserverParams
+
+    params, _ = load_plant_file(PLANTS[plant_name])
+    return ObserverParams(edge_radius_m=params.edge_radius_m)
+
+
 def session(object_name: str, plant_name: str, seed: int, strip_seed: int) -> tuple[dict, dict]:
     params = plant_params(object_name, plant_name, seed, strip_seed)
     rec = lockstep_run(params, seed=seed)
+    observer = observer_params(plant_name)
     row: dict = {"object": object_name, "plant": plant_name, "seed": seed,
+                 "observer_edge_radius_mm": round(observer.edge_radius_m * 1e3, 3),
                  "x0_mm": rec["config"]["x0_m"] * 1e3,
                  "angle0_deg": math.degrees(rec["config"]["angle0_rad"])}
     walls = {}
     for observe in (True, False):
         t0 = time.perf_counter()
-        out = replay(rec, observe=observe)
+        out = replay(rec, observe=observe, observer=observer)
         walls[observe] = time.perf_counter() - t0
         pos, ang = errors(out, rec["truth"], object_name)
         key = "observer" if observe else "physics_only"
@@ -216,7 +230,7 @@ def calibration_figures(object_name: str, plant_name: str, rows: list[dict], rec
     for i, rec in enumerate(recs):
         sensor = StreamingSensor(object_name, array, cal, None, with_drift=False,
                                  rate_hz=float(rec["rate_hz"]))
-        out = replay(rec, sensor=sensor)
+        out = replay(rec, sensor=sensor, observer=observer_params(plant_name))
         calibrated.append(compared(out, work / f"calibrated_{i}.h5"))
         pos, ang = errors(out, rec["truth"], object_name)
         tracked.append((float(np.percentile(pos, 95)), float(np.percentile(ang, 95))))
@@ -356,6 +370,7 @@ def run_cells(args: argparse.Namespace, objects: list[str], plants: list[str], l
             cell = {
                 "figure": "twin object error", "object": obj, "plant": plant,
                 "sessions": len(rows), "seeds": [r["seed"] for r in rows],
+                "observer_edge_radius_mm": rows[0]["observer_edge_radius_mm"],
                 "observer_pos_p50_mm": [round(r["observer"]["pos_p50_mm"], 3) for r in rows],
                 "observer_pos_p95_mm": [round(r["observer"]["pos_p95_mm"], 3) for r in rows],
                 "observer_angle_p95_deg": [round(r["observer"]["angle_p95_deg"], 2)

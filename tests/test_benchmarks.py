@@ -166,8 +166,12 @@ def smoke_runs() -> dict[str, subprocess.CompletedProcess]:
         return subprocess.run([sys.executable, str(BENCH / name), *SMOKE[name][0]],
                               capture_output=True, text=True, timeout=900)
 
+    # the longest first (measured, 2 cores: 24-30 s each), so that neither worker is left
+    # with a long one at the end while the other idles
+    slow = ["physics_bands.py", "twin_loop.py", "twin_accuracy.py", "calibration_payoff.py"]
+    order = [n for n in slow if n in SMOKE] + sorted(set(SMOKE) - set(slow))
     with ThreadPoolExecutor(max_workers=2) as pool:
-        return dict(zip(sorted(SMOKE), pool.map(run, sorted(SMOKE)), strict=True))
+        return dict(zip(order, pool.map(run, order), strict=True))
 
 
 @pytest.mark.parametrize("name", sorted(SMOKE))
