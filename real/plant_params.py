@@ -126,26 +126,11 @@ class PlantParams:
         return round(self.return_delay_s / ct.RETURN_DELAY_UNIT_S)
 
     def prism(self):
-        """The plant's object: the named one, its edges rounded by ``edge_radius_m`` (a
-        polygon's corners replaced by arcs: the inset polygon grown back by the radius,
-        shapely's buffer; the cylinder is unchanged)."""
-        from urdf.spec import PrismSpec, resolve_object
+        """The plant's object: the named one, its edges rounded by ``edge_radius_m``
+        (:func:`urdf.spec.rounded_prism`; the cylinder is unchanged)."""
+        from urdf.spec import rounded_prism
 
-        obj = resolve_object(self.object)
-        if obj.is_cylinder or self.edge_radius_m <= 0:
-            return obj
-        from shapely.geometry import Polygon
-
-        r = self.edge_radius_m
-        outline = Polygon(obj.polygon_xz()).buffer(-r).buffer(r, quad_segs=4)
-        v = np.asarray(outline.exterior.coords)[:-1]
-        if Polygon(v).exterior.is_ccw is False:
-            v = v[::-1]
-        return PrismSpec(name=f"{obj.name}_r{int(round(r * 1e5))}", sides=len(v),
-                         inscribed_diameter_m=obj.inscribed_diameter_m, height_m=obj.height_m,
-                         infill=obj.infill, shell_thickness_m=obj.shell_thickness_m,
-                         density_kg_m3=obj.density_kg_m3, friction=obj.friction,
-                         rgba=obj.rgba, vertices_m=tuple(map(tuple, v.tolist())))
+        return rounded_prism(self.object, self.edge_radius_m)
 
     def physics(self):
         """The plant's physics (twin.world.PhysicsParams): its frictions, mass, rubber."""

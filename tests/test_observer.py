@@ -27,7 +27,7 @@ from twinmode.observer import (
     session_problems,
     strip_gap_m,
 )
-from urdf.spec import DEFAULT_GRIPPER, resolve_object
+from urdf.spec import DEFAULT_GRIPPER, resolve_object, rounded_prism
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1] / "benchmarks"))
 from twin_accuracy import errors  # noqa: E402
@@ -139,7 +139,7 @@ def test_the_first_width_gives_the_square_its_angle():
     # larger angle
     r = 1.5e-3
     w45 = (1 - r / (a / 2)) * a * math.sqrt(2) + 2 * r
-    assert math.degrees(initial_angle_from_width("square", state(gap + w45), edge_radius_m=r)) \
+    assert math.degrees(initial_angle_from_width(rounded_prism("square", r), state(gap + w45))) \
         == pytest.approx(45.0, abs=0.25)
     # nothing to say: a cylinder, fingers not perpendicular, a palm not closed on the prism
     assert initial_angle_from_width("cylinder", state(gap + a)) is None
@@ -328,6 +328,37 @@ def test_a_rounded_prism_is_followed_once_the_observer_knows_its_edge():
     assert ang[0.0] > 3.0  # the control: the rounding matters
     assert ang[1.5e-3] <= 3.0
     assert pos[1.5e-3] < pos[0.0]
+
+
+def test_a_twin_told_the_edge_radius_mirrors_the_rounded_prism():
+    """Told the real prism's edge radius, the twin's object is the plant's own rounded prism
+    (one function makes both): its physics, the taxels it senses and the observer's widths;
+    the session keeps the object's name and says the radius, and a calibration on it
+    computes the strip's loads with the rounded prism, not the sharp one."""
+    from twinmode.calibrate.sessions import prepare
+    from twinmode.mirror import Mirror
+
+    r = 1.5e-3
+    plant = dataclasses.replace(PlantParams(object="square"), edge_radius_m=r).prism()
+    rec = lockstep_run(dataclasses.replace(PlantParams(), object="square", edge_radius_m=r),
+                       seed=3)
+    first = GripperState(time_s=0.0, theta_rad=np.asarray(rec["theta"][0]),
+                         theta_dot_rad_s=np.zeros(2), torque_nm=np.zeros(2),
+                         palm_width_m=float(rec["palm_width"][0]), palm_width_rate_m_s=0.0)
+    with Mirror("square", first, observer=ObserverParams(edge_radius_m=r)) as m:
+        assert m.obj == plant and m.sensor.obj == plant and m.observer.obj == plant
+    with Mirror("square", first) as m:
+        assert m.obj.edge_radius_m == 0.0 and m.obj.sides == 4
+    n = 120
+    short = {**rec, **{k: rec[k][:n] for k in ("phase", "t", "theta", "theta_dot", "torque",
+                                                  "palm_width", "palm_width_rate")},
+             "taxels": {"raw": rec["taxels"]["raw"][:n]}}
+    out = replay(short, observer=ObserverParams(edge_radius_m=r))
+    assert out["object"] == "square" and out["edge_radius_m"] == r
+    array, _ = unit()
+    rounded, sharp = prepare(out, array, 0), prepare({**out, "edge_radius_m": 0.0}, array, 0)
+    loaded = rounded.load.max(axis=1) > 0
+    assert loaded.any() and not np.allclose(rounded.load[loaded], sharp.load[loaded])
 
 
 def test_etroll_twin_takes_the_objects_edge_radius(tmp_path):

@@ -42,6 +42,25 @@ def test_a_rounded_square_keeps_its_faces_and_loses_its_corners():
     expected = (0.015 - 1.5e-3) * math.sqrt(2) + 1.5e-3
     assert obj.circumradius_m == pytest.approx(expected, rel=2e-3)
     assert PlantParams(object="cylinder", edge_radius_m=1.5e-3).prism().name == "cylinder"
+    # still a square: its outline has 20 vertices, its symmetry is a quarter turn
+    assert obj.sides > 4 and obj.symmetry_sides == 4
+    assert obj.symmetry_rad == pytest.approx(math.pi / 2)
+    assert obj.edge_radius_m == pytest.approx(1.5e-3)
+    # across the corners (45 deg) it is 2 r (sqrt 2 - 1) narrower than the sharp 30 sqrt 2 mm
+    assert obj.width_along_x(math.pi / 4) == pytest.approx(
+        0.030 * math.sqrt(2) - 2 * 1.5e-3 * (math.sqrt(2) - 1), rel=2e-3)
+    assert obj.width_along_x(0.0) == pytest.approx(0.030, abs=1e-6)
+
+
+def test_rounding_is_checked():
+    from urdf.spec import rounded_prism
+
+    assert rounded_prism("hexagon", 0.0).name == "hexagon"
+    for bad in (-1e-3, 0.006, math.nan):
+        with pytest.raises(ValueError, match="0-5 mm"):
+            rounded_prism("square", bad)
+    with pytest.raises(ValueError, match="already rounded"):
+        rounded_prism(rounded_prism("square", 1e-3), 1e-3)
 
 
 def test_the_example_plants_load_and_their_knobs_act():

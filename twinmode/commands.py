@@ -101,8 +101,9 @@ def _add_twin(sub: argparse._SubParsersAction) -> None:
                    "object is; docs/twin.md)")
     p.add_argument("--object-edge-mm", type=finite_float, default=0.0, metavar="MM",
                    help="the real object's edges are rounded by this radius, mm (measured on "
-                   "it; default 0: as sharp as the twin's prism). The observer then predicts "
-                   "the rounded prism's width between the fingers (docs/twin.md)")
+                   "it; default 0: as sharp as the twin's prism). The twin's prism is then "
+                   "rounded as much: its physics, its taxel loads and the widths the observer "
+                   "predicts (docs/twin.md)")
     p.add_argument("--x0-mm", type=finite_float, default=None, metavar="MM",
                    help="the object's known placement along the strip from the array midpoint, "
                    "mm (a jig put it there): the twin's object starts there. With --no-observer "

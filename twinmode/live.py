@@ -205,7 +205,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
         if mirror is not None:
             if mirror.observer is not None:
                 info["reacquired"] = mirror.observer.reacquired
-                info["edge_radius_m"] = mirror.observer.params.edge_radius_m
+            info["edge_radius_m"] = mirror.obj.edge_radius_m
             info["angle0_rad"] = mirror.angle0_rad
             mirror.close()
         if ended == "complete" and health["t"]:

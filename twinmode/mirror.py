@@ -30,7 +30,7 @@ from twin.gripper import DriveEvent, Finger, GripperState
 from twin.taxels import StreamingSensor
 from twin.world import PhysicsParams, SimWorld
 from twinmode.observer import OBSERVER_FIELDS, Correction, ObjectObserver, ObserverParams
-from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
+from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object, rounded_prism
 
 
 def estimate_initial_x0(first_raw_pa: np.ndarray | None, array,
@@ -52,8 +52,7 @@ def estimate_initial_x0(first_raw_pa: np.ndarray | None, array,
 
 
 def initial_angle_from_width(obj: PrismSpec | str, first: GripperState,
-                             params: PhysicsParams | None = None,
-                             edge_radius_m: float = 0.0) -> float | None:
+                             params: PhysicsParams | None = None) -> float | None:
     """The prism's angle about its axis (rad, in [0, half its symmetry]) whose extent across
     the fingers fills the first measured state's palm: Table I step 1 starts with both fingers
     perpendicular and the object between them at a random angle (paper III-C), the palm closed
@@ -61,9 +60,8 @@ def initial_angle_from_width(obj: PrismSpec | str, first: GripperState,
     across its corners is wider than across its faces (a 30 mm square at 35 deg: 41.7 mm), so
     the width says the angle, up to its mirror image (the observer's taxels tell those apart).
     None: a cylinder, fingers not perpendicular (a session joined mid-roll), or a width
-    outside the prism's range by more than 1 mm (the hand was not closed on it).
-    ``edge_radius_m``: the real prism's edges are rounded by this much (m; the observer's
-    :attr:`~twinmode.observer.ObserverParams.edge_radius_m`): its extent is the rounded one."""
+    outside the prism's range by more than 1 mm (the hand was not closed on it). A rounded
+    prism (urdf.spec.rounded_prism) gives its own, rounded extent."""
     o = resolve_object(obj)
     th = np.asarray(first.theta_rad, dtype=float)
     if o.is_cylinder or not np.all(np.abs(th - math.pi / 2) < math.radians(2.0)):
@@ -71,13 +69,11 @@ def initial_angle_from_width(obj: PrismSpec | str, first: GripperState,
     p = params or PhysicsParams()
     extent = float(first.palm_width_m) - 2 * DEFAULT_GRIPPER.surface_offset_m \
         - 2 * p.contact_gap_m
-    half = math.pi / o.sides
+    half = o.symmetry_rad / 2
     angles = np.linspace(0.0, half, 721)
     v = o.polygon_xz()
     x = np.cos(angles)[:, None] * v[None, :, 0] + np.sin(angles)[:, None] * v[None, :, 1]
     widths = x.max(axis=1) - x.min(axis=1)
-    if edge_radius_m > 0:  # the inset polygon grown back by r (twinmode.observer)
-        widths = (1.0 - edge_radius_m / (o.inscribed_diameter_m / 2)) * widths + 2 * edge_radius_m
     if not widths.min() - 1e-3 <= extent <= widths.max() + 1e-3:
         return None
     return float(angles[int(np.argmin(np.abs(widths - extent)))])
@@ -102,7 +98,9 @@ class Mirror:
                  sensor: StreamingSensor | None = None, drive: str = "current",
                  resync: bool = False, events: list[DriveEvent] | None = None,
                  observe: bool = True, observer: ObserverParams | None = None) -> None:
-        self.obj = resolve_object(obj)
+        #: the twin's object: the named one, its edges rounded as the real one's when the
+        #: observer is told their radius (``ObserverParams.edge_radius_m``)
+        self.obj = rounded_prism(resolve_object(obj), (observer or ObserverParams()).edge_radius_m)
         width = float(first.palm_width_m)
         g = DEFAULT_GRIPPER
         if not (math.isfinite(width) and g.palm_width_min_m <= width <= g.palm_width_max_m):
@@ -112,9 +110,7 @@ class Mirror:
         self.drive = drive
         palm = None
         if angle0_rad is None:  # with the observer: the angle the first width says
-            angle0_rad = (initial_angle_from_width(
-                self.obj, first, params, (observer or ObserverParams()).edge_radius_m)
-                if observe else None)
+            angle0_rad = initial_angle_from_width(self.obj, first, params) if observe else None
             if angle0_rad is not None:
                 palm = width  # the world starts as the hand stands, closed on the object
             angle0_rad = angle0_rad or 0.0
@@ -126,6 +122,7 @@ class Mirror:
             self.world.soften_finger_surfaces(self.COMPLIANT_STIFFNESS_N_M,
                                               self.COMPLIANT_DAMPING_N_S_M)
         self.sensor = sensor or StreamingSensor(self.obj)
+        self.sensor.obj = self.obj  # it senses the twin's object (a rounded one, if told)
         #: the observer that pulls the twin's object towards the real one (twinmode.observer);
         #: None: the object moves by the twin's physics alone
         self.observer = ObjectObserver(self.obj, self.sensor.array, self.sensor.calibration,
@@ -428,7 +425,7 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,
             "observer": corrections if observe else None, "reacquired": reacquired,
-            "edge_radius_m": (observer or ObserverParams()).edge_radius_m if observe else 0.0,
+            "edge_radius_m": m.obj.edge_radius_m,
             # the object's track along the strip is known (a known placement, the twin's
             # physics from there) rather than placed by the taxels (the observer, or
             # estimate_initial_x0): only then can a calibration tell a hole offset from it

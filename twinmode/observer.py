@@ -48,7 +48,7 @@ from twin.geometry import surface_frames
 from twin.gripper import Finger, GripperState
 from twin.sensor import circle_gap_profile, gap_profile, profile_grid, surface_pressure
 from twin.taxels import across_extent, boundary_from_pose
-from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object
+from urdf.spec import DEFAULT_GRIPPER, PrismSpec, resolve_object, rounded_prism
 
 
 @dataclass(frozen=True)
@@ -104,10 +104,11 @@ class ObserverParams:
     #: against 0.5 mm it took a calibrated cylinder's p50 from 0.27 to 0.18 mm and its NRMSE
     #: from 0.013 to 0.009, measured on the twin_accuracy plant, seed 301), and the angle at
     #: 2 deg over one period of the object's symmetry.
-    #: The real object's edges rounded by this radius, m (0: as sharp as the twin's prism). The
-    #: gap a candidate angle predicts is the rounded prism's extent, (1 - r / a) w + 2 r for a
-    #: sharp extent w and inradius a (the inset polygon grown back by r); a worn or coarsely
-    #: printed prism is up to 1.2 mm narrower across its corners than the twin's.
+    #: The real object's edges rounded by this radius, m (0: as sharp as the twin's prism;
+    #: ``etroll twin --object-edge-mm``, measured with calipers). The twin's object is then
+    #: the rounded prism (urdf.spec.rounded_prism): its physics, the taxels' loads and the
+    #: widths a candidate angle predicts; a worn or coarsely printed 30 mm square is 1.2 mm
+    #: narrower across its corners than a sharp one.
     edge_radius_m: float = 0.0
     grid_half_range_along_m: float = 20e-3
     grid_step_along_m: float = 0.25e-3
@@ -252,9 +253,11 @@ class ObjectObserver:
                  params: ObserverParams | None = None, rate_hz: float = 45.0) -> None:
         from scipy import ndimage  # noqa: F401  (imported now: a live tick cannot pay it)
 
-        self.obj = resolve_object(obj)
-        self.array, self.calibration = array, calibration
         self.params = p = params or ObserverParams()
+        self.obj = resolve_object(obj)
+        if p.edge_radius_m > 0 and self.obj.edge_radius_m == 0:  # the real prism's outline
+            self.obj = rounded_prism(self.obj, p.edge_radius_m)
+        self.array, self.calibration = array, calibration
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.dt = 1.0 / float(rate_hz)
@@ -263,7 +266,7 @@ class ObjectObserver:
             self._symmetry = 2.0 * math.pi
             self.angles = np.zeros(1)
         else:
-            self._symmetry = 2.0 * math.pi / self.obj.sides if self.obj.sides else 2.0 * math.pi
+            self._symmetry = self.obj.symmetry_rad
             n_a = max(3, int(round(self._symmetry / p.grid_step_angle_rad)))
             self.angles = (np.arange(n_a) - n_a // 2) * (self._symmetry / n_a)
         n_s = 2 * int(round(p.grid_half_range_along_m / p.grid_step_along_m)) + 1
@@ -468,10 +471,6 @@ class ObjectObserver:
         used = 0
         if gap:
             widths = self._width(mats_a, normal)
-            r = p.edge_radius_m
-            if r > 0:  # the real object's rounded corners (the twin's own object is sharp)
-                a = self.obj.inscribed_diameter_m / 2
-                widths = (1.0 - r / a) * widths + 2.0 * r
             w0 = self._width(m0[None], normal)[0]
             along0 = float((pos - o_s) @ along_axis)
             meas = strip_gap_m(measured, along0) - strip_gap_m(twin, along0)

@@ -161,6 +161,11 @@ class PrismSpec:
     # A user-supplied convex cross-section instead of a regular polygon: (x, z) vertices in m,
     # counter-clockwise about the origin (its centroid is moved to the origin).
     vertices_m: tuple[tuple[float, float], ...] | None = None
+    #: The outline's rotational symmetry (a square with rounded corners is still a square: 4,
+    #: though its outline has 20 vertices); None: ``sides``.
+    symmetry_sides: int | None = None
+    #: The radius its corners were rounded by (:func:`rounded_prism`), m; 0: sharp.
+    edge_radius_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
@@ -189,6 +194,13 @@ class PrismSpec:
     @property
     def is_cylinder(self) -> bool:
         return self.sides == 0
+
+    @property
+    def symmetry_rad(self) -> float:
+        """The angle about its axis that maps the cross-section onto itself, rad (2 pi for a
+        cylinder, whose angle nothing measures)."""
+        n = self.symmetry_sides or self.sides
+        return 2.0 * math.pi / n if n else 2.0 * math.pi
 
     @property
     def circumradius_m(self) -> float:
@@ -274,6 +286,34 @@ EXTRA_OBJECTS: dict[str, PrismSpec] = {
 ALL_OBJECTS: dict[str, PrismSpec] = {**OBJECTS, **EXTRA_OBJECTS}
 
 DEFAULT_GRIPPER = GripperSpec()
+
+
+def rounded_prism(obj: PrismSpec | str, radius_m: float) -> PrismSpec:
+    """``obj`` with its edges rounded by ``radius_m`` (m, 0-5 mm): the polygon's corners replaced
+    by arcs, the inset polygon grown back by the radius (shapely's buffer, four segments a
+    quarter circle), as a worn or coarsely printed prism is. Its faces are the sharp prism's,
+    its extent across the corners 2 r (1 / cos(pi / n) - 1) smaller (for a 30 mm square and
+    1.5 mm: 1.2 mm). The cylinder, or a radius of 0, gives ``obj`` itself."""
+    obj = resolve_object(obj)
+    if not (isinstance(radius_m, int | float) and math.isfinite(radius_m)
+            and 0 <= radius_m <= 0.005):
+        raise ValueError(f"edge radius must be 0-5 mm, got {radius_m!r} m")
+    if obj.is_cylinder or radius_m <= 0:
+        return obj
+    if obj.edge_radius_m > 0:
+        raise ValueError(f"{obj.name} is already rounded")
+    from shapely.geometry import Polygon
+
+    outline = Polygon(obj.polygon_xz()).buffer(-radius_m).buffer(radius_m, quad_segs=4)
+    v = np.asarray(outline.exterior.coords)[:-1]
+    if Polygon(v).exterior.is_ccw is False:
+        v = v[::-1]
+    return PrismSpec(name=f"{obj.name}_r{int(round(radius_m * 1e5))}", sides=len(v),
+                     inscribed_diameter_m=obj.inscribed_diameter_m, height_m=obj.height_m,
+                     infill=obj.infill, shell_thickness_m=obj.shell_thickness_m,
+                     density_kg_m3=obj.density_kg_m3, friction=obj.friction, rgba=obj.rgba,
+                     vertices_m=tuple(map(tuple, v.tolist())),
+                     symmetry_sides=obj.symmetry_sides or obj.sides, edge_radius_m=radius_m)
 
 
 def resolve_object(obj: PrismSpec | str) -> PrismSpec:

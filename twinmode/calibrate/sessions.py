@@ -52,6 +52,8 @@ def load_session(path: str | os.PathLike[str]) -> dict:
     out = {"name": str(path), "real_raw": s["real_raw"], "predicted_raw": s["predicted_raw"],
            "inputs": {n: s[f"sensor_inputs/{n}"] for n in names}, "object": str(s["object"]),
            "rate_hz": float(s["rate_hz"]),
+           # the real object's edge radius the twin was told (its object was the rounded one)
+           "edge_radius_m": float(s.get("observer_info", {}).get("edge_radius_m", 0.0)),
            # written before the attribute existed: the track is not known to be the truth
            "placement_known": bool(s.get("placement_known", 0))}
     if "used_channels" in s.get("taxels", {}):
@@ -112,7 +114,7 @@ def prepare(session: dict | str | os.PathLike[str], base: BarometerArray,
     ready for the fit against the twin's unit ``base``: its stage 0 (line loads) computed once,
     its masks; ValueError (one line naming the session) for a session the fit cannot use."""
     from twin.taxels import across_extent, line_loads
-    from urdf.spec import resolve_object
+    from urdf.spec import resolve_object, rounded_prism
 
     s = load_session(session) if not isinstance(session, dict) else session
     name = str(s.get("name", f"session {index}"))
@@ -120,7 +122,8 @@ def prepare(session: dict | str | os.PathLike[str], base: BarometerArray,
     try:
         real = np.asarray(s["real_raw"], dtype=float)
         inputs = _inputs_dict(s["inputs"])
-        obj = resolve_object(s["object"])
+        # the object the twin mirrored: rounded as the real one, if it was told so
+        obj = rounded_prism(resolve_object(s["object"]), float(s.get("edge_radius_m", 0.0)))
     except KeyError as e:
         raise ValueError(f"{name}: a session needs real_raw, inputs and object ({e})") from None
     n = p.n_taxels
