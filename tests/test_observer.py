@@ -114,6 +114,24 @@ def test_the_twins_prism_starts_at_the_angle_the_first_width_says(tracked):
     assert math.degrees(err) <= 0.5, (obj, math.degrees(start), math.degrees(real))
 
 
+@pytest.mark.parametrize("seed", [213, 214])
+def test_the_twin_keeps_the_mirror_image_the_taxels_fit(seed):
+    """A square held on its corners at theta and at 90 deg - theta is as wide between the
+    fingers: the width says theta (0-45 deg), and the twin of the mirror image, mirrored beside
+    it, is kept when its taxels fit better. Seed 213's plant holds the square at 79.6 deg (the
+    mirror image of the width's 10.4), seed 214's at 4.4 deg (the width's own): the twin keeps
+    the one the plant holds, and its angle is within the 3 deg target from 0.2 s to 2 s (the
+    grasp, and the roll's first second)."""
+    rec = lockstep_run(dataclasses.replace(PlantParams(), object="square"), seed=seed)
+    real = math.degrees(rec["config"]["angle0_rad"]) % 90.0
+    out = replay(rec)
+    assert out["mirror_chosen"] is (real > 45.0), (real, math.degrees(out["angle0_rad"]))
+    t = out["t"] - out["t"][0]
+    _, ang = errors(out, rec["truth"], "square")
+    window = (t >= 0.2) & (t <= 2.0)
+    assert ang[window].max() <= 3.0, ang[window].max()
+
+
 def test_the_first_width_gives_the_square_its_angle():
     """A 30 mm square turned by theta (0-45 deg) is a (cos theta + sin theta) across parallel
     fingers (a = 30 mm); the hexagon's extent runs from its 30 mm across the faces to

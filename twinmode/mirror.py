@@ -84,7 +84,15 @@ class Mirror:
 
     ``first``: the first measured state (the world starts from it: palm width and finger
     angles); ``x0_m``/``angle0_rad``: the object's initial pose (see
-    :func:`estimate_initial_x0`). ``sensor``: the taxel model whose readings are predicted."""
+    :func:`estimate_initial_x0`; ``angle0_rad`` None with the observer on: the angle the first
+    width says, :func:`initial_angle_from_width`). ``sensor``: the taxel model whose readings
+    are predicted. ``palm_width_m``: the world's starting palm width (default: the first
+    state's when the angle came from it, else closed on the object).
+
+    A prism held on its corners has a mirror image of the same width, which the strip tells
+    apart only by the shape of a corner's pressure: that twin is mirrored beside this one from
+    the first tick, and the one whose predicted taxels fit the real ones better is kept
+    (``mirror_chosen``; ``MIRROR_RATIO``, ``MIRROR_DECIDE_S``)."""
 
     #: The rubber's contact compliance for the "compliant" drive, N/m and N s/m: E A / t with
     #: E = 1 MPa (the sensor model's foundation), a 50 x 2 mm line patch over t = 3 mm:
@@ -97,10 +105,13 @@ class Mirror:
                  angle0_rad: float | None = None, params: PhysicsParams | None = None,
                  sensor: StreamingSensor | None = None, drive: str = "current",
                  resync: bool = False, events: list[DriveEvent] | None = None,
-                 observe: bool = True, observer: ObserverParams | None = None) -> None:
+                 observe: bool = True, observer: ObserverParams | None = None,
+                 palm_width_m: float | None = None) -> None:
         #: the twin's object: the named one, its edges rounded as the real one's when the
         #: observer is told their radius (``ObserverParams.edge_radius_m``)
-        self.obj = rounded_prism(resolve_object(obj), (observer or ObserverParams()).edge_radius_m)
+        base = resolve_object(obj)
+        self.obj = base if base.edge_radius_m else \
+            rounded_prism(base, (observer or ObserverParams()).edge_radius_m)
         width = float(first.palm_width_m)
         g = DEFAULT_GRIPPER
         if not (math.isfinite(width) and g.palm_width_min_m <= width <= g.palm_width_max_m):
@@ -108,7 +119,7 @@ class Mirror:
         if drive not in self.DRIVES:
             raise ValueError(f"drive must be one of {self.DRIVES}, got {drive!r}")
         self.drive = drive
-        palm = None
+        palm = palm_width_m  # None: the world's own start, closed on the object
         if angle0_rad is None:  # with the observer: the angle the first width says
             angle0_rad = initial_angle_from_width(self.obj, first, params) if observe else None
             if angle0_rad is not None:
@@ -116,6 +127,13 @@ class Mirror:
             angle0_rad = angle0_rad or 0.0
         #: the object's starting angle about its axis, rad
         self.angle0_rad = float(angle0_rad)
+        #: the mirror image's twin (the same width, the other way round), mirrored beside this
+        #: one until ``MIRROR_DECIDE_S``; then the one whose taxels fitted better is kept
+        self._alt: Mirror | None = None
+        self._sse = np.zeros(2)  # the two hypotheses' squared taxel residuals so far, N^2
+        self._bases: list[np.ndarray | None] = [None, None, None]  # real, this, the mirror's
+        #: whether the mirror image was kept (None: no choice was made)
+        self.mirror_chosen: bool | None = None
         self.world = SimWorld(self.obj, x0_m=x0_m, angle0_rad=angle0_rad, palm_width_m=palm,
                               params=params)
         if drive == "compliant":
@@ -144,9 +162,68 @@ class Mirror:
         #: what the sensor model was given at the last tick: (theta_sensing, palm width,
         #: object position (3,), quaternion (4,), strip normal force) in SI units
         self.last_inputs: tuple = ()
+        sym = self.obj.symmetry_rad
+        if palm_width_m is None and palm is not None and observe \
+                and math.radians(2.0) < self.angle0_rad < sym / 2 - math.radians(2.0):
+            # held on its corners: the mirror image has the same width; mirror it too
+            s = self.sensor
+            self._alt = Mirror(self.obj, first, x0_m=x0_m, angle0_rad=sym - self.angle0_rad,
+                               params=params, drive=drive, events=events, observe=observe,
+                               observer=observer, palm_width_m=palm,
+                               sensor=StreamingSensor(self.obj, s.array, s.calibration,
+                                                      rate_hz=s.rate_hz))
 
     def close(self) -> None:
         self.world.close()
+        if self._alt is not None:
+            self._alt.close()
+            self._alt = None
+
+    #: The two mirror images of a prism held on its corners are told apart by how well each
+    #: twin's predicted taxels fit the real ones over the grasp's first second (Table I's first
+    #: phase: the fingers still, the object pressed; measured on held-out sessions, seeds
+    #: 210-219: from 1 s on the choice no longer changed).
+    MIRROR_DECIDE_S = 1.0
+    #: ... or as soon as one twin's summed squared taxel misfit is this many times the other's,
+    #: and at least ``MIRROR_MIN_SSE_N2`` (N^2 over the used taxels: a few ticks of 0.1 N
+    #: misfits; assumption)
+    MIRROR_RATIO = 3.0
+    MIRROR_MIN_SSE_N2 = 0.1
+
+    def _weigh_mirror(self, state: GripperState, pulling: Finger, real_raw, fresh: bool,
+                      predicted: np.ndarray) -> np.ndarray | None:
+        """Step the mirror image's twin beside this one, add both taxel misfits, and at
+        ``MIRROR_DECIDE_S`` keep the better twin (this one, or the mirror image's, whose world,
+        sensor and observer then become this mirror's). Returns the mirror image's prediction
+        when it was kept (its tick, observer included, is done), else None."""
+        alt = self._alt
+        other = alt.step(state, pulling, real_raw, fresh=fresh)
+        if real_raw is None or not np.isfinite(real_raw).all():
+            return None
+        used = list(self.sensor.array.params.used_channels)
+        slope = self.sensor.calibration.slope_pa_per_n[used]
+        streams = (np.asarray(real_raw, dtype=float), predicted, other)
+        for i, x in enumerate(streams):
+            if self._bases[i] is None:
+                self._bases[i] = x[used].copy()
+        real_n = (streams[0][used] - self._bases[0]) / slope
+        for h in (0, 1):
+            pred_n = (streams[h + 1][used] - self._bases[h + 1]) / slope
+            self._sse[h] += float(np.sum((real_n - pred_n) ** 2))
+        lo, hi = sorted(self._sse)
+        clear = hi >= self.MIRROR_RATIO * lo and hi >= self.MIRROR_MIN_SSE_N2
+        if not clear and state.time_s - self.t0 < self.MIRROR_DECIDE_S:
+            return None
+        self.mirror_chosen = bool(self._sse[1] < self._sse[0])
+        self._alt = None
+        if not self.mirror_chosen:
+            alt.close()
+            return None
+        self.world.close()  # the mirror image's twin fitted better: it goes on
+        for k in ("world", "sensor", "observer", "correction", "angle0_rad", "_drives",
+                  "_next_event", "last_inputs"):
+            setattr(self, k, getattr(alt, k))
+        return other
 
     def __enter__(self) -> Mirror:
         return self
@@ -206,6 +283,10 @@ class Mirror:
         self.last_inputs = (float(st.theta_rad[Finger.SENSING]), float(st.palm_width_m), pos,
                             quat, float(force))
         predicted = self.sensor.step(*self.last_inputs)
+        if self._alt is not None:
+            chosen = self._weigh_mirror(state, pulling, real_raw, fresh, predicted)
+            if chosen is not None:  # the mirror image's twin goes on: its tick is done
+                return chosen
         if self.observer is not None and fresh:
             self._observe(state, st, pos, quat, force, real_raw)
         elif self.observer is not None:  # no new taxel sample since the last tick
@@ -421,6 +502,9 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             "object_quat": inputs.object_quat_xyzw, "x0_m": x0, "object": obj,
             # the twin's object's starting angle: the first width's (initial_angle_from_width)
             "angle0_rad": m.angle0_rad,
+            # the prism's mirror image was mirrored beside it and kept (True) or not (False);
+            # None: no choice (a cylinder, a prism on a face or a corner, the observer off)
+            "mirror_chosen": m.mirror_chosen,
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,

@@ -25,7 +25,10 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
                                  searched for again), edge_radius_m (the real object's edge
                                  radius the observer was told, m), angle0_rad (the twin's
                                  object's starting angle about its axis: the one whose width
-                                 the first measured palm width says, twinmode.mirror)
+                                 the first measured palm width says, twinmode.mirror),
+                                 mirror_image (1: the prism's mirror image, mirrored beside it
+                                 for the first ticks, fitted the taxels better and was kept;
+                                 0: it was not; -1: no choice was made)
     /tick_s            (T,)   s   the tick's own compute time (taxel drain + mirror step; the
                                   session write that follows it is not in it)
     /taxels/used_channels, calibration_slope, calibration_intercept
@@ -294,4 +297,6 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
                    observer={"enabled": corr is not None,
                              "reacquired": int(session.get("reacquired", 0)),
                              "edge_radius_m": float(session.get("edge_radius_m", 0.0)),
-                             "angle0_rad": float(session.get("angle0_rad", 0.0))})
+                             "angle0_rad": float(session.get("angle0_rad", 0.0)),
+                             "mirror_image": -1 if session.get("mirror_chosen") is None
+                             else int(session["mirror_chosen"])})
