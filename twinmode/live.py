@@ -207,7 +207,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
                 info["reacquired"] = mirror.observer.reacquired
             info["edge_radius_m"] = mirror.obj.edge_radius_m
             info["angle0_rad"] = mirror.angle0_rad
-            info["mirror_image"] = -1 if mirror.mirror_chosen is None else int(mirror.mirror_chosen)
+            info["mirror_image"] = mirror.mirror_image
             mirror.close()
         if ended == "complete" and health["t"]:
             from twinmode.observer import session_problems

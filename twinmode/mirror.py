@@ -173,6 +173,12 @@ class Mirror:
                                sensor=StreamingSensor(self.obj, s.array, s.calibration,
                                                       rate_hz=s.rate_hz))
 
+    @property
+    def mirror_image(self) -> int:
+        """As sessions record it: 1 the mirror image's twin was kept, 0 it was not, -1 no
+        choice was made (a cylinder, a prism on a face or a corner, the observer off)."""
+        return -1 if self.mirror_chosen is None else int(self.mirror_chosen)
+
     def close(self) -> None:
         self.world.close()
         if self._alt is not None:
@@ -504,7 +510,7 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             "angle0_rad": m.angle0_rad,
             # the prism's mirror image was mirrored beside it and kept (True) or not (False);
             # None: no choice (a cylinder, a prism on a face or a corner, the observer off)
-            "mirror_chosen": m.mirror_chosen,
+            "mirror_chosen": m.mirror_chosen, "mirror_image": m.mirror_image,
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,

@@ -298,5 +298,4 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
                              "reacquired": int(session.get("reacquired", 0)),
                              "edge_radius_m": float(session.get("edge_radius_m", 0.0)),
                              "angle0_rad": float(session.get("angle0_rad", 0.0)),
-                             "mirror_image": -1 if session.get("mirror_chosen") is None
-                             else int(session["mirror_chosen"])})
+                             "mirror_image": int(session.get("mirror_image", -1))})
