@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import real.tactile
+from real.emulator.taxels import EmulatedTaxelPort
 from real.hardware import HardwareConfig
 from real.plant import EmulatedETroll
 from real.plant_params import PlantParams
@@ -64,20 +65,22 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
             flush_every=100,
         )
 
+    write = EmulatedTaxelPort.write_sample
+
+    def gated(port, device_time_us, pressures_pa):
+        if not gate["open"]:
+            return False
+        ok = write(port, device_time_us, pressures_pa)
+        if ok:
+            sent_us.append(int(device_time_us))
+        return ok
+
+    # gated from the plant's first sample: it starts sending as soon as it starts, before the
+    # twin opens the port (a sample left on the line then would be the twin's, not the gate's)
+    monkeypatch.setattr(EmulatedTaxelPort, "write_sample", gated)
     emu = EmulatedETroll(PlantParams(), HardwareConfig())
     try:
         _, taxel_port = emu.start()
-        write = emu.taxels.write_sample
-
-        def gated(device_time_us, pressures_pa):
-            if not gate["open"]:
-                return False
-            ok = write(device_time_us, pressures_pa)
-            if ok:
-                sent_us.append(int(device_time_us))
-            return ok
-
-        emu.taxels.write_sample = gated  # this instance only
         _, error = run_twin(
             emu.host_config(),
             taxel_port,
@@ -93,11 +96,11 @@ def test_a_session_at_100_hz_records_every_taxel_sample_the_emulator_sent(tmp_pa
     assert error is None
     s = read_session(path)
     stream = s["taxel_stream"]
-    # what the gate let through is what the emulator sent to the twin (the plant's own counter
-    # also counts a sample it may write before the gate is installed, the port not yet open)
+    # what the gate let through is what the emulator sent to the twin (the plant counts a
+    # sample the gate held back as dropped)
     sent = len(sent_us)
     assert sent > 300  # a palm study: ~10 s of 45 Hz
-    assert 0 <= emu.stats.taxel_samples - emu.stats.taxel_dropped - sent <= 1
+    assert emu.stats.taxel_samples - emu.stats.taxel_dropped == sent
     assert len(stream["device_s"]) == sent  # every sample the emulator sent, none missed
     np.testing.assert_array_equal(np.round(stream["device_s"] * 1e6).astype(int), sent_us)
     assert stream["raw"].shape == (sent, 12) and np.isfinite(stream["raw"]).all()
