@@ -159,6 +159,8 @@ def session(object_name: str, plant_name: str, seed: int, strip_seed: int) -> tu
                     "angle_p95_deg": float(np.percentile(ang, 95))}
         if observe:
             row[key]["reacquired"] = int(out["reacquired"])
+            # times the twin's object dropped out of a grasp the plant's held and was put back
+            row[key]["regrasps"] = int(len(out["regrasps"]))
         row["_" + key] = out
     row["observer_ms_per_tick"] = (walls[True] - walls[False]) / len(rec["t"]) * 1e3
     return row, rec
@@ -382,6 +384,7 @@ def run_cells(args: argparse.Namespace, objects: list[str], plants: list[str], l
                 "physics_only_angle_p95_deg": [round(r["physics_only"]["angle_p95_deg"], 2)
                                                for r in rows],
                 "reacquired": [r["observer"]["reacquired"] for r in rows],
+                "regrasps": [r["observer"]["regrasps"] for r in rows],
                 "observer_ms_per_tick": round(float(np.mean([r["observer_ms_per_tick"]
                                                              for r in rows])), 3),
                 "target_pos_p95_mm": TARGET_P95_MM, "target_angle_p95_deg": TARGET_ANGLE_DEG,

@@ -265,6 +265,8 @@ def test_etroll_twin_replay_records_the_observer(tmp_path):
         assert summary["observer"] is enabled and summary["ended"] == "complete"
         s = read_session(out)
         assert s["observer_info"]["enabled"] == enabled
+        # a cylinder in the default plant's palm study never leaves the twin's grasp
+        assert np.asarray(s["observer_info"]["regrasps"]).shape == (0,)
         corr = s["observer/correction"]
         assert corr.shape == (len(rec["t"]), 6)
         moved = np.abs(corr[:, 0]).sum()
@@ -397,3 +399,48 @@ def test_etroll_twin_takes_the_objects_edge_radius(tmp_path):
                          capture_output=True, text=True, timeout=180)
     assert res.returncode == 0, res.stderr
     assert read_session(out)["observer_info"]["edge_radius_m"] == pytest.approx(1.5e-3)
+
+
+def test_a_twin_object_that_drops_out_of_a_grasp_the_real_hand_holds_is_put_back():
+    """The soft plant's square (examples/soft_plant.toml: rubber 30x softer than the twin's
+    rigid surfaces, a heavier, less grippy object) rolls deep towards the finger bases; at the
+    role swap after the 88 deg roll (25.3 s) the twin's rigid square dropped out of the hand
+    while the plant's stayed (seed 302). The real fingers stay where the real object stops
+    them, so a twin finger that swings far from its measured angle says the twin's object has
+    gone: the mirror puts it back where it was just before, and the session says so. The
+    expectation is the plant's: its object is between the fingers on every tick, so the twin's
+    must be (between the two finger surfaces, and along the fingers' 132 mm)."""
+    from twin_accuracy import observer_params, plant_params
+
+    from twin.geometry import surface_frames
+    from twin.gripper import Finger
+
+    rec = lockstep_run(plant_params("square", "soft", 302, 300), seed=302)
+    n = 1240  # 27.5 s: the swap and a second after it
+    part = {**rec, **{k: rec[k][:n] for k in ("phase", "t", "theta", "theta_dot", "torque",
+                                                 "palm_width", "palm_width_rate")},
+            "taxels": {"raw": rec["taxels"]["raw"][:n]},
+            "truth": {k: v[:n] for k, v in rec["truth"].items()}}
+    out = replay(part, observer=observer_params("soft"))
+    g = DEFAULT_GRIPPER
+
+    def inside(pos: np.ndarray) -> np.ndarray:
+        theta, width = np.asarray(part["theta"]), np.asarray(part["palm_width"])
+        o, rot = surface_frames(theta[:, Finger.SENSING], width, Finger.SENSING)
+        along = np.einsum("ki,ki->k", pos - o, rot[:, :, 2])
+        normal = np.einsum("ki,ki->k", pos - o, rot[:, :, 0])
+        gap = np.array([strip_gap_m(GripperState(0.0, th, np.zeros(2), np.zeros(2), w, 0.0), a)
+                        for th, w, a in zip(theta, width, along, strict=True)])
+        base = along + g.taxels.midpoint_along_finger_m
+        return (normal > 0) & (normal < gap) & (base > 0) & (base < g.finger_length_m)
+
+    assert inside(np.asarray(part["truth"]["object_pos"])).all()  # the plant's holds it
+    held = inside(np.asarray(out["object_pos"]))
+    assert held.all(), f"the twin's object out of the hand from {part['t'][~held][0]:.2f} s"
+    drops = np.asarray(out["regrasps"])
+    assert drops.size >= 1 and np.all((drops > 25.0) & (drops < 26.0)), drops
+    (msg,) = [m for m in session_problems(out["t"], out["real_raw"],
+                                          out["inputs"].strip_force_n, out["calibration"],
+                                          out["used_channels"], regrasps=drops)
+              if "dropped" in m]
+    assert f"at {drops[0]:.1f} s" in msg

@@ -284,6 +284,24 @@ class SimWorld:
         pb.resetBasePositionAndOrientation(self.body, base_pos, base_orn, physicsClientId=c)
         pb.resetBaseVelocity(self.body, lin, ang, physicsClientId=c)
 
+    def place_object(self, pos_m, quat_xyzw) -> None:
+        """Put the object's link frame at ``pos_m`` (3,) with orientation ``quat_xyzw`` (4,) in
+        the base frame, at rest (twin mode's re-grasp: the twin's object put back where the
+        hand still holds the real one)."""
+        c = self._cid
+        base_pos, base_orn = pb.multiplyTransforms(list(map(float, pos_m)),
+                                                   list(map(float, quat_xyzw)), *self._inertial)
+        pb.resetBasePositionAndOrientation(self.body, base_pos, base_orn, physicsClientId=c)
+        pb.resetBaseVelocity(self.body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)
+
+    def reset_finger(self, finger: Finger, theta_rad: float, theta_dot_rad_s: float = 0.0
+                     ) -> None:
+        """Set a finger's joint to ``theta_rad`` (rad) moving at ``theta_dot_rad_s`` at once,
+        its motor command unchanged (twin mode's re-grasp: the twin's fingers back on the
+        measured angles)."""
+        pb.resetJointState(self.hand, self.j_finger[finger], math.pi / 2 - float(theta_rad),
+                           -float(theta_dot_rad_s), physicsClientId=self._cid)
+
     def soften_finger_surfaces(self, stiffness_n_m: float, damping_n_s_m: float) -> None:
         """Give the strip and the pad a contact compliance (PyBullet per-link contact stiffness
         and damping), e.g. the rubber's E A / t; rigid by default."""

@@ -232,7 +232,8 @@ def _twin_replay(args: argparse.Namespace) -> int:
 
     problems = session_problems(session["t"], session["real_raw"],
                                 session["inputs"].strip_force_n, session["calibration"],
-                                session["used_channels"], session["observer"])
+                                session["used_channels"], session["observer"],
+                                regrasps=session["regrasps"])
     fit = None
     if not args.no_object_check:
         named = record["config"]["object_name"]

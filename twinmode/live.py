@@ -208,6 +208,7 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
             info["edge_radius_m"] = mirror.obj.edge_radius_m
             info["angle0_rad"] = mirror.angle0_rad
             info["mirror_image"] = mirror.mirror_image
+            info["regrasps"] = np.asarray(mirror.regrasps, dtype=float)
             mirror.close()
         if ended == "complete" and health["t"]:
             from twinmode.observer import session_problems
@@ -215,7 +216,8 @@ def run_twin(config: HardwareConfig, taxel_port: str, object_name: str, writer_f
             problems = session_problems(np.asarray(health["t"]), np.asarray(health["real"]),
                                         np.asarray(health["force"]), sensor.calibration,
                                         array.params.used_channels,
-                                        np.asarray(health["correction"]) if observe else None)
+                                        np.asarray(health["correction"]) if observe else None,
+                                        regrasps=mirror.regrasps if mirror is not None else ())
             if problems:
                 ended = "diverged: " + "; ".join(problems)
         events = gripper.drive_events if mode == "active" else None

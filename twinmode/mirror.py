@@ -94,6 +94,24 @@ class Mirror:
     the first tick, and the one whose predicted taxels fit the real ones better is kept
     (``mirror_chosen``; ``MIRROR_RATIO``, ``MIRROR_DECIDE_S``)."""
 
+    #: A twin finger this far from its measured angle, rad, while the observer is on, means the
+    #: twin's object has left the grasp that still holds the real one: the real finger is
+    #: stopped by its object, the twin's swings free. Against that, the widest a prism mis-turned
+    #: in the grasp is moves a finger: a square turned 45 deg is 12.4 mm wider, 8 deg at the
+    #: 85 mm contact. Measured (benchmarks/twin_accuracy.py's sessions): under 0.4 deg on the
+    #: default plant's, up to 3.8 deg while the soft plant's square was mis-turned, and 100 deg
+    #: once the twin's square had dropped out of the hand.
+    LOST_GRASP_RAD = math.radians(15.0)
+    #: The twin's object's pose in the sensing finger's frame is kept while both twin fingers
+    #: are within this of the measured ones (rad) ...
+    HELD_RAD = math.radians(5.0)
+    #: ... and, the grasp lost, the object is put back as it was this long before (s: a dropping
+    #: square swings the finger past LOST_GRASP_RAD within ~0.05 s of leaving its pose), the
+    #: fingers on their measured angles
+    REGRASP_BACK_S = 0.1
+    #: how much of that pose history is kept, s
+    HELD_HISTORY_S = 1.0
+
     #: The rubber's contact compliance for the "compliant" drive, N/m and N s/m: E A / t with
     #: E = 1 MPa (the sensor model's foundation), a 50 x 2 mm line patch over t = 3 mm:
     #: ~3e4 N/m (assumption, as docs/sources.md); damping chosen near critical for a 17 g object.
@@ -152,6 +170,12 @@ class Mirror:
         self.t0 = float(first.time_s)
         self.ticks = 0
         self.resync = resync
+        #: the times (s since the first tick) at which the twin's object had left the grasp and
+        #: was put back (``LOST_GRASP_RAD``; with the observer on)
+        self.regrasps: list[float] = []
+        from collections import deque
+
+        self._held: deque = deque()  # (t, position, rotation) in the sensing finger's frame
         self.resynced_at: int | None = None  # the tick the object was re-synced at, if any
         self.resync_shift_m = 0.0
         #: the hardware's drive log (may grow while mirroring: a live gripper's list); the
@@ -227,7 +251,7 @@ class Mirror:
             return None
         self.world.close()  # the mirror image's twin fitted better: it goes on
         for k in ("world", "sensor", "observer", "correction", "angle0_rad", "_drives",
-                  "_next_event", "last_inputs"):
+                  "_next_event", "last_inputs", "regrasps", "_held"):
             setattr(self, k, getattr(alt, k))
         return other
 
@@ -284,6 +308,8 @@ class Mirror:
         self.last = state
         self.ticks += 1
         st = w.state()
+        if self.observer is not None:
+            st = self._keep_grasp(state, st, t_now)
         pos, quat = w.object_pose()
         force = w.surface_contacts(Finger.SENSING).total_n
         self.last_inputs = (float(st.theta_rad[Finger.SENSING]), float(st.palm_width_m), pos,
@@ -301,6 +327,43 @@ class Mirror:
         if self.resync and real_raw is not None and self.resynced_at is None:
             self._maybe_resync(np.asarray(real_raw, dtype=float), predicted, st)
         return predicted
+
+    def _keep_grasp(self, state: GripperState, st: GripperState, t_now: float) -> GripperState:
+        """The twin's grasp against the measured one after a tick: while the twin's fingers are
+        on the measured angles, the object's pose in the sensing finger's frame is kept; once a
+        twin finger is ``LOST_GRASP_RAD`` off (the twin's object dropped out of a grasp the real
+        hand still holds), the fingers are set back on the measured angles and the object where
+        it was ``REGRASP_BACK_S`` before, at rest, and the observer's belief moves with it.
+        Returns the world's state after it."""
+        from scipy.spatial.transform import Rotation
+
+        w = self.world
+        off = float(np.max(np.abs(st.theta_rad - state.theta_rad)))
+        origin, rot = w.finger_surface_pose(Finger.SENSING)
+        pos, quat = w.object_pose()
+        if off <= self.HELD_RAD:
+            held = self._held
+            held.append((t_now, (pos - origin) @ rot, rot.T @ Rotation.from_quat(quat).as_matrix()))
+            while held and held[0][0] < t_now - self.HELD_HISTORY_S:
+                held.popleft()
+            return st
+        if off < self.LOST_GRASP_RAD or not self._held:
+            return st
+        before = [h for h in self._held if h[0] <= t_now - self.REGRASP_BACK_S]
+        _, p_local, r_local = before[-1] if before else self._held[0]
+        for f in Finger:
+            w.reset_finger(f, float(state.theta_rad[f]), float(state.theta_dot_rad_s[f]))
+        origin, rot = w.finger_surface_pose(Finger.SENSING)
+        new_pos = origin + rot @ p_local
+        new_mat = rot @ r_local
+        w.place_object(new_pos, Rotation.from_matrix(new_mat).as_quat())
+        # the observer's belief is of the real object against the twin's: the twin's moved
+        along = float((new_pos - pos) @ rot[:, 2])
+        turn = Rotation.from_matrix(new_mat @ Rotation.from_quat(quat).as_matrix().T)
+        self.observer.object_moved(along, float(turn.as_rotvec()[1]))
+        self._held.clear()
+        self.regrasps.append(t_now)
+        return w.state()
 
     def _observe(self, state: GripperState, st: GripperState, pos, quat, force: float,
                  real_raw) -> None:
@@ -514,6 +577,9 @@ def replay(record: dict, params: PhysicsParams | None = None, sensor: StreamingS
             "calibration": sensor.calibration, "used_channels": sensor.array.params.used_channels,
             "rate_hz": float(record.get("rate_hz", sensor.rate_hz)), "phase": phase,
             "resynced_at": m.resynced_at, "resync_shift_m": m.resync_shift_m,
+            # when the twin's object dropped out of a grasp that held the real one, and was put
+            # back (s since the first tick; Mirror.LOST_GRASP_RAD)
+            "regrasps": np.asarray(m.regrasps, dtype=float),
             "observer": corrections if observe else None, "reacquired": reacquired,
             "edge_radius_m": m.obj.edge_radius_m,
             # the object's track along the strip is known (a known placement, the twin's

@@ -402,6 +402,14 @@ class ObjectObserver:
         self.belief = b[:, pad:b.shape[1] - pad] if pad else b
         self._normalise()
 
+    def object_moved(self, along_m: float, angle_rad: float) -> None:
+        """The twin's object was moved by (along the strip m, about the prism axis rad) by
+        something other than this observer (the mirror's re-grasp): the belief, of the real
+        object against the twin's, moves with it."""
+        if not (math.isfinite(along_m) and math.isfinite(angle_rad)):
+            raise ValueError(f"object_moved needs finite values, got {along_m!r}, {angle_rad!r}")
+        self._moved(along_m, angle_rad)
+
     def _normalise(self) -> None:
         total = float(self.belief.sum())
         if not (math.isfinite(total) and total > 0):
@@ -586,13 +594,22 @@ PLACEMENT_RANGE_M = 0.010
 
 def session_problems(t_s: np.ndarray, real_raw_pa: np.ndarray, strip_force_n: np.ndarray,
                      calibration, used_channels, correction: np.ndarray | None = None,
-                     contact_n: float = ObserverParams.contact_n) -> list[str]:
+                     contact_n: float = ObserverParams.contact_n,
+                     regrasps=()) -> list[str]:
     """What went wrong in a twin session, said with when, from its arrays: the twin's object
     off the strip while the real strip was loaded (for ``LOST_CONTACT_S`` or longer), and,
     with the observer's corrections (T, 5), a start far from the midpoint (its first
-    second of corrections adding up to more than ``PLACEMENT_RANGE_M``). Empty: none."""
+    second of corrections adding up to more than ``PLACEMENT_RANGE_M``), and ``regrasps``
+    (s since the first tick: the twin's object dropped out of a grasp that held the real one
+    and was put back, twinmode.mirror.Mirror.LOST_GRASP_RAD). Empty: none."""
     t = np.asarray(t_s, dtype=float)
     out: list[str] = []
+    drops = np.asarray(regrasps, dtype=float).ravel()
+    if drops.size:
+        more = f" (and {drops.size - 1} more time{'s' if drops.size > 2 else ''})" \
+            if drops.size > 1 else ""
+        out.append(f"the twin's object dropped out of the grasp at {drops[0]:.1f} s{more} "
+                   f"while the real hand held its object, and was put back where it had been")
     if len(t) < 2:
         return out
     used = list(used_channels)

@@ -28,7 +28,10 @@ Layout (HDF5, SI units, ``unit`` attributes; T ticks, C taxels)::
                                  the first measured palm width says, twinmode.mirror),
                                  mirror_image (1: the prism's mirror image, mirrored beside it
                                  for the first ticks, fitted the taxels better and was kept;
-                                 0: it was not; -1: no choice was made)
+                                 0: it was not; -1: no choice was made), regrasps (s
+                                 since the first tick: when the twin's object had dropped out
+                                 of a grasp that still held the real one and was put back,
+                                 twinmode.mirror.Mirror.LOST_GRASP_RAD)
     /tick_s            (T,)   s   the tick's own compute time (taxel drain + mirror step; the
                                   session write that follows it is not in it)
     /taxels/used_channels, calibration_slope, calibration_intercept
@@ -224,8 +227,9 @@ def read_session(path: str | os.PathLike[str]) -> dict:
             raise ValueError(f"{path}: not an E-TRoll twin session")
         out: dict = {k: f[k][()] for k in _SERIES if k in f}
         if "observer" in f:  # version 3
-            out["observer_info"] = {k: (v.item() if hasattr(v, "item") else v)
-                               for k, v in f["observer"].attrs.items()}
+            out["observer_info"] = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0
+                                        else np.asarray(v) if np.ndim(v) else v)
+                                    for k, v in f["observer"].attrs.items()}
         out["real_raw"] = f["real/raw"][()]
         out["predicted_raw"] = f["predicted/raw"][()]
         out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
@@ -298,4 +302,5 @@ def save_session(path, session: dict, config: dict, *, mode: str = "replay",
                              "reacquired": int(session.get("reacquired", 0)),
                              "edge_radius_m": float(session.get("edge_radius_m", 0.0)),
                              "angle0_rad": float(session.get("angle0_rad", 0.0)),
-                             "mirror_image": int(session.get("mirror_image", -1))})
+                             "mirror_image": int(session.get("mirror_image", -1)),
+                             "regrasps": np.asarray(session.get("regrasps", ()), dtype=float)})
