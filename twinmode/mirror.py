@@ -339,18 +339,19 @@ class Mirror:
 
         w = self.world
         off = float(np.max(np.abs(st.theta_rad - state.theta_rad)))
-        origin, rot = w.finger_surface_pose(Finger.SENSING)
-        pos, quat = w.object_pose()
-        if off <= self.HELD_RAD:
+        if off <= self.HELD_RAD:  # kept as read (a tick's cost: two engine queries)
             held = self._held
-            held.append((t_now, (pos - origin) @ rot, rot.T @ Rotation.from_quat(quat).as_matrix()))
+            held.append((t_now, w.finger_surface_pose(Finger.SENSING), w.object_pose_raw()))
             while held and held[0][0] < t_now - self.HELD_HISTORY_S:
                 held.popleft()
             return st
         if off < self.LOST_GRASP_RAD or not self._held:
             return st
         before = [h for h in self._held if h[0] <= t_now - self.REGRASP_BACK_S]
-        _, p_local, r_local = before[-1] if before else self._held[0]
+        _, (o_then, rot_then), (p_then, q_then) = before[-1] if before else self._held[0]
+        p_local = (np.asarray(p_then) - o_then) @ rot_then
+        r_local = rot_then.T @ Rotation.from_quat(q_then).as_matrix()
+        pos, quat = w.object_pose()
         for f in Finger:
             w.reset_finger(f, float(state.theta_rad[f]), float(state.theta_dot_rad_s[f]))
         origin, rot = w.finger_surface_pose(Finger.SENSING)
