@@ -320,7 +320,7 @@ class Mirror:
             if chosen is not None:  # the mirror image's twin goes on: its tick is done
                 return chosen
         if self.observer is not None and fresh:
-            self._observe(state, st, pos, quat, force, real_raw, pulling)
+            self._observe(state, st, pos, quat, force, real_raw)
         elif self.observer is not None:  # no new taxel sample since the last tick
             self.correction = Correction(sd_along_m=self.correction.sd_along_m,
                                          sd_angle_rad=self.correction.sd_angle_rad, fresh=0)
@@ -366,15 +366,8 @@ class Mirror:
         self.regrasps.append(t_now)
         return w.state()
 
-    #: A squeezed prism is turned about its contact with the pulling finger (the position-
-    #: driven one), not about its centre: the width it gains then goes to the torque-driven
-    #: finger, which yields, instead of half of it into the finger that holds it (with
-    #: ``ObserverParams.max_width_step_m``'s 0.3 mm a tick; docs/twin.md, "Turning a squeezed
-    #: prism")
-    PIVOT_ON_PULLING = True
-
     def _observe(self, state: GripperState, st: GripperState, pos, quat, force: float,
-                 real_raw, pulling: Finger = Finger.SENSING) -> None:
+                 real_raw) -> None:
         """The observer's correction after tick k, applied to the world at once: it acts from
         tick k+1 on (tick k's prediction is already made, from ticks < k's corrections)."""
         from twin.geometry import surface_frames
@@ -384,28 +377,9 @@ class Mirror:
         c = self.observer.update(state, st, np.asarray(pos), np.asarray(quat), force, pad, real)
         self.correction = c
         if c.along_m or c.angle_rad:
-            o_s, rot = surface_frames(np.array([st.theta_rad[Finger.SENSING]]),
-                                      np.array([st.palm_width_m]), Finger.SENSING)
-            delta = rot[0][:, 2] * c.along_m
-            local = getattr(self.observer, "_local", None)
-            if self.PIVOT_ON_PULLING and c.angle_rad and local is not None \
-                    and force > 0 and pad > 0:
-                from scipy.spatial.transform import Rotation
-
-                n = rot[0][:, 0]
-                p0 = np.asarray(pos, dtype=float)
-                m = Rotation.from_quat(np.asarray(quat, dtype=float)).as_matrix()
-                ca, sa = math.cos(c.angle_rad), math.sin(c.angle_rad)
-                turn = np.array([[ca, 0.0, sa], [0.0, 1.0, 0.0], [-sa, 0.0, ca]])
-                before = (local @ m.T) @ n
-                after = (local @ (turn @ m).T) @ n
-                side = 1.0 if float((p0 - o_s[0]) @ n) > 0 else -1.0
-                if pulling == Finger.SENSING:  # keep the extreme towards the strip
-                    keep = (side * before).min() - (side * after).min()
-                else:  # keep the extreme towards the pad
-                    keep = (side * before).max() - (side * after).max()
-                delta = delta + n * side * keep
-            self.world.move_object(delta, c.angle_rad)
+            _, rot = surface_frames(np.array([st.theta_rad[Finger.SENSING]]),
+                                    np.array([st.palm_width_m]), Finger.SENSING)
+            self.world.move_object(rot[0][:, 2] * c.along_m, c.angle_rad)
 
     #: A current-mode finger's measured current is trusted once it was read this long after
     #: the switch into current mode, s; before, the goal torque stands in (the servo's

@@ -88,14 +88,12 @@ class ObserverParams:
     max_step_along_m: float = 0.5e-3
     max_step_angle_rad: float = math.radians(1.5)
     #: Largest change of the object's width across the fingers that one tick's turn may make,
-    #: m: a squeezed prism turned wider presses into the fingers by as much, and the solver
+    #: m: a squeezed prism turned wider presses into both fingers by as much, and the solver
     #: throws out an object pressed in by a millimetre (seen: a square turned 1.5 deg a tick
-    #: left the hand). The mirror turns it about its contact with the position-held finger
-    #: (twinmode.mirror.Mirror.PIVOT_ON_PULLING), so the width goes to the torque-driven
-    #: finger, which yields; 0.3 mm is of the order of the solver's own penetrations
-    #: (0.03-0.6 mm, measured on rolls). At 0.1 mm a tick a square that the twin's physics
-    #: tipped back onto the face it came from, while the real one rolled over its corner,
-    #: took seconds to be turned back (docs/twin.md, "Turning a squeezed prism").
+    #: left the hand). 0.3 mm is of the order of the solver's own penetrations (0.03-0.6 mm,
+    #: measured on rolls); at 0.1 mm a tick a square that the twin's physics tipped back onto
+    #: the face it came from, while the real one rolled over its corner, took seconds to be
+    #: turned back (docs/twin.md, "Turning a squeezed prism").
     max_width_step_m: float = 0.3e-3
     #: The first fix: once the belief is this narrow (sd) on a tick with taxels, the twin's
     #: object is moved to its estimate in one step (its placement was unknown until then;
