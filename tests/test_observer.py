@@ -132,6 +132,22 @@ def test_the_twin_keeps_the_mirror_image_the_taxels_fit(seed):
     assert ang[window].max() <= 3.0, ang[window].max()
 
 
+def test_a_squeezed_square_the_twin_tipped_back_is_turned_after_the_real_one():
+    """Seed 219 (the benchmark's strip, seed 300): at 9.9 s the twin's physics tipped the
+    square back onto the face it came from while the plant's rolled over its corner. The
+    observer may turn a squeezed prism only by so much width a tick (ObserverParams.
+    max_width_step_m); at 0.1 mm a tick (0.2 deg near a face) the twin's square was more than
+    3 deg off for 225 ticks (angle p95 19 deg). The expectation is the issue's target: the
+    angle within 3 deg (p95), and the object within the 1-3 mm a face landing at another tick
+    leaves (docs/twin.md, "What the observer cannot separate")."""
+    from twin_accuracy import plant_params
+
+    rec = lockstep_run(plant_params("square", "default", 219, 300), seed=219)
+    pos, ang = errors(replay(rec), rec["truth"], "square")
+    assert np.percentile(ang, 95) <= 3.0, np.percentile(ang, 95)
+    assert np.percentile(pos, 95) <= 3.0, np.percentile(pos, 95)
+
+
 def test_the_first_width_gives_the_square_its_angle():
     """A 30 mm square turned by theta (0-45 deg) is a (cos theta + sin theta) across parallel
     fingers (a = 30 mm); the hexagon's extent runs from its 30 mm across the faces to
