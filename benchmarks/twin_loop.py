@@ -192,6 +192,7 @@ class Probe:
     def __init__(self) -> None:
         self.gripper: TwinTimedGripper | None = None
         self.mirror_s: list[float] = []  # Mirror.step, whole
+        self.mirror_cpu_s: list[float] = []  # its thread's CPU time (time.thread_time)
         self.sensor_s: list[float] = []  # its taxel model (the rest of it is the physics)
         self.observer_s: list[float] = []  # its observer (0 on a tick without a new sample)
         self.write_s: list[float] = []  # SessionWriter.add (a flush included when it runs)
@@ -217,8 +218,9 @@ def timed_mirror(probe: Probe) -> type:
                     return out
 
                 self.sensor.step = timed_sense
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             out = super().step(state, pulling, real_raw, fresh)
+            probe.mirror_cpu_s.append(time.thread_time() - c)
             probe.mirror_s.append(time.perf_counter() - t)
             probe.observer_s.append(self._observer_s)
             return out
@@ -308,12 +310,14 @@ def twin_session(emu: CountingEmulator, procedure, path: Path, out: dict
         len(s["tick_s"]),
         len(timed.ticks_s),
         len(probe.mirror_s),
+        len(probe.mirror_cpu_s),
         len(probe.sensor_s),
         len(probe.observer_s),
         len(probe.write_s),
     )
     out["ticks_twin_s"] += list(s["tick_s"][:n])
     out["mirror_s"] += probe.mirror_s[:n]
+    out["mirror_cpu_s"] += probe.mirror_cpu_s[:n]
     out["sensor_s"] += probe.sensor_s[:n]
     out["observer_s"] += probe.observer_s[:n]
     out["session_write_s"] += probe.write_s[:n]
@@ -442,6 +446,7 @@ def main() -> None:
         "failures",
         "ticks_twin_s",
         "mirror_s",
+        "mirror_cpu_s",
         "sensor_s",
         "observer_s",
         "session_write_s",
@@ -505,6 +510,7 @@ def main() -> None:
         for k in (
             "ticks_twin_s",
             "mirror_s",
+            "mirror_cpu_s",
             "sensor_s",
             "observer_s",
             "session_write_s",
@@ -558,6 +564,10 @@ def main() -> None:
         "histogram": histogram(twin_ms),
         "parts": {k: dist(v) for k, v in parts_twin.items()},
         "slowest_1pct": tail_composition(twin_ms, parts_twin),
+        # the mirror step's wall time against its thread's CPU time: what the step computed,
+        # and what it waited for a CPU the emulator's processes had
+        "mirror_step_wall_ms": dist(ms["mirror_s"]),
+        "mirror_step_cpu_ms": dist(ms["mirror_cpu_s"]),
         "session_flush_ms": dist(ms["flush_s"]),
         "first_tick_of_session_ms": out["first_tick_ms"],
         "target_p99_ms": TARGET_P99_MS,
@@ -571,7 +581,9 @@ def main() -> None:
             f"{t['taxel_model_ms']:.2f}, drain and the rest {t['drain_and_rest_ms']:.2f} ms "
             f"(against p50s of {line['parts']['mirror_physics']['p50']:.2f} and "
             f"{line['parts']['taxel_model']['p50']:.2f} ms: the same work, preempted; "
-            f"{os.cpu_count()} CPUs shared with the emulator's plant)."
+            f"{os.cpu_count()} CPUs shared with the emulator's plant). The mirror step's "
+            f"own CPU time (time.thread_time) is p99 {line['mirror_step_cpu_ms']['p99']:.2f} ms "
+            f"against its wall time's {line['mirror_step_wall_ms']['p99']:.2f} ms."
         )
     lines.append(line)
 
