@@ -196,6 +196,9 @@ class Mirror:
                                observer=observer, palm_width_m=palm,
                                sensor=StreamingSensor(self.obj, s.array, s.calibration,
                                                       rate_hz=s.rate_hz))
+            for m in (self, self._alt):  # each twin its own angle until the taxels choose
+                if m.observer is not None:
+                    m.observer.hold_angle = True
 
     @property
     def mirror_image(self) -> int:
@@ -242,18 +245,48 @@ class Mirror:
             self._sse[h] += float(np.sum((real_n - pred_n) ** 2))
         lo, hi = sorted(self._sse)
         clear = hi >= self.MIRROR_RATIO * lo and hi >= self.MIRROR_MIN_SSE_N2
-        if not clear and state.time_s - self.t0 < self.MIRROR_DECIDE_S:
+        believed = self._believed_mirror(alt)
+        if believed is not None:
+            self.mirror_chosen = believed
+        elif clear or state.time_s - self.t0 >= self.MIRROR_DECIDE_S:
+            self.mirror_chosen = bool(self._sse[1] < self._sse[0])
+        else:
             return None
-        self.mirror_chosen = bool(self._sse[1] < self._sse[0])
         self._alt = None
         if not self.mirror_chosen:
             alt.close()
+            if self.observer is not None:
+                self.observer.hold_angle = False
             return None
         self.world.close()  # the mirror image's twin fitted better: it goes on
         for k in ("world", "sensor", "observer", "correction", "angle0_rad", "_drives",
                   "_next_event", "last_inputs", "regrasps", "_held"):
             setattr(self, k, getattr(alt, k))
+        if self.observer is not None:
+            self.observer.hold_angle = False
         return other
+
+    def _believed_mirror(self, alt: Mirror) -> bool | None:
+        """The observer's own choice between the two twins: once its belief is as narrow as
+        for its first fix (``ObserverParams.place_sd_*``), the real object's angle against
+        this twin's is nearer the mirror image's (True) or this twin's own (False). Its grid
+        spans the whole period of the prism's symmetry, so both angles are among its cells,
+        weighed by the taxels, the gap and the torque together. None: not narrow yet."""
+        obs = self.observer
+        est = None if obs is None else obs.last_estimate
+        if est is None:
+            return None
+        _, m_a, sd_s, sd_a = est
+        p = obs.params
+        if sd_s > p.place_sd_along_m or sd_a > p.place_sd_angle_rad:
+            return None
+        sym = self.obj.symmetry_rad
+
+        def wrap(a: float) -> float:
+            return (a + sym / 2) % sym - sym / 2
+
+        d = wrap(alt.angle0_rad - self.angle0_rad)
+        return bool(abs(wrap(m_a - d)) < abs(wrap(m_a)))
 
     def __enter__(self) -> Mirror:
         return self

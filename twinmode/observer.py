@@ -304,6 +304,15 @@ class ObjectObserver:
         #: the twin's object was placed where the first confident belief put it (see
         #: ``place_sd_*``); until then (and again after a reacquisition) it is not
         self.placed = False
+        #: the twin's object is not turned (only moved along the strip) while this is set: the
+        #: mirror sets it while the twin of the prism's mirror image runs beside this one, so
+        #: that each twin stays its own hypothesis until the taxels choose between them (turned
+        #: towards the other's angle, the two fit alike and the choice waits for its timeout)
+        self.hold_angle = False
+        #: the belief after the last update with a measurement, before the correction moved
+        #: it: (along m, angle rad, sd along m, sd angle rad) of the real object against the
+        #: twin's; None before the first
+        self.last_estimate: tuple[float, float, float, float] | None = None
 
     def _prior(self) -> np.ndarray:
         """The placement prior: along, the paper's range (a Gaussian of its sd); any angle."""
@@ -562,6 +571,7 @@ class ObjectObserver:
             self.reacquired += 1
             self.placed = False
         m_s, m_a, sd_s, sd_a = self._estimate()
+        self.last_estimate = (m_s, m_a, sd_s, sd_a)
         c_s = float(np.clip(m_s, -p.max_step_along_m, p.max_step_along_m))
         c_a = float(np.clip(m_a, -p.max_step_angle_rad, p.max_step_angle_rad))
         if not self.placed and taxels and sd_s <= p.place_sd_along_m \
@@ -571,6 +581,8 @@ class ObjectObserver:
             # jump), unless the turn would press it into the fingers (below)
             self.placed = True
             c_s, c_a = m_s, m_a
+        if self.hold_angle:
+            c_a = 0.0
         if c_a and gap:  # squeezed: never press the object into the fingers
             w_now = self._width(m0[None], normal)[0]
             # Rotation.from_euler("y", c_a)'s matrix, at a twentieth of its cost (1.4 us)
