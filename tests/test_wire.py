@@ -130,24 +130,32 @@ def test_pty_reads_the_hosts_line_speed():
 def test_a_read_right_after_goal_writes_waits_for_them_on_the_wire(compact):
     """Goal writes get no status, so the host's write returns before their bytes are on the
     wire; a read sent at once waits behind them in the adapter (at 57600 baud, three Sync Writes
-    take 6-8 ms). The host counts them into the read's window: one read, no retry."""
-    from real.bus import Goal
+    take 6-8 ms). The host counts them into the read's window: one read, no retry.
 
-    servos = {}
-    for i in (1, 2, 3):
-        s = EmulatedServo()
-        s.set_raw("return_delay_time", 0)  # factory 57600 baud
-        servos[i] = s
-    with EmulatedBus(servos, rng=np.random.default_rng(0)) as bus, \
-            ServoBus(bus.port, ids=(1, 2, 3), baud=57600, retries=0,
-                     fast_sync_read=compact, bulk_write=compact) as sb:
-        sb.probe_fast_sync_read()
-        goals = {1: Goal(position_rad=0.1, profile_velocity_rad_s=1.0), 2: Goal(current_a=0.1),
-                 3: Goal(position_rad=0.0, profile_velocity_rad_s=1.0)}
-        for _ in range(10):
-            sb.write_goals(goals)
-            states = sb.read_states()  # retries=0: a window too short is a NoReplyError
-            assert sorted(states) == [1, 2, 3]
-            time.sleep(0.03)
-        counts = bus.counts
+    The servos answer from a process of their own (real.emulator.bus_process.BusProcess, at
+    real-time priority where the system grants it), as a servo's microcontroller answers
+    whatever the host runs: the SDK's window leaves 4 ms of margin, which an emulator thread
+    in a loaded test process can overrun (seen once in a full run on 2 cores)."""
+    from real.bus import Goal
+    from real.emulator.bus_process import BusProcess
+
+    # factory 57600 baud, Return Delay Time 0
+    bus = BusProcess([{"id": i, "return_delay_time": 0} for i in (1, 2, 3)])
+    path = bus.start([(2048.0, 0, 0)] * 3, time.monotonic())
+    try:
+        with ServoBus(path, ids=(1, 2, 3), baud=57600, retries=0, fast_sync_read=compact,
+                      bulk_write=compact) as sb:
+            sb.probe_fast_sync_read()
+            goals = {1: Goal(position_rad=0.1, profile_velocity_rad_s=1.0),
+                     2: Goal(current_a=0.1), 3: Goal(position_rad=0.0,
+                                                     profile_velocity_rad_s=1.0)}
+            for _ in range(10):
+                sb.write_goals(goals)
+                states = sb.read_states()  # retries=0: a window too short is a NoReplyError
+                assert sorted(states) == [1, 2, 3]
+                time.sleep(0.03)
+    finally:
+        report = bus.stop()
+    assert report is not None and report.error is None
+    counts = report.counts
     assert counts.get("sync_read", 0) + counts.get("fast_sync_read", 0) == 10 + compact  # probe
