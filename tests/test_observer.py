@@ -148,6 +148,32 @@ def test_a_squeezed_square_the_twin_tipped_back_is_turned_after_the_real_one():
     assert np.percentile(pos, 95) <= 3.0, np.percentile(pos, 95)
 
 
+def test_neither_twin_is_turned_until_the_mirror_image_is_chosen(monkeypatch):
+    """While the twin of the prism's mirror image runs beside the twin, each stays its own
+    hypothesis: neither observer turns its twin (ObjectObserver.hold_angle), or the first
+    twin, turned towards the mirror image's angle, comes to fit as well and the choice waits
+    (seed 213: 11.7 deg off at 0.2 s). Once chosen, the kept twin's observer turns it again."""
+    from twinmode.observer import ObjectObserver
+
+    calls: list[tuple[bool, float]] = []
+    update = ObjectObserver.update
+
+    def recorded(self, *a, **kw):
+        c = update(self, *a, **kw)
+        calls.append((self.hold_angle, c.angle_rad))
+        return c
+
+    monkeypatch.setattr(ObjectObserver, "update", recorded)
+    rec = lockstep_run(dataclasses.replace(PlantParams(), object="square"), seed=213)
+    out = replay(rec)
+    assert out["mirror_chosen"] is True
+    held = [a for h, a in calls if h]
+    free = [a for h, a in calls if not h]
+    assert held and all(a == 0.0 for a in held)  # both twins, until the choice
+    assert any(a != 0.0 for a in free)  # the kept twin's observer turns it after
+    assert not calls[-1][0]
+
+
 def test_the_first_width_gives_the_square_its_angle():
     """A 30 mm square turned by theta (0-45 deg) is a (cos theta + sin theta) across parallel
     fingers (a = 30 mm); the hexagon's extent runs from its 30 mm across the faces to
