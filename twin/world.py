@@ -278,21 +278,23 @@ class SimWorld:
         pos, orn = self.object_pose_raw()
         turn = pb.getQuaternionFromEuler((0.0, angle_rad, 0.0))
         _, orn = pb.multiplyTransforms((0, 0, 0), turn, (0, 0, 0), orn)
-        pos = np.add(pos, delta_m).tolist()
-        base_pos, base_orn = pb.multiplyTransforms(pos, orn, *self._inertial)
         lin, ang = pb.getBaseVelocity(self.body, physicsClientId=c)
-        pb.resetBasePositionAndOrientation(self.body, base_pos, base_orn, physicsClientId=c)
-        pb.resetBaseVelocity(self.body, lin, ang, physicsClientId=c)
+        self._set_object_pose(np.add(pos, delta_m).tolist(), orn, lin, ang)
 
     def place_object(self, pos_m, quat_xyzw) -> None:
         """Put the object's link frame at ``pos_m`` (3,) with orientation ``quat_xyzw`` (4,) in
         the base frame, at rest (twin mode's re-grasp: the twin's object put back where the
         hand still holds the real one)."""
+        self._set_object_pose(list(map(float, pos_m)), list(map(float, quat_xyzw)),
+                              (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    def _set_object_pose(self, pos, orn, lin, ang) -> None:
+        """The object's link frame at (pos, orn) in the base frame (PyBullet places its inertial
+        frame), moving at (lin, ang)."""
         c = self._cid
-        base_pos, base_orn = pb.multiplyTransforms(list(map(float, pos_m)),
-                                                   list(map(float, quat_xyzw)), *self._inertial)
+        base_pos, base_orn = pb.multiplyTransforms(pos, orn, *self._inertial)
         pb.resetBasePositionAndOrientation(self.body, base_pos, base_orn, physicsClientId=c)
-        pb.resetBaseVelocity(self.body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=c)
+        pb.resetBaseVelocity(self.body, lin, ang, physicsClientId=c)
 
     def reset_finger(self, finger: Finger, theta_rad: float, theta_dot_rad_s: float = 0.0
                      ) -> None:

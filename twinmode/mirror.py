@@ -368,8 +368,6 @@ class Mirror:
         hand still holds), the fingers are set back on the measured angles and the object where
         it was ``REGRASP_BACK_S`` before, at rest, and the observer's belief moves with it.
         Returns the world's state after it."""
-        from scipy.spatial.transform import Rotation
-
         w = self.world
         off = float(np.max(np.abs(st.theta_rad - state.theta_rad)))
         if off <= self.HELD_RAD:  # kept as read (a tick's cost: two engine queries)
@@ -380,6 +378,8 @@ class Mirror:
             return st
         if off < self.LOST_GRASP_RAD or not self._held:
             return st
+        from scipy.spatial.transform import Rotation
+
         before = [h for h in self._held if h[0] <= t_now - self.REGRASP_BACK_S]
         _, (o_then, rot_then), (p_then, q_then) = before[-1] if before else self._held[0]
         p_local = (np.asarray(p_then) - o_then) @ rot_then

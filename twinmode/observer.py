@@ -40,6 +40,7 @@ offset says (docs/twin.md).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -610,7 +611,7 @@ PLACEMENT_RANGE_M = 0.010
 def session_problems(t_s: np.ndarray, real_raw_pa: np.ndarray, strip_force_n: np.ndarray,
                      calibration, used_channels, correction: np.ndarray | None = None,
                      contact_n: float = ObserverParams.contact_n,
-                     regrasps=()) -> list[str]:
+                     regrasps: Sequence[float] | np.ndarray = ()) -> list[str]:
     """What went wrong in a twin session, said with when, from its arrays: the twin's object
     off the strip while the real strip was loaded (for ``LOST_CONTACT_S`` or longer), and,
     with the observer's corrections (T, 5), a start far from the midpoint (its first

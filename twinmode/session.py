@@ -227,9 +227,10 @@ def read_session(path: str | os.PathLike[str]) -> dict:
             raise ValueError(f"{path}: not an E-TRoll twin session")
         out: dict = {k: f[k][()] for k in _SERIES if k in f}
         if "observer" in f:  # version 3
-            out["observer_info"] = {k: (v.item() if hasattr(v, "item") and np.ndim(v) == 0
-                                        else np.asarray(v) if np.ndim(v) else v)
-                                    for k, v in f["observer"].attrs.items()}
+            info = {}
+            for k, v in f["observer"].attrs.items():  # arrays (regrasps) stay arrays
+                info[k] = np.asarray(v) if np.ndim(v) else v.item() if hasattr(v, "item") else v
+            out["observer_info"] = info
         out["real_raw"] = f["real/raw"][()]
         out["predicted_raw"] = f["predicted/raw"][()]
         out["taxels"] = {k: f["taxels"][k][()] for k in f["taxels"]}
