@@ -67,9 +67,13 @@ class ObserverParams:
     #: The measured gap's error: an XM430 encoder step (2 pi / 4096 rad) at the 85 mm contact
     #: is 0.13 mm, on each finger, plus the rubber's compliance.
     gap_sd_m: float = 0.25e-3
-    #: The sensor model's error on a calibrated taxel reading, N: an absolute floor plus a
-    #: fraction of the strongest reading (the real strip's gains differ by ~10 %, its kernel
-    #: by more: barometer-under-rubber data show 40 % gain spread between neighbours).
+    #: The sensor model's error on a calibrated taxel reading, N: an absolute floor (the
+    #: unloaded channels' model error: cross-talk and baseline drift, 30x the chip's ~5 Pa)
+    #: plus a fraction of that channel's own reading (a gain error scales each channel's own
+    #: load: the real strip's gains differ by ~10 %, its kernel by more; barometer-under-
+    #: rubber data show 40 % gain spread between neighbours and noise that does not grow with
+    #: load). Until 2026-12-25 the fraction was of the strongest reading on every channel,
+    #: which drowned the small readings beside a contact that place it (docs/twin.md).
     taxel_sd_n: float = 0.02
     taxel_sd_rel: float = 0.15
     #: How far the real strip force may differ from the twin's, relative sd (the pushing
@@ -542,15 +546,15 @@ class ObjectObserver:
             pred = self.array.pressure_profile(self._grid, q, lo, hi)[:, self.used] \
                 / self.calibration.slope_pa_per_n[self.used]  # (K, n) N
             r = real_n
-            sd = p.taxel_sd_n + p.taxel_sd_rel * float(r.max())
+            wgt = 1.0 / (p.taxel_sd_n + p.taxel_sd_rel * np.abs(r)) ** 2  # (n,) each its own
             # the amplitude: the twin's strip force is the physics' (the same push, the same
             # squeeze), known to within amplitude_sd; a fully free amplitude would leave the
             # place of a contact seen by one taxel (at the array's end) undetermined
             prior = 1.0 / p.amplitude_sd ** 2
-            pp = np.einsum("kn,kn->k", pred, pred) / sd ** 2
-            amp = np.clip((pred @ r / sd ** 2 + prior) / (pp + prior), 0.0, None)
+            pp = np.einsum("kn,kn,n->k", pred, pred, wgt)
+            amp = np.clip(((pred * wgt) @ r + prior) / (pp + prior), 0.0, None)
             resid = r[None, :] - amp[:, None] * pred
-            chi2 = np.einsum("kn,kn->k", resid, resid) / sd ** 2 + (amp - 1.0) ** 2 * prior
+            chi2 = np.einsum("kn,kn,n->k", resid, resid, wgt) + (amp - 1.0) ** 2 * prior
             # a cell not evaluated: interpolated along its angle's evaluated cells, else the
             # worst evaluated one (it was improbable)
             taxel_cost = np.full((n_s, n_a), float(chi2.max()))
