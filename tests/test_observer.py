@@ -53,7 +53,8 @@ def test_the_observer_keeps_the_twins_object_on_the_real_one(tracked):
     """docs/twin.md: with the observer the twin's object is within 1 mm of the real one on
     half the ticks or more (p50), on every object, where the twin's own physics leaves it at
     least as far off as the placement the joints cannot see (up to 10 mm). (The issue's
-    targets, p95 within 1 mm and 3 deg, are not met yet on the prisms: docs/twin.md's table.)"""
+    targets, p95 within 1 mm and 3 deg, are met on most sessions of the prisms, not on all:
+    tests/test_observer_sessions.py holds the median session to them.)"""
     obj, rec, (pos, ang), (pos0, ang0) = tracked
     x0_mm = abs(rec["config"]["x0_m"]) * 1e3
     assert np.percentile(pos, 50) <= 1.0, (obj, np.percentile(pos, 50))
