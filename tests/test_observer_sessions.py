@@ -1,6 +1,7 @@
 """The observer over several Table I sessions of the emulator's default plant, against the
 plant's ground truth: the issue's targets (the twin's object within 1 mm and 3 deg, p95 over a
-whole session) on the prisms, as docs/twin.md claims them (on most sessions, not on every one).
+whole session) on every object, as docs/twin.md claims them (on most sessions of a prism, not on
+every one).
 
 Apart from tests/test_observer.py so that pytest-xdist runs these sessions on another worker."""
 
@@ -25,9 +26,9 @@ from twin_accuracy import errors  # noqa: E402
 SEEDS = range(240, 247)
 
 
-@pytest.mark.parametrize("obj", ["hexagon", "square"])
-def test_the_median_session_keeps_a_prism_within_the_target(obj):
-    """docs/twin.md: the default twin with its observer keeps a prism within 1 mm (p95) and
+@pytest.mark.parametrize("obj", ["cylinder", "hexagon", "square"])
+def test_the_median_session_keeps_the_object_within_the_target(obj):
+    """docs/twin.md: the default twin with its observer keeps the object within 1 mm (p95) and
     3 deg on most sessions of the default plant (its own friction, gains, hole offset and
     noise). The median session's p95 is held to the target. With the taxels' error modelled as
     a fraction of the strongest reading on every channel (before 2026-12-25's change), the
