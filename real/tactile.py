@@ -76,6 +76,12 @@ JITTER_WINDOW: int = 256
 #: How long a stopping reader goes on reading what is already on the line, at most, s: the
 #: samples sent before stop() are received (a 45 Hz stream puts one on the line every 22 ms).
 STOP_DRAIN_S = 0.1
+#: A stopping reader stops once the line has been quiet this long, s: the bytes of a line
+#: still crossing the wire arrive within it (a 100-byte sample takes 8.7 ms at 115,200 baud,
+#: and a USB-serial adapter holds bytes for up to its latency timer, 16 ms on an FTDI by
+#: default); reading only what the port held at that instant dropped the tail of a burst
+#: that a loaded host was still passing through its pseudo-terminal.
+STOP_QUIET_S = 0.02
 #: Longest wait of the reader thread in one select call, s (it is woken at once by data or by
 #: stop(); this only bounds how long a missed wake-up could go unnoticed).
 SELECT_TIMEOUT_S: float = 0.5
@@ -194,7 +200,8 @@ class TaxelStreamReader:
 
     def stop(self) -> None:
         """Stop the thread and close the port (idempotent). What is already on the line is
-        read first (for up to ``STOP_DRAIN_S``), so a sample sent before the call is received;
+        read first (until the line has been quiet for ``STOP_QUIET_S``, for up to
+        ``STOP_DRAIN_S``), so a sample sent before the call is received;
         samples received stay available to ``latest()`` and ``drain()``."""
         self._stop.set()
         if self._wake_w is not None:
@@ -358,7 +365,8 @@ class TaxelStreamReader:
                     # before stop() is a sample received), for at most STOP_DRAIN_S
                     drain_until = time.monotonic() + STOP_DRAIN_S
                 try:
-                    wait = SELECT_TIMEOUT_S if drain_until is None else 0.0
+                    wait = SELECT_TIMEOUT_S if drain_until is None else \
+                        max(0.0, min(STOP_QUIET_S, drain_until - time.monotonic()))
                     ready, _, _ = select.select([fd] if drain_until is not None else
                                                 [fd, self._wake_r], [], [], wait)
                     if fd not in ready:

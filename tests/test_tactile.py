@@ -181,6 +181,33 @@ def test_stop_reads_what_is_already_on_the_line():
         assert [s.device_time_s for s in got] == [k * PERIOD_US / 1e6 for k in range(21)]
 
 
+def test_stop_reads_a_burst_still_crossing_the_line():
+    """A burst that reaches the port in two parts while the reader is stopping (the second 5 ms
+    after the first: a loaded host passes a pseudo-terminal's write on in pieces, and a real
+    wire at 115,200 baud takes 8.7 ms a sample) is read whole: the stopping reader waits for
+    the line to be quiet (real.tactile.STOP_QUIET_S), not only for what the port held when it
+    looked. Reading only that, it dropped the second part (and CI saw the flake in the test
+    above)."""
+    with EmulatedTaxelPort() as dev:
+        reader = TaxelStreamReader(dev.port).start()
+        try:
+            assert dev.write_sample(0, pressures(0))
+            reader.wait_for_first(2.0)
+            wait_for(lambda: reader._thread.is_alive(), what="the reader thread")
+            time.sleep(0.2)  # the thread is back in its select, waiting for the line
+            reader._stop.set()
+            assert dev.write_line(b"".join(format_sample(k * PERIOD_US, pressures(k))
+                                           for k in range(1, 11)))
+            time.sleep(0.005)
+            assert dev.write_line(b"".join(format_sample(k * PERIOD_US, pressures(k))
+                                           for k in range(11, 21)))
+            reader._thread.join(2.0)
+        finally:
+            reader.stop()
+        got = reader.drain()
+        assert [s.device_time_s for s in got] == [k * PERIOD_US / 1e6 for k in range(21)]
+
+
 def test_device_time_wrap_at_2_32_us_unwraps():
     start = DEVICE_TIME_WRAP_US - 4 * PERIOD_US
     with EmulatedTaxelPort() as dev, TaxelStreamReader(dev.port) as reader:
