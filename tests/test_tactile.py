@@ -157,11 +157,11 @@ def test_lines_arrive_in_order_stamped_on_arrival():
         assert reader.drain() == []
 
 
-def test_stop_reads_what_is_already_on_the_line():
-    """Samples that reach the line while the reader is stopping (its stop flag set, the port
-    still open) are received, not dropped: a stopping reader reads what the line holds before
-    it closes. (The flag is set here by hand to place the samples in that window, which a real
-    stop() passes through between setting the flag and the thread's exit.)"""
+def _stopping_reader_given(parts: list[range], gap_s: float = 0.0) -> list[float]:
+    """The device times a reader receives of sample 0, sent before it is told to stop, and of
+    ``parts``, each one write (a burst), ``gap_s`` apart, sent after its stop flag is set
+    while its thread waits in select (the window a real stop() passes through between
+    setting the flag and the thread's exit; the flag is set by hand to place them there)."""
     with EmulatedTaxelPort() as dev:
         reader = TaxelStreamReader(dev.port).start()
         try:
@@ -170,15 +170,24 @@ def test_stop_reads_what_is_already_on_the_line():
             wait_for(lambda: reader._thread.is_alive(), what="the reader thread")
             time.sleep(0.2)  # the thread is back in its select, waiting for the line
             reader._stop.set()  # stopping: the thread waits in select, not yet woken
-            # 20 samples reach the line at once (one write), as a burst the reader had not
-            # read yet when it was told to stop
-            assert dev.write_line(b"".join(format_sample(k * PERIOD_US, pressures(k))
-                                           for k in range(1, 21)))
+            for i, part in enumerate(parts):
+                if i:
+                    time.sleep(gap_s)
+                assert dev.write_line(b"".join(format_sample(k * PERIOD_US, pressures(k))
+                                               for k in part))
             reader._thread.join(2.0)
         finally:
             reader.stop()
-        got = reader.drain()
-        assert [s.device_time_s for s in got] == [k * PERIOD_US / 1e6 for k in range(21)]
+        return [s.device_time_s for s in reader.drain()]
+
+
+def test_stop_reads_what_is_already_on_the_line():
+    """Samples that reach the line while the reader is stopping (its stop flag set, the port
+    still open) are received, not dropped: a stopping reader reads what the line holds before
+    it closes. Here 20 samples reach the line at once (one write), as a burst the reader had
+    not read yet when it was told to stop."""
+    got = _stopping_reader_given([range(1, 21)])
+    assert got == [k * PERIOD_US / 1e6 for k in range(21)]
 
 
 def test_stop_reads_a_burst_still_crossing_the_line():
@@ -188,24 +197,8 @@ def test_stop_reads_a_burst_still_crossing_the_line():
     the line to be quiet (real.tactile.STOP_QUIET_S), not only for what the port held when it
     looked. Reading only that, it dropped the second part (and CI saw the flake in the test
     above)."""
-    with EmulatedTaxelPort() as dev:
-        reader = TaxelStreamReader(dev.port).start()
-        try:
-            assert dev.write_sample(0, pressures(0))
-            reader.wait_for_first(2.0)
-            wait_for(lambda: reader._thread.is_alive(), what="the reader thread")
-            time.sleep(0.2)  # the thread is back in its select, waiting for the line
-            reader._stop.set()
-            assert dev.write_line(b"".join(format_sample(k * PERIOD_US, pressures(k))
-                                           for k in range(1, 11)))
-            time.sleep(0.005)
-            assert dev.write_line(b"".join(format_sample(k * PERIOD_US, pressures(k))
-                                           for k in range(11, 21)))
-            reader._thread.join(2.0)
-        finally:
-            reader.stop()
-        got = reader.drain()
-        assert [s.device_time_s for s in got] == [k * PERIOD_US / 1e6 for k in range(21)]
+    got = _stopping_reader_given([range(1, 11), range(11, 21)], gap_s=0.005)
+    assert got == [k * PERIOD_US / 1e6 for k in range(21)]
 
 
 def test_device_time_wrap_at_2_32_us_unwraps():
